@@ -143,6 +143,9 @@ class Args:
     """sac: episodes per evaluation (goals in turn)"""
     checkpoint_every: int = 50_000
     """sac: write the agent and the data collected so far every this many steps"""
+    stop_after: Optional[int] = None
+    """sac: leave after this many steps of this invocation, as a time-limited cluster job would be
+    killed (the last periodic checkpoint survives; `--resume` continues from it)"""
     resume: bool = False
     """sac: continue from `<data-dir>/sac_checkpoints/<task>.pt` without losing or duplicating transitions"""
 
@@ -198,6 +201,10 @@ def package_versions() -> dict:
 # ----------------------------------------------------------------------------------------------
 class GoSkillError(Exception):
     """Bad input to a stage (file, flag or checkpoint). The message is one line; stages exit with it."""
+
+
+class Interrupted(GoSkillError):
+    """A run stopped on purpose before it finished (SAC `--stop-after`)."""
 
 
 class DatasetError(GoSkillError):
@@ -531,7 +538,7 @@ def collect_sac(task: str, args: Args, position: int = 0) -> tuple[dict, dict]:
         torch.save(ck, tmp)
         os.replace(tmp, ckpt_path)
 
-    t0, obs = time.time(), None
+    t0, obs, actor_loss = time.time(), None, torch.zeros(())
     bar = tqdm(total=total, initial=start, desc=task, position=position, leave=False,
                disable=not sys.stderr.isatty(), mininterval=1.0)
     for global_step in range(start, total):
@@ -612,6 +619,10 @@ def collect_sac(task: str, args: Args, position: int = 0) -> tuple[dict, dict]:
             save_checkpoint(step)
         if step % 100 == 0:
             bar.update(100)
+        if args.stop_after is not None and step - start >= args.stop_after:
+            bar.close()
+            raise Interrupted(f"{task}: stopped after {step - start} steps (--stop-after); "
+                              f"--resume continues from the last checkpoint")
     bar.close()
     sps = (total - start) / max(time.time() - t0, 1e-9)
     print(f"[{task}] SAC: {total - start} steps in {time.time() - t0:.0f}s = {sps:.1f} steps/s")
