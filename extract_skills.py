@@ -1,0 +1,675 @@
+"""Stage 2 of GO-Skill: goal-oriented skill extraction and skill enhancement.
+
+Reads:  `<data-dir>/<task>.npz` through collect_sac.py's loader.
+Writes: `<output-dir>/skills_extract.pt`  frozen goal encoder + codebook after extraction
+                                          (all that train_policy.py needs; it may start then),
+        `<output-dir>/skills.pt`          the final skill model after enhancement,
+        `<output-dir>/skills_last.pt`     periodic state for --resume,
+        `<output-dir>/skill_distribution.{json,png}`, `<output-dir>/skill_stats.json`,
+        TensorBoard logs in `runs/`.
+
+Paper: Sec. 3.1, Algorithm 1, Figure 2.
+
+    extraction (--extract-iters)                      enhancement (--enhance-iters)
+    windows s_{t:t+H}, a_{t:t+H-1}, equal per task     every window labelled with its skill,
+      G(s_{t+h} - s_t) = z_{t,h}        (Eq. 4, 6)       batches uniform over skill classes
+      z_{t,H} -> nearest code  = skill  (Eq. 5)        G and codebook frozen
+      decoder(skill, z_{t,<H}, s, a) -> a  (Eq. 7)     decoder alone, action MSE
+      loss = action MSE + L_VQ          (Eq. 3)
+
+Run:  python extract_skills.py --tasks mt10 --data-dir data          (paper defaults, a GPU job)
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import random
+import sys
+import time
+from dataclasses import asdict, dataclass
+from typing import Literal, Optional
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from collect_sac import ACT_DIM, EPISODE_LEN, GoSkillError, load_datasets, resolve_tasks
+
+CKPT_VERSION = 1
+
+
+@dataclass
+class Args:
+    exp_name: str = "extract_skills"
+    """the name of this experiment (TensorBoard run name prefix)"""
+    seed: int = 1
+    """seed of initialisation and batch sampling"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    cuda: bool = True
+    """use CUDA (with bf16 autocast) when available"""
+    track: bool = False
+    """log to Weights & Biases as well as TensorBoard"""
+    output_dir: str = "checkpoints"
+    """folder for the skill checkpoints, the skill distribution and statistics"""
+    data_dir: str = "data"
+    """folder with `<task>.npz` from collect_sac.py"""
+    tasks: str = "mt10"
+    """a named set (mt10, mt30, mt50, ml45-train, ml45-test) or a comma list of task names"""
+    data_quality: Literal["near-optimal", "sub-optimal"] = "near-optimal"
+    """near-optimal: all data; sub-optimal: the first 50 % of each task's transitions"""
+
+    # skill model (paper Tables 4 and 5)
+    horizon: int = 10
+    """skill horizon H"""
+    n_skills: int = 16
+    """codebook size M"""
+    skill_dim: int = 64
+    """goal / skill embedding size |Z|"""
+    n_layers: int = 6
+    """decoder transformer layers"""
+    n_heads: int = 8
+    """decoder attention heads"""
+    d_model: int = 256
+    """decoder width"""
+    dropout: float = 0.1
+    """dropout in the decoder"""
+    encoder_hidden: int = 256
+    """hidden width of the goal-encoder MLP"""
+    vq_alpha: float = 0.25
+    """alpha of Eq. 3 (commitment weight); the paper gives no value, 0.25 is VQ-VAE's"""
+
+    # optimisation
+    lr: float = 3e-4
+    """AdamW learning rate"""
+    weight_decay: float = 1e-4
+    """AdamW weight decay (official code)"""
+    warmup_steps: int = 5000
+    """linear learning-rate warm-up of extraction (official code)"""
+    grad_clip: float = 1.0
+    """gradient-norm clip"""
+    batch_per_task: int = 16
+    """windows per task in each batch (official skill model: 16; Table 4 says 8)"""
+    extract_iters: int = 30_000
+    """skill extraction iterations t_e"""
+    enhance_iters: int = 70_000
+    """skill enhancement iterations"""
+    kmeans_init_step: int = 500
+    """extraction steps with continuous goals before the codebook is set by k-means on them"""
+    reseed_every: int = 500
+    """re-seed codes unused over this many extraction steps with current goal embeddings"""
+    log_every: int = 100
+    """TensorBoard interval"""
+    save_every: int = 5000
+    """write `skills_last.pt` for --resume every this many iterations"""
+    resume: bool = False
+    """continue from `<output-dir>/skills_last.pt` (the model args must match)"""
+
+    # ablations (paper Table 1, Table 2, Sec. 5.2, Figure 6)
+    no_reached_goal: bool = False
+    """Table 1 "RG": the decoder sees no reached-goal tokens z_{t,h<H}"""
+    continuous_skills: bool = False
+    """Table 1 "VQ": no codebook; the skill is the continuous goal embedding (policy regresses it)"""
+    action_encoder: bool = False
+    """Table 1 "AE": skills encoded from the action sub-sequence a_{t:t+H-1} instead of the goal"""
+    no_resampling: bool = False
+    """Table 2: enhancement samples windows uniformly instead of uniformly per skill class"""
+    multi_head: bool = False
+    """MH-GO-Skill (Sec. 5.2): one action head per skill code in the decoder"""
+
+
+# ----------------------------------------------------------------------------------------------
+# Model
+# ----------------------------------------------------------------------------------------------
+class Block(nn.Module):
+    """Pre-LayerNorm transformer block with causal self-attention (nanoGPT style, ReLU MLP: Table 4)."""
+
+    def __init__(self, d_model: int, n_heads: int, dropout: float):
+        super().__init__()
+        self.ln1, self.ln2 = nn.LayerNorm(d_model), nn.LayerNorm(d_model)
+        self.qkv, self.proj = nn.Linear(d_model, 3 * d_model), nn.Linear(d_model, d_model)
+        self.mlp = nn.Sequential(nn.Linear(d_model, 4 * d_model), nn.ReLU(), nn.Linear(4 * d_model, d_model), nn.Dropout(dropout))
+        self.n_heads, self.dropout = n_heads, dropout
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        B, L, C = x.shape
+        q, k, v = self.qkv(self.ln1(x)).view(B, L, 3, self.n_heads, C // self.n_heads).permute(2, 0, 3, 1, 4)  # 3 x [B, h, L, C/h]
+        y = F.scaled_dot_product_attention(q, k, v, is_causal=True, dropout_p=self.dropout if self.training else 0.0)
+        x = x + F.dropout(self.proj(y.transpose(1, 2).reshape(B, L, C)), self.dropout, self.training)
+        return x + self.mlp(self.ln2(x))
+
+
+class CausalTransformer(nn.Module):
+    """Token embeddings [B, L, d] -> causal features [B, L, d]; used by the decoder and the policy."""
+
+    def __init__(self, n_layers: int, n_heads: int, d_model: int, dropout: float, max_len: int):
+        super().__init__()
+        self.pos = nn.Parameter(torch.zeros(1, max_len, d_model))
+        self.drop = nn.Dropout(dropout)
+        self.blocks = nn.ModuleList(Block(d_model, n_heads, dropout) for _ in range(n_layers))
+        self.ln_f = nn.LayerNorm(d_model)
+
+    def forward(self, tokens: torch.Tensor) -> torch.Tensor:
+        x = self.drop(tokens + self.pos[:, : tokens.shape[1]])
+        for block in self.blocks:
+            x = block(x)
+        return self.ln_f(x)
+
+
+def mlp(inp: int, hidden: int, out: int) -> nn.Sequential:
+    # official goal encoder: (Linear, LayerNorm, ReLU) x 2, Linear, Tanh
+    return nn.Sequential(nn.Linear(inp, hidden), nn.LayerNorm(hidden), nn.ReLU(),
+                         nn.Linear(hidden, hidden), nn.LayerNorm(hidden), nn.ReLU(), nn.Linear(hidden, out), nn.Tanh())
+
+
+class VectorQuantizer(nn.Module):
+    """Codebook of M skill embeddings; nearest code by L2 with a straight-through gradient."""
+
+    def __init__(self, n_codes: int, dim: int):
+        super().__init__()
+        self.codebook = nn.Parameter(torch.randn(n_codes, dim) * 0.1)
+
+    def nearest(self, z: torch.Tensor) -> torch.Tensor:
+        """Eq. 5: j = argmin_j ||z - e_j||_2, for z [..., D] -> [...]."""
+        d = (z.float().pow(2).sum(-1, keepdim=True) - 2 * z.float() @ self.codebook.float().t()
+             + self.codebook.float().pow(2).sum(-1))
+        return d.argmin(-1)
+
+    def forward(self, z: torch.Tensor, alpha: float):
+        idx = self.nearest(z)
+        e = self.codebook[idx]
+        # Eq. 3: L_VQ = ||sg[z] - e||^2 + alpha ||z - sg[e]||^2 (squared L2 over dims, mean over batch)
+        loss = (z.detach() - e).pow(2).sum(-1).mean() + alpha * (z - e.detach()).pow(2).sum(-1).mean()
+        z_q = z + (e - z).detach()  # straight-through: forward value e, gradient flows to z
+        return z_q, idx, loss
+
+
+class SkillModel(nn.Module):
+    """Goal encoder G, skill codebook F and skill decoder P (Figure 2)."""
+
+    def __init__(self, obs_dim: int, act_dim: int, horizon: int, n_skills: int, skill_dim: int, n_layers: int,
+                 n_heads: int, d_model: int, dropout: float, encoder_hidden: int, no_reached_goal: bool,
+                 continuous_skills: bool, action_encoder: bool, multi_head: bool):
+        super().__init__()
+        self.cfg = dict(obs_dim=obs_dim, act_dim=act_dim, horizon=horizon, n_skills=n_skills, skill_dim=skill_dim,
+                        n_layers=n_layers, n_heads=n_heads, d_model=d_model, dropout=dropout,
+                        encoder_hidden=encoder_hidden, no_reached_goal=no_reached_goal,
+                        continuous_skills=continuous_skills, action_encoder=action_encoder, multi_head=multi_head)
+        self.H, self.M, self.act_dim = horizon, n_skills, act_dim
+        self.use_rg, self.use_vq, self.ae, self.mh = not no_reached_goal, not continuous_skills, action_encoder, multi_head
+        self.register_buffer("obs_mean", torch.zeros(obs_dim))
+        self.register_buffer("obs_std", torch.ones(obs_dim))
+        self.register_buffer("act_std", torch.ones(act_dim))  # for the AE encoder input only
+        # G: state difference -> z (Eq. 4, 6). AE ablation: a second MLP encodes the actions.
+        self.goal_encoder = mlp(obs_dim, encoder_hidden, skill_dim)
+        self.action_encoder = mlp(horizon * act_dim, encoder_hidden, skill_dim) if action_encoder else None
+        self.vq = VectorQuantizer(n_skills, skill_dim)
+        self.embed_skill, self.embed_goal = nn.Linear(skill_dim, d_model), nn.Linear(skill_dim, d_model)
+        self.embed_state, self.embed_action = nn.Linear(obs_dim, d_model), nn.Linear(act_dim, d_model)
+        self.tokens_per_step = 3 if self.use_rg else 2
+        self.decoder = CausalTransformer(n_layers, n_heads, d_model, dropout, 1 + self.tokens_per_step * horizon)
+        self.action_head = nn.Linear(d_model, act_dim * (n_skills if multi_head else 1))
+
+    def normalize(self, obs: torch.Tensor) -> torch.Tensor:
+        return (obs - self.obs_mean) / self.obs_std
+
+    def goals(self, obs_n: torch.Tensor) -> torch.Tensor:
+        """z_{t,h} = G(s_{t+h} - s_t) for normalised windows [B, h+1, S] -> [B, h+1, D] (Eq. 6)."""
+        return self.goal_encoder(obs_n - obs_n[:, :1])
+
+    def skill_input(self, obs_n: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        """The vector that is quantised: the goal z_{t,H} (Eq. 4), or the actions in the AE ablation."""
+        if self.ae:
+            return self.action_encoder((act / self.act_std).flatten(1))  # [B, H*A] -> [B, D]
+        return self.goal_encoder(obs_n[:, -1] - obs_n[:, 0])
+
+    def quantize(self, z: torch.Tensor, alpha: float):
+        """-> (skill embedding, skill index or -1, VQ loss)."""
+        if not self.use_vq:  # Table 1 "VQ" ablation: the continuous embedding is the skill
+            return z, torch.full(z.shape[:-1], -1, dtype=torch.long, device=z.device), z.new_zeros(())
+        return self.vq(z, alpha)
+
+    def decode(self, skill: torch.Tensor, reached: torch.Tensor, states: torch.Tensor, actions: torch.Tensor,
+               skill_idx: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """Eq. 7. skill [B, D]; reached [B, T, D]; states [B, T, S]; actions [B, T, A] (T <= H).
+
+        Tokens [skill, (z_{t,0}, s_t, a_t), ..., (z_{t,T-1}, s_{t+T-1}, a_{t+T-1})]; the action a_{t+h}
+        is read at the state token of step h, which sees a_{<h} only (causal). -> [B, T, A] in [-1, 1].
+        """
+        B, T, _ = states.shape
+        per_step = [self.embed_state(states), self.embed_action(actions)]
+        if self.use_rg:
+            per_step.insert(0, self.embed_goal(reached))
+        steps = torch.stack(per_step, 2).reshape(B, T * self.tokens_per_step, -1)  # [B, T*k, d]
+        x = self.decoder(torch.cat([self.embed_skill(skill)[:, None], steps], 1))  # [B, 1+T*k, d]
+        state_pos = 1 + torch.arange(T, device=x.device) * self.tokens_per_step + (1 if self.use_rg else 0)
+        out = self.action_head(x[:, state_pos])  # [B, T, A] or [B, T, M*A]
+        if self.mh:  # MH-GO-Skill: the head of the window's skill
+            out = out.view(B, T, self.M, self.act_dim)[torch.arange(B, device=x.device), :, skill_idx]
+        return torch.tanh(out)
+
+    def forward(self, obs_n: torch.Tensor, act: torch.Tensor, alpha: float, quantize: bool = True):
+        """One window: obs_n [B, H+1, S] normalised, act [B, H, A] -> (pred [B, H, A], idx [B], vq loss, z [B, D])."""
+        z = self.skill_input(obs_n, act)
+        if quantize:
+            skill, idx, vq_loss = self.quantize(z, alpha)
+        else:  # before the k-means initialisation of the codebook: continuous goals
+            skill, idx, vq_loss = z, torch.zeros(z.shape[0], dtype=torch.long, device=z.device), z.new_zeros(())
+        reached = self.goals(obs_n[:, :-1]) if self.use_rg else None  # z_{t,0..H-1}, against s_t
+        return self.decode(skill, reached, obs_n[:, :-1], act, idx), idx, vq_loss, z
+
+
+def action_mse(pred: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+    """Algorithm 1: L_MSE = 1/H sum_t' ||a~_t' - a_t'||^2, per window [B, H, A] -> [B]."""
+    return (pred.float() - act).pow(2).sum(-1).mean(-1)
+
+
+# ----------------------------------------------------------------------------------------------
+# Data: all tasks' episodes on one device, windows by vectorised indexing
+# ----------------------------------------------------------------------------------------------
+class EpisodeData:
+    """Episodes of all tasks: obs [E, 501, S] (normalised once), actions [E, 500, A], task id per episode."""
+
+    def __init__(self, data: dict, tasks: list[str], mean: torch.Tensor, std: torch.Tensor, device):
+        self.tasks = tasks
+        self.obs = torch.cat([torch.as_tensor(data[t]["observations"]) for t in tasks]).to(device)
+        self.obs = (self.obs - mean.to(device)) / std.to(device)
+        self.act = torch.cat([torch.as_tensor(data[t]["actions"]) for t in tasks]).to(device)
+        counts = [data[t]["actions"].shape[0] for t in tasks]
+        self.task_of_ep = torch.repeat_interleave(torch.arange(len(tasks)), torch.tensor(counts)).to(device)
+        self.ep_offset = torch.tensor([0] + counts[:-1]).cumsum(0).to(device)
+        self.ep_count = torch.tensor(counts).to(device)
+        self.device = device
+
+    def windows(self, ep: torch.Tensor, t: torch.Tensor, H: int):
+        """(episode, start) [B] -> obs [B, H+1, S], actions [B, H, A]."""
+        ar = torch.arange(H + 1, device=self.device)
+        return self.obs[ep[:, None], t[:, None] + ar], self.act[ep[:, None], t[:, None] + ar[:-1]]
+
+    def sample_per_task(self, per_task: int, H: int, gen: torch.Generator):
+        """Algorithm 1: an equal minibatch of windows from every task -> (ep [B], t [B])."""
+        n = len(self.tasks)
+        task = torch.arange(n, device=self.device).repeat_interleave(per_task)
+        u = torch.rand(n * per_task, generator=gen, device=self.device)
+        ep = self.ep_offset[task] + (u * self.ep_count[task]).long()
+        t = torch.randint(0, EPISODE_LEN - H + 1, (n * per_task,), generator=gen, device=self.device)
+        return ep, t
+
+
+@torch.no_grad()
+def label_skills(model: SkillModel, obs: torch.Tensor, actions: torch.Tensor, starts: torch.Tensor,
+                 normalized: bool = False, chunk: int = 8192):
+    """The skill of every window s_{t:t+H}, a_{t:t+H-1} with t in `starts` (Sec. 3.1 and 3.2).
+
+    obs [E, 501, S] (raw unless normalized=True), actions [E, 500, A], starts [W] ->
+    (skill index [E, W] (-1 for continuous skills), skill embedding [E, W, D]). Frozen G and codebook.
+    """
+    model.eval()
+    dev = model.obs_mean.device
+    H = model.H
+    idx_out, emb_out = [], []
+    for e0 in range(0, obs.shape[0], max(1, chunk // len(starts))):
+        o = obs[e0: e0 + max(1, chunk // len(starts))].to(dev)
+        o = o if normalized else model.normalize(o)
+        a = actions[e0: e0 + o.shape[0]].to(dev)
+        E, W = o.shape[0], len(starts)
+        ar = torch.arange(H + 1, device=dev)
+        t = starts.to(dev)[:, None] + ar  # [W, H+1]
+        ow = o[:, t].reshape(E * W, H + 1, -1)  # [E*W, H+1, S]
+        aw = a[:, t[:, :-1]].reshape(E * W, H, -1)  # [E*W, H, A]
+        emb, idx, _ = model.quantize(model.skill_input(ow, aw), 0.0)
+        idx_out.append(idx.view(E, W).cpu())
+        emb_out.append(emb.float().view(E, W, -1).cpu())
+    return torch.cat(idx_out), torch.cat(emb_out)
+
+
+# ----------------------------------------------------------------------------------------------
+# Checkpoints
+# ----------------------------------------------------------------------------------------------
+class CheckpointError(GoSkillError):
+    """A checkpoint is missing, foreign, of another format version or does not match its inputs."""
+
+
+def save_atomic(obj: dict, path: str) -> None:
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = f"{path}.tmp.{os.getpid()}"
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: str, kind: str, device="cpu") -> dict:
+    """torch.load(weights_only=True) with one-line errors naming the file and the field."""
+    if not os.path.exists(path):
+        raise CheckpointError(f"{path}: checkpoint not found")
+    try:
+        ck = torch.load(path, map_location=device, weights_only=True)
+    except Exception as e:  # truncated or not a torch file
+        raise CheckpointError(f"{path}: unreadable checkpoint ({type(e).__name__}: {str(e).splitlines()[0][:120]})") from None
+    if not isinstance(ck, dict) or ck.get("format_version") != CKPT_VERSION:
+        found = ck.get("format_version") if isinstance(ck, dict) else type(ck).__name__
+        raise CheckpointError(f"{path}: field 'format_version': expected {CKPT_VERSION}, found {found}")
+    if ck.get("kind") != kind:
+        raise CheckpointError(f"{path}: field 'kind': expected {kind!r}, found {ck.get('kind')!r}")
+    return ck
+
+
+def load_skill_model(path: str, device="cpu") -> tuple[SkillModel, dict]:
+    ck = load_checkpoint(path, "skill_model", device)
+    model = SkillModel(**ck["model_args"]).to(device)
+    model.load_state_dict(ck["model"])
+    model.eval()
+    return model, ck
+
+
+def skill_set_id(ck: dict) -> str:
+    """Identifies a frozen encoder + codebook, so later stages can tell skill sets apart."""
+    return ck["skill_set_id"]
+
+
+# ----------------------------------------------------------------------------------------------
+# Training
+# ----------------------------------------------------------------------------------------------
+def kmeans(x: torch.Tensor, k: int, iters: int, gen: torch.Generator) -> torch.Tensor:
+    """k-means++ seeding + Lloyd iterations; x [N, D] -> centres [k, D]."""
+    centres = x[torch.randint(len(x), (1,), generator=gen, device=x.device)]
+    for _ in range(1, k):
+        d = torch.cdist(x, centres).min(1).values.pow(2)
+        centres = torch.cat([centres, x[torch.multinomial(d / d.sum() + 1e-12, 1, generator=gen)]])
+    for _ in range(iters):
+        assign = torch.cdist(x, centres).argmin(1)
+        for j in range(k):
+            if (assign == j).any():
+                centres[j] = x[assign == j].mean(0)
+    return centres
+
+
+def per_skill_mse(model: SkillModel, data: EpisodeData, eval_sets: dict, amp) -> dict:
+    """Decoder action MSE on a fixed sample of windows of each skill class (dropout off)."""
+    model.eval()
+    out = {}
+    with torch.no_grad(), amp:
+        for k, (ep, t) in eval_sets.items():
+            o, a = data.windows(ep, t, model.H)
+            out[k] = float(action_mse(model(o, a, 0.0)[0], a).mean())
+    model.train()
+    return out
+
+
+def build_skill_index(labels: torch.Tensor, starts: torch.Tensor):
+    """Window list sorted by skill class, for uniform-per-class sampling (Sec. 3.1 "resampling")."""
+    E, W = labels.shape
+    ep = torch.arange(E).repeat_interleave(W)
+    t = starts.repeat(E)
+    lab = labels.flatten()
+    order = torch.argsort(lab, stable=True)
+    classes, counts = torch.unique(lab, return_counts=True)
+    offsets = torch.cumsum(counts, 0) - counts
+    return ep[order], t[order], classes, counts, offsets
+
+
+def sample_uniform_per_class(counts: torch.Tensor, offsets: torch.Tensor, batch: int, gen: torch.Generator) -> torch.Tensor:
+    """Positions in the class-sorted window list: class uniform, then a window uniform within it."""
+    c = torch.randint(0, len(counts), (batch,), generator=gen, device=counts.device)
+    return offsets[c] + (torch.rand(batch, generator=gen, device=counts.device) * counts[c]).long()
+
+
+def skill_distribution_outputs(labels: torch.Tensor, task_of_ep: torch.Tensor, tasks: list[str], M: int,
+                               out_dir: str, name: str, writer=None, step: int = 0) -> dict:
+    """Task x skill usage table (paper Figure 7): JSON + heatmap PNG (+ TensorBoard figure)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    counts = np.zeros((len(tasks), M), np.int64)
+    lab = labels.numpy()
+    for i in range(len(tasks)):
+        counts[i] = np.bincount(lab[task_of_ep.cpu().numpy() == i].ravel(), minlength=M)[:M]
+    frac = counts / np.maximum(counts.sum(1, keepdims=True), 1)
+    table = {"tasks": tasks, "n_skills": M, "counts": counts.tolist(), "fraction": frac.round(5).tolist()}
+    tmp = os.path.join(out_dir, f"{name}.json.tmp")
+    with open(tmp, "w") as f:
+        json.dump(table, f, indent=1)
+    os.replace(tmp, os.path.join(out_dir, f"{name}.json"))
+    fig, ax = plt.subplots(figsize=(0.45 * M + 2.5, 0.3 * len(tasks) + 1.5))
+    im = ax.imshow(frac, cmap="viridis", aspect="auto", vmin=0)
+    ax.set_xticks(range(M))
+    ax.set_yticks(range(len(tasks)), [t.removesuffix("-v3") for t in tasks], fontsize=7)
+    ax.set_xlabel("skill")
+    ax.set_title(name.replace("_", " "))
+    fig.colorbar(im, ax=ax, label="fraction of task's windows")
+    fig.tight_layout()
+    fig.savefig(os.path.join(out_dir, f"{name}.png.tmp.png"), dpi=120)
+    os.replace(os.path.join(out_dir, f"{name}.png.tmp.png"), os.path.join(out_dir, f"{name}.png"))
+    if writer is not None:
+        writer.add_figure(f"charts/{name}", fig, step)
+    plt.close(fig)
+    return table
+
+
+def setup(args, n_threads: Optional[int] = None):
+    """Seeds, device and autocast shared by the training stages."""
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    if device.type == "cpu":
+        torch.set_num_threads(n_threads or os.cpu_count() or 1)
+    amp = torch.autocast("cuda", dtype=torch.bfloat16, enabled=device.type == "cuda")
+    gen = torch.Generator(device=device)
+    gen.manual_seed(args.seed)
+    return device, amp, gen
+
+
+def model_args_from(args: Args, obs_dim: int) -> dict:
+    return dict(obs_dim=obs_dim, act_dim=ACT_DIM, horizon=args.horizon, n_skills=args.n_skills,
+                skill_dim=args.skill_dim, n_layers=args.n_layers, n_heads=args.n_heads, d_model=args.d_model,
+                dropout=args.dropout, encoder_hidden=args.encoder_hidden, no_reached_goal=args.no_reached_goal,
+                continuous_skills=args.continuous_skills, action_encoder=args.action_encoder,
+                multi_head=args.multi_head)
+
+
+def check_args(args: Args) -> None:
+    if args.action_encoder and not args.no_reached_goal:
+        raise GoSkillError("--action-encoder: the AE ablation has no goal encoder for reached-goal tokens "
+                           "(Table 1 row 4); add --no-reached-goal")
+    if args.multi_head and args.continuous_skills:
+        raise GoSkillError("--multi-head: needs discrete skills (one head per code); drop --continuous-skills")
+    if args.d_model % args.n_heads:
+        raise GoSkillError(f"--d-model {args.d_model}: expected a multiple of --n-heads {args.n_heads}")
+    if not 1 <= args.horizon < EPISODE_LEN:
+        raise GoSkillError(f"--horizon {args.horizon}: expected 1..{EPISODE_LEN - 1}")
+
+
+def main(args: Args) -> None:
+    from torch.utils.tensorboard import SummaryWriter
+    from tqdm import tqdm
+
+    check_args(args)
+    tasks = resolve_tasks(args.tasks)
+    device, amp, gen = setup(args)
+    data_np = load_datasets(args.data_dir, tasks, args.data_quality)
+    benchmark_seed = data_np[tasks[0]]["metadata"]["benchmark_seed"]
+    all_obs = np.concatenate([data_np[t]["observations"].reshape(-1, data_np[t]["observations"].shape[-1]) for t in tasks])
+    mean = torch.as_tensor(all_obs.mean(0))  # pooled over all tasks (official code)
+    std = torch.as_tensor(all_obs.std(0)).clamp_min(1e-6)
+    act_std = torch.as_tensor(np.concatenate([data_np[t]["actions"].reshape(-1, ACT_DIM) for t in tasks]).std(0)).clamp_min(1e-6)
+    del all_obs
+    data = EpisodeData(data_np, tasks, mean, std, device)
+    model_args = model_args_from(args, data.obs.shape[-1])
+    model = SkillModel(**model_args).to(device)
+    with torch.no_grad():
+        model.obs_mean.copy_(mean), model.obs_std.copy_(std), model.act_std.copy_(act_std)
+    H, total_iters = args.horizon, args.extract_iters + args.enhance_iters
+    os.makedirs(args.output_dir, exist_ok=True)
+    paths = {k: os.path.join(args.output_dir, f"skills{k}.pt") for k in ("_extract", "", "_last")}
+
+    opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / max(1, args.warmup_steps)))
+    start, stats = 0, {}
+    if args.resume and os.path.exists(paths["_last"]):
+        ck = load_checkpoint(paths["_last"], "skill_model", device)
+        if ck["model_args"] != model_args or ck["tasks"] != tasks:
+            diff = sorted(k for k in model_args if ck["model_args"].get(k) != model_args[k]) or ["tasks"]
+            raise CheckpointError(f"{paths['_last']}: field 'model_args' differs from this run's args in {', '.join(diff)}")
+        model.load_state_dict(ck["model"])
+        start, stats = int(ck["step"]), ck.get("stats", {})
+        if start > args.extract_iters:  # enhancement optimiser (decoder only) is rebuilt below
+            pass
+        else:
+            opt.load_state_dict(ck["optimizer"])
+            sched.load_state_dict(ck["scheduler"])
+        gen.set_state(ck["generator"].to(gen.device) if gen.device.type != "cpu" else ck["generator"])
+        print(f"resumed from {paths['_last']} at iteration {start}")
+
+    run_name = f"{args.exp_name}__{args.seed}__{int(time.time())}"
+    skill_set = ck["skill_set_id"] if start else f"{run_name}__{os.getpid()}"  # kept across --resume
+    writer = SummaryWriter(os.path.join("runs", run_name))
+    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))
+    n_params = sum(p.numel() for p in model.parameters())
+    print(f"skill model: {n_params / 1e6:.2f}M parameters, {len(tasks)} tasks, {data.obs.shape[0]} episodes, device {device}")
+
+    def checkpoint(step: int, stage: str, optimizer, scheduler=None) -> dict:
+        return {"format_version": CKPT_VERSION, "kind": "skill_model", "stage": stage, "model_args": model_args,
+                "model": model.state_dict(), "obs_mean": mean, "obs_std": std, "tasks": tasks,
+                "benchmark_seed": benchmark_seed, "data_quality": args.data_quality, "args": asdict(args),
+                "skill_set_id": skill_set, "step": step, "optimizer": optimizer.state_dict(),
+                "scheduler": scheduler.state_dict() if scheduler else None, "generator": gen.get_state(), "stats": stats}
+
+    # -------- skill extraction: G, codebook and decoder trained together (Algorithm 1, top) --------
+    model.train()
+    usage = torch.zeros(args.n_skills, device=device)  # code counts since the last re-seed
+    t0, bar = time.time(), tqdm(range(start, args.extract_iters), desc="extract", disable=not sys.stderr.isatty())
+    for step in bar:
+        if step == args.kmeans_init_step and model.use_vq:
+            with torch.no_grad():  # codebook <- k-means of early goal embeddings
+                ep, t = data.sample_per_task(max(4096 // len(tasks), 64), H, gen)
+                z = torch.cat([model.skill_input(*data.windows(ep[i:i + 4096], t[i:i + 4096], H)).float()
+                               for i in range(0, len(ep), 4096)])
+                model.vq.codebook.copy_(kmeans(z, args.n_skills, 20, gen))
+            usage.zero_()
+        quantize = step >= args.kmeans_init_step or not model.use_vq
+        obs_w, act_w = data.windows(*data.sample_per_task(args.batch_per_task, H, gen), H)  # [B, H+1, S], [B, H, A]
+        with amp:
+            pred, idx, vq_loss, z = model(obs_w, act_w, args.vq_alpha, quantize=quantize)
+            mse = action_mse(pred, act_w).mean()
+            loss = mse + vq_loss
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), args.grad_clip)
+        opt.step()
+        sched.step()
+        if quantize and model.use_vq:
+            usage += torch.bincount(idx, minlength=args.n_skills)
+            if (step + 1 - args.kmeans_init_step) % args.reseed_every == 0:
+                dead = (usage == 0).nonzero().flatten()
+                if len(dead):  # re-seed dead codes with goal embeddings of the current batch
+                    with torch.no_grad():
+                        pick = torch.randint(0, len(z), (len(dead),), generator=gen, device=device)
+                        model.vq.codebook[dead] = z.detach().float()[pick]
+                    writer.add_scalar("charts/codes_reseeded", len(dead), step)
+                usage.zero_()
+        if step % args.log_every == 0 or step == args.extract_iters - 1:
+            p = torch.bincount(idx, minlength=args.n_skills).float() / len(idx)
+            perplexity = torch.exp(-(p * (p + 1e-10).log()).sum()).item()
+            sps = (step + 1 - start) / (time.time() - t0)
+            writer.add_scalar("losses/action_mse", mse.item(), step)
+            writer.add_scalar("losses/vq_loss", vq_loss.item(), step)
+            writer.add_scalar("charts/codes_in_use", int((p > 0).sum()), step)
+            writer.add_scalar("charts/codebook_perplexity", perplexity, step)
+            writer.add_scalar("charts/iters_per_second", sps, step)
+            writer.add_scalar("charts/learning_rate", sched.get_last_lr()[0], step)
+            bar.set_postfix(mse=f"{mse.item():.4f}", codes=int((p > 0).sum()), it_s=f"{sps:.1f}")
+        if (step + 1) % args.save_every == 0:
+            save_atomic(checkpoint(step + 1, "extract", opt, sched), paths["_last"])
+    if start < args.extract_iters:
+        el = time.time() - t0
+        print(f"extraction: {args.extract_iters - start} iterations in {el:.0f}s "
+              f"({el / max(1, args.extract_iters - start):.3f} s/iteration)")
+
+    # -------- label every window (stride 1) with its skill: frozen G and codebook --------
+    starts = torch.arange(0, EPISODE_LEN - H + 1)
+    labels, _ = label_skills(model, data.obs, data.act, starts, normalized=True)  # [E, W]
+    sorted_ep, sorted_t, classes, counts, offsets = (x.to(device) for x in build_skill_index(labels, starts))
+    table = skill_distribution_outputs(labels.clamp_min(0), data.task_of_ep, tasks, args.n_skills,
+                                       args.output_dir, "skill_distribution", writer, args.extract_iters)
+    print(f"codes in use over the data: {len(classes)} of {args.n_skills}; windows per code: "
+          f"{dict(zip(classes.tolist(), counts.tolist()))}")
+    eval_gen = torch.Generator(device=device)
+    eval_gen.manual_seed(12345)
+    eval_sets = {}
+    for j, (c, n, o) in enumerate(zip(classes.tolist(), counts.tolist(), offsets.tolist())):
+        pos = o + torch.randperm(n, generator=eval_gen, device=device)[:256]
+        eval_sets[c] = (sorted_ep[pos], sorted_t[pos])
+    if start <= args.extract_iters:
+        stats = {"codes_in_use": len(classes), "windows_per_code": dict(zip(map(str, classes.tolist()), counts.tolist())),
+                 "mse_per_skill_after_extraction": {str(k): v for k, v in per_skill_mse(model, data, eval_sets, amp).items()}}
+        save_atomic(checkpoint(args.extract_iters, "extract", opt, sched), paths["_extract"])
+        print(f"wrote {paths['_extract']} (train_policy.py can start now)")
+
+    # -------- skill enhancement: decoder only, batches uniform over skill classes (Algorithm 1, bottom) --------
+    for p in list(model.goal_encoder.parameters()) + list(model.vq.parameters()) + (
+            list(model.action_encoder.parameters()) if model.ae else []):
+        p.requires_grad_(False)
+    dec_params = [p for p in model.parameters() if p.requires_grad]
+    opt_e = torch.optim.AdamW(dec_params, lr=args.lr, weight_decay=args.weight_decay)
+    if args.resume and start > args.extract_iters:
+        opt_e.load_state_dict(ck["optimizer"])
+    batch = len(tasks) * args.batch_per_task  # same batch size as extraction
+    model.train()
+    t0 = time.time()
+    bar = tqdm(range(max(start, args.extract_iters), total_iters), desc="enhance", disable=not sys.stderr.isatty())
+    for step in bar:
+        if args.no_resampling:  # Table 2 ablation: windows uniform over the data
+            pos = torch.randint(0, len(sorted_ep), (batch,), generator=gen, device=device)
+        else:
+            pos = sample_uniform_per_class(counts, offsets, batch, gen)
+        obs_w, act_w = data.windows(sorted_ep[pos], sorted_t[pos], H)
+        with amp:
+            pred = model(obs_w, act_w, args.vq_alpha)[0]
+            mse = action_mse(pred, act_w).mean()
+        opt_e.zero_grad(set_to_none=True)
+        mse.backward()
+        torch.nn.utils.clip_grad_norm_(dec_params, args.grad_clip)
+        opt_e.step()
+        if step % args.log_every == 0 or step == total_iters - 1:
+            sps = (step + 1 - max(start, args.extract_iters)) / (time.time() - t0)
+            writer.add_scalar("losses/enhance_action_mse", mse.item(), step)
+            writer.add_scalar("charts/iters_per_second", sps, step)
+            bar.set_postfix(mse=f"{mse.item():.4f}", it_s=f"{sps:.1f}")
+        if step % (args.log_every * 10) == 0 or step == total_iters - 1:
+            for k, v in per_skill_mse(model, data, eval_sets, amp).items():
+                writer.add_scalar(f"skills/mse_skill_{k:02d}", v, step)
+        if (step + 1) % args.save_every == 0:
+            save_atomic(checkpoint(step + 1, "enhance", opt_e), paths["_last"])
+    if total_iters > max(start, args.extract_iters):
+        el = time.time() - t0
+        print(f"enhancement: {total_iters - max(start, args.extract_iters)} iterations in {el:.0f}s "
+              f"({el / max(1, total_iters - max(start, args.extract_iters)):.3f} s/iteration)")
+
+    stats["mse_per_skill_after_enhancement"] = {str(k): v for k, v in per_skill_mse(model, data, eval_sets, amp).items()}
+    final = checkpoint(total_iters, "enhance", opt_e)
+    save_atomic(final, paths[""])
+    save_atomic(final, paths["_last"])
+    with open(os.path.join(args.output_dir, "skill_stats.json.tmp"), "w") as f:
+        json.dump(stats, f, indent=1)
+    os.replace(os.path.join(args.output_dir, "skill_stats.json.tmp"), os.path.join(args.output_dir, "skill_stats.json"))
+    print("\n| skill | windows | MSE after extraction | MSE after enhancement |\n|---|---|---|---|")
+    for k in sorted(map(int, stats["windows_per_code"])):
+        print(f"| {k} | {stats['windows_per_code'][str(k)]} | {stats['mse_per_skill_after_extraction'][str(k)]:.4f} | "
+              f"{stats['mse_per_skill_after_enhancement'][str(k)]:.4f} |")
+    print(f"wrote {paths['']}")
+    writer.close()
+
+
+if __name__ == "__main__":
+    import tyro
+
+    try:
+        main(tyro.cli(Args))
+    except GoSkillError as e:
+        sys.exit(f"error: {e}")
