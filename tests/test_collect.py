@@ -1,0 +1,498 @@
+"""Stage 1 (collect_sac.py): the dataset files and their loader.
+
+The collection runs are made as a user makes them: `python collect_sac.py ...` in a subprocess,
+with tiny settings, data in a temporary folder and the working directory set to a temporary
+folder (TensorBoard writes `runs/` there). The assertions are on what the runs wrote.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import shutil
+import subprocess
+import sys
+from importlib.metadata import version
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+import collect_sac as cs
+
+REPO = Path(__file__).resolve().parents[1]
+COLLECT = REPO / "collect_sac.py"
+TIMEOUT = 600  # seconds, per subprocess; a hung run fails the test instead of the whole job
+
+SCRIPTED_TASKS = ["reach-v3", "push-v3"]
+SCRIPTED_ARGS = ["--behavior", "scripted", "--tasks", "reach-v3,push", "--episodes-per-task", "3",
+                 "--random-episodes", "1"]  # noise std per episode: uniform random, 1.0, 0.0
+
+# SAC settings under which gradient updates happen (steps 300..999), an evaluation and a
+# checkpoint happen at step 500, and a run stopped after 700 steps resumes from that checkpoint.
+SAC_LEARNING_STARTS = 300
+SAC_ARGS = ["--tasks", "reach", "--total-timesteps", "1000", "--learning-starts", str(SAC_LEARNING_STARTS),
+            "--eval-every", "500", "--eval-episodes", "1", "--checkpoint-every", "500"]
+SAC_STOP_AFTER = 700
+
+
+# ----------------------------------------------------------------------------------------------
+# helpers
+# ----------------------------------------------------------------------------------------------
+def _cmd(args) -> list[str]:
+    return [sys.executable, str(COLLECT), *map(str, args)]
+
+
+def run_collect(args, cwd: Path, check: bool = True) -> subprocess.CompletedProcess:
+    cwd.mkdir(parents=True, exist_ok=True)
+    proc = subprocess.run(_cmd(args), cwd=cwd, capture_output=True, text=True, timeout=TIMEOUT,
+                          stdin=subprocess.DEVNULL)
+    if check:
+        assert proc.returncode == 0, describe(proc)
+    return proc
+
+
+def describe(proc) -> str:
+    return (f"collect_sac.py {' '.join(proc.args[2:])} exited {proc.returncode}\n"
+            f"--- stdout ---\n{proc.stdout[-4000:]}\n--- stderr ---\n{proc.stderr[-4000:]}")
+
+
+def raw_arrays(path) -> tuple[dict, dict]:
+    """Every array of a dataset file as stored (no validation, no reordering) and its metadata."""
+    with np.load(path, allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files if k != "metadata"}
+        meta = json.loads(str(z["metadata"]))
+    return arrays, meta
+
+
+def assert_same_arrays(a_path, b_path) -> None:
+    a, _ = raw_arrays(a_path)
+    b, _ = raw_arrays(b_path)
+    assert sorted(a) == sorted(b)
+    for k in a:
+        assert a[k].dtype == b[k].dtype and np.array_equal(a[k], b[k]), f"key {k!r} differs"
+
+
+def replay(task: str, d: dict) -> None:
+    """Re-run the recorded actions in a fresh env; the file must be what the env returns."""
+    env, goals = cs.make_task_env(task, d["metadata"]["benchmark_seed"])
+    assert len(goals) == cs.N_GOALS
+    for ep in range(d["actions"].shape[0]):
+        env.set_task(goals[d["goal_index"][ep]])
+        o, _ = env.reset()
+        obs, rew, term, trunc, succ = [o], [], [], [], []
+        for t in range(cs.EPISODE_LEN):
+            o, r, te, tr, info = env.step(d["actions"][ep, t])
+            obs.append(o)
+            rew.append(r)
+            term.append(te)
+            trunc.append(tr)
+            succ.append(info["success"] > 0)
+        obs = np.asarray(obs, np.float32)
+        where = f"{task} episode {ep}"
+        bad = np.flatnonzero(np.abs(obs - d["observations"][ep]).max(1) > 1e-5)
+        np.testing.assert_allclose(
+            obs, d["observations"][ep], rtol=0, atol=1e-5,
+            err_msg=f"{where}: replayed observations differ from the file from step {bad[:1]} on")
+        np.testing.assert_allclose(np.asarray(rew, np.float32), d["rewards"][ep], rtol=1e-5, atol=1e-5,
+                                   err_msg=f"{where}: rewards")
+        np.testing.assert_array_equal(np.asarray(succ), d["success"][ep], err_msg=f"{where}: success")
+        np.testing.assert_array_equal(np.asarray(term), d["terminals"][ep], err_msg=f"{where}: terminals")
+        np.testing.assert_array_equal(np.asarray(trunc), d["timeouts"][ep], err_msg=f"{where}: timeouts")
+
+
+def assert_episode_structure(d: dict, n: int) -> None:
+    assert d["observations"].shape == (n, cs.EPISODE_LEN + 1, 39)
+    assert d["observations"].dtype == np.float32
+    assert d["actions"].shape == (n, cs.EPISODE_LEN, 4)
+    assert np.abs(d["actions"]).max() <= 1.0
+    for k in ("rewards", "terminals", "timeouts", "success"):
+        assert d[k].shape == (n, cs.EPISODE_LEN), k
+    # MetaWorld never terminates; it truncates at step 500 and only there
+    assert not d["terminals"].any()
+    assert d["timeouts"][:, -1].all()
+    assert not d["timeouts"][:, :-1].any()
+    np.testing.assert_array_equal(d["collection_order"], np.arange(n))
+    # goal-observable: the last 3 features are the goal, fixed within an episode
+    goal = d["observations"][:, :, -3:]
+    assert (goal == goal[:, :1]).all()
+    assert np.abs(goal).sum(-1).min() > 0
+
+
+def scalars(run_dir: Path, tag: str) -> list:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
+    acc.Reload()
+    assert tag in acc.Tags()["scalars"], f"{tag} not logged in {run_dir}: {acc.Tags()['scalars']}"
+    return acc.Scalars(tag)
+
+
+def no_traceback_one_error_line(proc) -> str:
+    assert proc.returncode != 0, describe(proc)
+    assert "Traceback" not in proc.stderr, describe(proc)
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), describe(proc)
+    return lines[0]
+
+
+# ----------------------------------------------------------------------------------------------
+# fixtures: the collection runs, shared by the tests that read them
+# ----------------------------------------------------------------------------------------------
+@pytest.fixture(scope="session")
+def scripted(tmp_path_factory) -> SimpleNamespace:
+    """Scripted collection of two tasks, 3 episodes each, over two worker processes."""
+    root = tmp_path_factory.mktemp("scripted")
+    data = root / "data"
+    proc = run_collect([*SCRIPTED_ARGS, "--num-workers", "2", "--data-dir", data], cwd=root / "cwd")
+    return SimpleNamespace(data=data, proc=proc, paths={t: data / f"{t}.npz" for t in SCRIPTED_TASKS})
+
+
+@pytest.fixture(scope="module")
+def sac(tmp_path_factory) -> SimpleNamespace:
+    """An uninterrupted tiny SAC run and, at the same time, one stopped after 700 steps."""
+    root = tmp_path_factory.mktemp("sac")
+    runs = {}
+    for name, extra in (("full", []), ("part", ["--stop-after", SAC_STOP_AFTER])):
+        cwd = root / name
+        cwd.mkdir()
+        out, err = open(cwd / "stdout.txt", "w"), open(cwd / "stderr.txt", "w")
+        args = [*SAC_ARGS, *extra, "--data-dir", cwd / "data"]
+        runs[name] = (cwd, args, subprocess.Popen(_cmd(args), cwd=cwd, stdout=out, stderr=err,
+                                                  stdin=subprocess.DEVNULL, text=True), out, err)
+    res = {}
+    for name, (cwd, args, p, out, err) in runs.items():
+        try:
+            p.wait(timeout=TIMEOUT)
+        finally:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+            out.close()
+            err.close()
+        res[name] = SimpleNamespace(
+            cwd=cwd, data=cwd / "data", path=cwd / "data" / "reach-v3.npz",
+            proc=subprocess.CompletedProcess(_cmd(args), p.returncode, (cwd / "stdout.txt").read_text(),
+                                             (cwd / "stderr.txt").read_text()))
+    return SimpleNamespace(**res)
+
+
+# ----------------------------------------------------------------------------------------------
+# 1. scripted collection: valid files that are what the environment did
+# ----------------------------------------------------------------------------------------------
+def test_scripted_files_valid(scripted):
+    datasets = cs.load_datasets(str(scripted.data), SCRIPTED_TASKS)
+    assert sorted(os.listdir(scripted.data)) == sorted(f"{t}.npz" for t in SCRIPTED_TASKS)  # no .tmp left
+    for task, d in datasets.items():
+        assert_episode_structure(d, 3)
+        np.testing.assert_array_equal(d["goal_index"], [0, 1, 2])  # one goal after another
+        np.testing.assert_array_equal(d["noise_std"], np.float32([-1.0, 1.0, 0.0]))  # -1 = uniform random
+        assert len({tuple(g) for g in d["observations"][:, 0, -3:]}) == 3  # three different goals
+        assert d["success"][-1].any(), f"{task}: the noise-free scripted expert failed"
+
+        meta = d["metadata"]
+        for key in ("format_version", "task", "benchmark_seed", "behavior", "args", "packages"):
+            assert key in meta, key
+        assert meta["format_version"] == cs.FORMAT_VERSION == 1
+        assert meta["task"] == task
+        assert meta["benchmark_seed"] == 0
+        assert meta["behavior"] == "scripted"
+        assert meta["args"]["episodes_per_task"] == 3 and meta["args"]["random_episodes"] == 1
+        assert meta["args"]["tasks"] == "reach-v3,push"
+        for pkg in ("numpy", "torch", "metaworld", "mujoco", "gymnasium"):
+            assert meta["packages"][pkg] == version(pkg), pkg
+        assert meta["packages"]["python"] == platform.python_version()
+
+    out = scripted.proc.stdout
+    assert "collected 2 task(s)" in out
+    for task in SCRIPTED_TASKS:
+        assert f"| {task} | near-optimal | 3 | 1500 |" in out
+        assert f"| {task} | sub-optimal | 1 | 500 |" in out
+
+
+@pytest.mark.parametrize("task", SCRIPTED_TASKS)
+def test_scripted_actions_replay(scripted, task):
+    """Uniform-random, noisy and noise-free episodes all replay to the recorded data."""
+    replay(task, cs.load_task_dataset(str(scripted.paths[task])))
+
+
+# ----------------------------------------------------------------------------------------------
+# 2. SAC: gradient updates happen and are logged; the replay is the dataset
+# ----------------------------------------------------------------------------------------------
+def test_sac_run_trains_and_logs(sac):
+    full = sac.full
+    assert full.proc.returncode == 0, describe(full.proc)
+    d = cs.load_task_dataset(str(full.path))
+    assert_episode_structure(d, 2)
+    meta = d["metadata"]
+    assert meta["behavior"] == "sac" and meta["task"] == "reach-v3"
+    assert meta["args"]["total_timesteps"] == 1000 and meta["args"]["learning_starts"] == SAC_LEARNING_STARTS
+    # the complete file supersedes the resume checkpoint
+    ck = full.data / "sac_checkpoints"
+    assert not (ck / "reach-v3.pt").exists() and not (ck / "reach-v3.partial.npz").exists()
+    assert "step 1000: eval success" in full.proc.stdout
+    assert "| reach-v3 | near-optimal | 2 | 1000 |" in full.proc.stdout
+
+    run_dirs = sorted((full.cwd / "runs").iterdir())
+    assert [p.name for p in run_dirs] == ["reach-v3__collect_sac__1"]
+    qf = scalars(run_dirs[0], "losses/qf_loss")
+    assert len(qf) >= 3
+    assert min(e.step for e in qf) >= SAC_LEARNING_STARTS
+    assert all(np.isfinite(e.value) for e in qf)
+    assert all(np.isfinite(e.value) for e in scalars(run_dirs[0], "losses/actor_loss"))
+    alpha = [e.value for e in scalars(run_dirs[0], "losses/alpha")]
+    assert alpha and all(a != 1.0 for a in alpha), f"entropy temperature never tuned: {alpha}"  # exp(0) = 1
+    assert sorted(e.step for e in scalars(run_dirs[0], "charts/eval_success_rate")) == [500, 1000]
+
+
+def test_sac_actions_replay(sac):
+    """Both the random warm-up (steps < learning_starts) and the policy's actions replay."""
+    assert sac.full.proc.returncode == 0, describe(sac.full.proc)
+    replay("reach-v3", cs.load_task_dataset(str(sac.full.path)))
+
+
+# ----------------------------------------------------------------------------------------------
+# 3. SAC --stop-after + --resume = one uninterrupted run
+# ----------------------------------------------------------------------------------------------
+def test_sac_stop_and_resume_is_bit_exact(sac):
+    full, part = sac.full, sac.part
+    assert full.proc.returncode == 0, describe(full.proc)
+    line = no_traceback_one_error_line(part.proc)
+    assert f"stopped after {SAC_STOP_AFTER} steps" in line and "--resume" in line
+    assert not part.path.exists()  # no complete file from a stopped run
+    ck = part.data / "sac_checkpoints"
+    assert (ck / "reach-v3.pt").exists()
+    partial = cs.load_task_dataset(str(ck / "reach-v3.partial.npz"))
+    assert partial["rewards"].shape[0] == 1 and partial["metadata"]["global_step"] == 500
+
+    resumed = run_collect([*SAC_ARGS, "--resume", "--data-dir", part.data], cwd=part.cwd)
+    assert "resumed at step 500" in resumed.stdout
+    cs.load_task_dataset(str(part.path))
+    assert_same_arrays(full.path, part.path)
+    assert not (ck / "reach-v3.pt").exists() and not (ck / "reach-v3.partial.npz").exists()
+
+
+# ----------------------------------------------------------------------------------------------
+# 4. bad input: one line naming the problem, no traceback
+# ----------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("spec, named", [("foo", "foo-v3"), ("reach,pushh-v3", "pushh-v3"), (",", "','")])
+def test_unknown_task_is_one_error_line(tmp_path, spec, named):
+    proc = run_collect(["--behavior", "scripted", "--tasks", spec, "--data-dir", tmp_path / "data"],
+                       cwd=tmp_path, check=False)
+    line = no_traceback_one_error_line(proc)
+    assert "--tasks" in line and named in line
+    assert "reach-v3" in line  # lists the valid names
+    assert not (tmp_path / "data").exists()  # nothing written
+
+
+def _rewrite(src: Path, dst: Path, meta_update=None, **changes) -> Path:
+    arrays, meta = raw_arrays(src)
+    for k, v in changes.items():
+        if v is None:
+            del arrays[k]
+        else:
+            arrays[k] = v(arrays[k]) if callable(v) else v
+    meta.update(meta_update or {})
+    cs.save_npz_atomic(str(dst), arrays, meta)
+    return dst
+
+
+def _truncate(src: Path, dst: Path) -> Path:
+    b = src.read_bytes()
+    dst.write_bytes(b[: len(b) // 2])
+    return dst
+
+
+def _empty(src: Path, dst: Path) -> Path:
+    dst.write_bytes(b"")
+    return dst
+
+
+def _flip_byte(src: Path, dst: Path) -> Path:
+    b = bytearray(src.read_bytes())
+    b[len(b) // 2] ^= 0xFF  # inside the (stored, uncompressed) observations array
+    dst.write_bytes(bytes(b))
+    return dst
+
+
+def _nan_reward(r):
+    r = r.copy()
+    r[1, 7] = np.nan
+    return r
+
+
+CORRUPTIONS = {
+    # name: (make the file from a valid one, strings the message must contain)
+    "truncated": (_truncate, ["unreadable or truncated"]),
+    "empty": (_empty, ["unreadable or truncated"]),
+    "byte-flipped": (_flip_byte, ["unreadable"]),
+    "missing": (lambda s, d: d, ["file not found"]),
+    "obs-size-38": (lambda s, d: _rewrite(s, d, observations=lambda o: o[..., :38]),
+                    ["'observations'", "expected shape (3, 501, 39)", "found (3, 501, 38)"]),
+    "obs-float64": (lambda s, d: _rewrite(s, d, observations=lambda o: o.astype(np.float64)),
+                    ["'observations'", "float32", "float64"]),
+    "format-version": (lambda s, d: _rewrite(s, d, meta_update={"format_version": 2}),
+                       ["'metadata.format_version'", "expected 1", "found 2"]),
+    "no-format-version": (lambda s, d: _rewrite(s, d, meta_update={"format_version": None}),
+                          ["'metadata.format_version'", "expected 1", "found None"]),
+    "actions-out-of-range": (lambda s, d: _rewrite(s, d, actions=lambda a: a * 1.5),
+                             ["'actions'", "[-1, 1]"]),
+    "nan-reward": (lambda s, d: _rewrite(s, d, rewards=_nan_reward), ["'rewards'", "finite"]),
+    "missing-success": (lambda s, d: _rewrite(s, d, success=None), ["'success'", "missing"]),
+    "short-actions": (lambda s, d: _rewrite(s, d, actions=lambda a: a[:2]),
+                      ["'actions'", "expected shape (3, 500, 4)", "found (2, 500, 4)"]),
+    "goal-index-50": (lambda s, d: _rewrite(s, d, goal_index=np.int64([0, 1, 50])), ["'goal_index'", "50"]),
+    "no-episodes": (lambda s, d: _rewrite(s, d, **{k: (lambda v: v[:0]) for k in [*cs.SCHEMA, "noise_std"]}),
+                    ["at least one episode"]),
+}
+
+
+@pytest.mark.parametrize("name", list(CORRUPTIONS))
+def test_loader_rejects_bad_file(scripted, tmp_path, name):
+    make, expected = CORRUPTIONS[name]
+    path = make(scripted.paths["reach-v3"], tmp_path / "reach-v3.npz")
+    with pytest.raises(cs.DatasetError) as e:
+        cs.load_task_dataset(str(path))
+    msg = str(e.value)
+    assert msg.startswith(f"{path}: ") and "\n" not in msg, msg
+    for s in expected:
+        assert s in msg, f"{s!r} not in {msg!r}"
+    assert not cs.is_complete(str(path))  # so a re-run collects it again
+
+
+def test_load_datasets_checks_task_and_benchmark_seed(scripted, tmp_path):
+    src = scripted.paths["reach-v3"]
+    shutil.copy(src, tmp_path / "push-v3.npz")  # a reach file under push's name
+    with pytest.raises(cs.DatasetError, match=r"push-v3\.npz: key 'metadata\.task': expected push-v3, found reach-v3"):
+        cs.load_datasets(str(tmp_path), ["push-v3"])
+    shutil.copy(src, tmp_path / "reach-v3.npz")
+    _rewrite(scripted.paths["push-v3"], tmp_path / "push-v3.npz", meta_update={"benchmark_seed": 7})
+    with pytest.raises(cs.DatasetError, match=r"push-v3\.npz: key 'metadata\.benchmark_seed': expected 0 .*found 7"):
+        cs.load_datasets(str(tmp_path), ["reach-v3", "push-v3"])
+    with pytest.raises(cs.GoSkillError, match="data-quality"):
+        cs.load_task_dataset(str(src), "half")
+
+
+# ----------------------------------------------------------------------------------------------
+# 5. a re-run skips complete files; --overwrite re-collects
+# ----------------------------------------------------------------------------------------------
+def test_rerun_skips_complete_files_and_overwrite_recollects(scripted, tmp_path):
+    data = tmp_path / "data"
+    shutil.copytree(scripted.data, data)  # copy2: mtimes kept
+    reach, push = data / "reach-v3.npz", data / "push-v3.npz"
+    reach_bytes, reach_mtime = reach.read_bytes(), reach.stat().st_mtime_ns
+    _truncate(scripted.paths["push-v3"], push)  # not complete: collected again
+
+    proc = run_collect([*SCRIPTED_ARGS, "--data-dir", data], cwd=tmp_path / "cwd")
+    assert "reach-v3: complete file exists, skipped" in proc.stdout, describe(proc)
+    assert "push-v3: complete file exists" not in proc.stdout
+    assert "collected 1 task(s)" in proc.stdout
+    assert reach.read_bytes() == reach_bytes and reach.stat().st_mtime_ns == reach_mtime
+    # re-collected in one process: the same data as the two-worker run (seeds are per task)
+    assert_same_arrays(scripted.paths["push-v3"], push)
+
+    proc = run_collect([*SCRIPTED_ARGS, "--tasks", "reach", "--overwrite", "--data-dir", data], cwd=tmp_path / "cwd")
+    assert "skipped" not in proc.stdout and "collected 1 task(s)" in proc.stdout, describe(proc)
+    assert reach.stat().st_mtime_ns != reach_mtime
+    assert cs.read_metadata(str(reach))["args"]["overwrite"] is True
+    assert_same_arrays(scripted.paths["reach-v3"], reach)
+    assert sorted(os.listdir(data)) == ["push-v3.npz", "reach-v3.npz"]
+
+
+# ----------------------------------------------------------------------------------------------
+# 6. the sub-optimal split is the first half in collection order
+# ----------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("n", [6, 5, 1])
+def test_sub_optimal_is_first_half_in_collection_order(tmp_path, n):
+    d = cs.empty_episodes(n)
+    perm = np.random.default_rng(n).permutation(n)
+    if n > 1:
+        assert not np.array_equal(perm, np.arange(n))
+    d["collection_order"] = perm.astype(np.int64)  # stored episode i was collected perm[i]-th
+    ids = np.arange(n)  # mark every key with the stored index
+    d["observations"][:] = ids[:, None, None]
+    d["actions"][:] = (ids / 10)[:, None, None]
+    d["rewards"][:] = ids[:, None]
+    d["success"][:] = (ids % 2 == 1)[:, None]
+    d["timeouts"][:, -1] = True
+    d["goal_index"][:] = ids
+    d["noise_std"] = ids.astype(np.float32)
+    path = tmp_path / "reach-v3.npz"
+    cs.save_npz_atomic(str(path), d, cs.make_metadata("reach-v3", cs.Args()))
+
+    by_order = np.argsort(perm)  # stored index of the episode collected 0th, 1st, ...
+    near = cs.load_task_dataset(str(path), "near-optimal")
+    sub = cs.load_task_dataset(str(path), "sub-optimal")
+    half = max(1, n // 2)
+    np.testing.assert_array_equal(near["collection_order"], np.arange(n))
+    np.testing.assert_array_equal(sub["collection_order"], np.arange(half))
+    for out, idx in ((near, by_order), (sub, by_order[:half])):
+        for k in [*cs.SCHEMA, "noise_std"]:
+            np.testing.assert_array_equal(out[k], d[k][idx], err_msg=k)
+    assert sub["rewards"].size == half * cs.EPISODE_LEN
+    assert sub["metadata"]["task"] == "reach-v3"
+
+
+# ----------------------------------------------------------------------------------------------
+# 7. atomic write
+# ----------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("exc", [OSError("No space left on device"), KeyboardInterrupt()])
+def test_save_npz_atomic_keeps_previous_file(tmp_path, monkeypatch, exc):
+    arrays = cs.empty_episodes(1)
+    meta = cs.make_metadata("reach-v3", cs.Args())
+    path = tmp_path / "sub" / "reach-v3.npz"
+    cs.save_npz_atomic(str(path), arrays, meta)  # creates the folder, writes exactly `path`
+    assert os.listdir(path.parent) == ["reach-v3.npz"]
+    before = path.read_bytes()
+
+    real_savez = np.savez
+
+    def savez_then_fail(f, *a, **k):
+        real_savez(f, *a, **k)  # the whole archive is written ...
+        f.write(b"garbage")
+        raise exc  # ... and then the write fails (disk full, kill)
+
+    monkeypatch.setattr(cs.np, "savez", savez_then_fail)
+    with pytest.raises(type(exc)):
+        cs.save_npz_atomic(str(path), cs.empty_episodes(2), meta)
+    with pytest.raises(type(exc)):
+        cs.save_npz_atomic(str(tmp_path / "sub" / "push-v3.npz"), arrays, meta)
+    monkeypatch.undo()
+
+    assert os.listdir(path.parent) == ["reach-v3.npz"]  # no .tmp, no half-written push file
+    assert path.read_bytes() == before
+    assert cs.load_task_dataset(str(path))["rewards"].shape == (1, cs.EPISODE_LEN)
+
+
+# ----------------------------------------------------------------------------------------------
+# 8. task sets
+# ----------------------------------------------------------------------------------------------
+def test_resolve_tasks_sets():
+    import metaworld.env_dict as ed
+    from metaworld.policies import ENV_POLICY_MAP
+
+    sets = {name: cs.resolve_tasks(name) for name in ("mt10", "mt30", "mt50", "ml45-train", "ml45-test")}
+    assert {k: len(v) for k, v in sets.items()} == {"mt10": 10, "mt30": 30, "mt50": 50, "ml45-train": 45,
+                                                     "ml45-test": 5}
+    for name, tasks in sets.items():
+        assert len(set(tasks)) == len(tasks), name
+        assert set(tasks) <= set(sets["mt50"]), name
+    assert set(sets["mt50"]) == set(ed.ALL_V3_ENVIRONMENTS) <= set(ENV_POLICY_MAP)  # every task has an expert
+    assert sets["mt10"] == list(ed.MT10_V3)
+    assert set(sets["ml45-test"]) == set(ed.ML45_V3["test"]) == {
+        "bin-picking-v3", "box-close-v3", "door-lock-v3", "door-unlock-v3", "hand-insert-v3"}
+    assert set(sets["ml45-train"]) == set(ed.ML45_V3["train"])
+    assert not set(sets["ml45-train"]) & set(sets["ml45-test"])
+    assert set(sets["ml45-train"]) | set(sets["ml45-test"]) == set(sets["mt50"])
+    assert cs.resolve_tasks("MT10") == sets["mt10"]
+
+
+def test_resolve_tasks_names():
+    assert cs.resolve_tasks("reach") == ["reach-v3"]
+    assert cs.resolve_tasks(" reach-v3 , push,pick-place ") == ["reach-v3", "push-v3", "pick-place-v3"]
+    assert cs.resolve_tasks("push,reach,push-v3") == ["push-v3", "reach-v3"]  # order kept, duplicates dropped
+    for bad in ("foo", "reach,foo", "", " , ", "reach-v2"):
+        with pytest.raises(cs.GoSkillError, match="unknown task"):
+            cs.resolve_tasks(bad)
