@@ -256,7 +256,9 @@ def save_npz_atomic(path: str, arrays: dict[str, np.ndarray], meta: dict) -> Non
 
 def read_metadata(path: str) -> dict:
     """The JSON metadata entry of a dataset file (raises DatasetError)."""
-    return _open_npz(path)[1]
+    data, meta = _open_npz(path)
+    data.close()
+    return meta
 
 
 def _open_npz(path: str):
@@ -269,11 +271,13 @@ def _open_npz(path: str):
             raise DatasetError(f"{path}: key 'metadata': missing (not a GO-Skill dataset file?)")
         meta = json.loads(str(data["metadata"]))
     except DatasetError:
+        data.close()
         raise
     except (zipfile.BadZipFile, OSError, ValueError, EOFError) as e:
         raise DatasetError(f"{path}: unreadable or truncated .npz ({type(e).__name__}: {e})") from None
     if not isinstance(meta, dict) or meta.get("format_version") != FORMAT_VERSION:
         found = meta.get("format_version") if isinstance(meta, dict) else type(meta).__name__
+        data.close()
         raise DatasetError(f"{path}: key 'metadata.format_version': expected {FORMAT_VERSION}, found {found}")
     return data, meta
 
@@ -287,8 +291,24 @@ def load_task_dataset(path: str, quality: str = "near-optimal") -> dict:
     Returns a dict with the arrays of SCHEMA (plus noise_std if present) and `metadata`.
     """
     data, meta = _open_npz(path)
-    out = {}
-    n = None
+    try:
+        out = _validated_arrays(path, data)
+    finally:
+        data.close()
+    n = out["rewards"].shape[0]
+    order = np.argsort(out["collection_order"], kind="stable")
+    out = {k: v[order] for k, v in out.items()}
+    if quality == "sub-optimal":
+        out = {k: v[: max(1, n // 2)] for k, v in out.items()}
+    elif quality != "near-optimal":
+        raise GoSkillError(f"--data-quality: expected near-optimal or sub-optimal, found {quality!r}")
+    out["metadata"] = meta
+    return out
+
+
+def _validated_arrays(path: str, data) -> dict:
+    """Every key of SCHEMA (and OPTIONAL, if present) checked for dtype, shape, finiteness and range."""
+    out, n = {}, None
     for key, (dtype, shape) in {**SCHEMA, **{k: v for k, v in OPTIONAL.items() if k in data.files}}.items():
         if key not in data.files:
             raise DatasetError(f"{path}: key '{key}': missing (expected {np.dtype(dtype).name} array of shape {shape})")
@@ -313,13 +333,6 @@ def load_task_dataset(path: str, quality: str = "near-optimal") -> dict:
     if out["goal_index"].min() < 0 or out["goal_index"].max() >= N_GOALS:
         raise DatasetError(f"{path}: key 'goal_index': expected values in [0, {N_GOALS}), found "
                            f"[{out['goal_index'].min()}, {out['goal_index'].max()}]")
-    order = np.argsort(out["collection_order"], kind="stable")
-    out = {k: v[order] for k, v in out.items()}
-    if quality == "sub-optimal":
-        out = {k: v[: max(1, n // 2)] for k, v in out.items()}
-    elif quality != "near-optimal":
-        raise GoSkillError(f"--data-quality: expected near-optimal or sub-optimal, found {quality!r}")
-    out["metadata"] = meta
     return out
 
 
@@ -392,6 +405,7 @@ def collect_scripted(task: str, args: Args, position: int = 0) -> tuple[dict, di
                 act = rng.uniform(-1.0, 1.0, ACT_DIM)
             else:
                 act = np.clip(policy.get_action(obs) + stds[ep] * noise[t], -1.0, 1.0)
+            act = act.astype(np.float32)  # step with exactly the stored action, so replays match
             obs, rew, term, trunc, info = env.step(act)
             d["observations"][ep, t + 1] = obs
             d["actions"][ep, t] = act
@@ -485,6 +499,7 @@ def collect_sac(task: str, args: Args, position: int = 0) -> tuple[dict, dict]:
                    q_optimizer=q_optimizer, actor_optimizer=actor_optimizer, a_optimizer=a_optimizer)
 
     ckpt_path = os.path.join(args.data_dir, "sac_checkpoints", f"{task}.pt")
+    part_path = os.path.join(args.data_dir, "sac_checkpoints", f"{task}.partial.npz")
     start = 0
     if args.resume and os.path.exists(ckpt_path):
         ck = torch.load(ckpt_path, map_location=device, weights_only=True)
@@ -494,13 +509,18 @@ def collect_sac(task: str, args: Args, position: int = 0) -> tuple[dict, dict]:
             log_alpha.copy_(ck["log_alpha"])
         alpha = log_alpha.exp().item() if args.autotune else args.alpha
         start = int(ck["global_step"])
-        part = load_task_dataset(ckpt_path.replace(".pt", ".partial.npz"))
+        for key in ("total_timesteps", "benchmark_seed", "seed"):
+            if ck["args"][key] != getattr(args, key):
+                raise DatasetError(f"{ckpt_path}: field 'args.{key}': expected {getattr(args, key)} (this run), "
+                                   f"found {ck['args'][key]}; resume with the same settings")
+        part = load_task_dataset(part_path)
         done_ep = start // EPISODE_LEN
-        if part["rewards"].shape[0] != done_ep:
-            raise DatasetError(f"{ckpt_path}: partial data holds {part['rewards'].shape[0]} episodes, "
-                               f"checkpoint step {start} needs {done_ep}")
+        # the partial file is written before the agent: a kill in between leaves it ahead, never behind
+        if part["rewards"].shape[0] < done_ep:
+            raise DatasetError(f"{part_path}: key 'rewards': expected at least {done_ep} episodes for checkpoint "
+                               f"step {start}, found {part['rewards'].shape[0]}")
         for k in SCHEMA:
-            d[k][:done_ep] = part[k]
+            d[k][:done_ep] = part[k][:done_ep]
         rng.bit_generator.state = json.loads(ck["numpy_rng"])
         torch.set_rng_state(ck["torch_rng"])
         print(f"[{task}] resumed at step {start}")
@@ -529,11 +549,11 @@ def collect_sac(task: str, args: Args, position: int = 0) -> tuple[dict, dict]:
 
     def save_checkpoint(step: int) -> None:
         ep = step // EPISODE_LEN
-        save_npz_atomic(ckpt_path.replace(".pt", ".partial.npz"), {k: d[k][:ep] for k in SCHEMA},
+        save_npz_atomic(part_path, {k: d[k][:ep] for k in SCHEMA},
                         make_metadata(task, args, partial=True, global_step=step))
         ck = {k: m.state_dict() for k, m in modules.items()}
         ck.update(log_alpha=log_alpha.detach().cpu(), global_step=step, torch_rng=torch.get_rng_state(),
-                  numpy_rng=json.dumps(rng.bit_generator.state), format_version=FORMAT_VERSION)
+                  numpy_rng=json.dumps(rng.bit_generator.state), format_version=FORMAT_VERSION, args=asdict(args))
         tmp = f"{ckpt_path}.tmp"
         torch.save(ck, tmp)
         os.replace(tmp, ckpt_path)
@@ -548,7 +568,7 @@ def collect_sac(task: str, args: Args, position: int = 0) -> tuple[dict, dict]:
             obs, _ = env.reset()
             d["observations"][ep, 0] = obs
         if global_step < args.learning_starts:
-            action = rng.uniform(-1.0, 1.0, ACT_DIM)
+            action = rng.uniform(-1.0, 1.0, ACT_DIM).astype(np.float32)  # stored == executed
         else:
             with torch.no_grad():
                 action = actor.get_action(torch.as_tensor(obs, dtype=torch.float32, device=device)[None])[0][0].cpu().numpy()
@@ -633,12 +653,28 @@ def collect_sac(task: str, args: Args, position: int = 0) -> tuple[dict, dict]:
 # ----------------------------------------------------------------------------------------------
 # Fan-out over tasks
 # ----------------------------------------------------------------------------------------------
-def is_complete(path: str) -> bool:
+def is_complete(path: str, task: Optional[str] = None, args: Optional[Args] = None) -> bool:
+    """True: a complete, valid file exists (skip it). False: none, or a broken one (collect again).
+
+    With `task` and `args`, a complete file made with other settings (task, behavior, benchmark
+    seed, size) stops the run with one line instead of being silently reused or replaced.
+    """
     try:
-        load_task_dataset(path)
-        return True
+        d = load_task_dataset(path)
     except DatasetError:
         return False
+    if args is None:
+        return True
+    m = d["metadata"]
+    n_ep = args.episodes_per_task if args.behavior == "scripted" else -(-args.total_timesteps // EPISODE_LEN)
+    want = {"task": task, "behavior": args.behavior, "benchmark_seed": args.benchmark_seed}
+    bad = [f"{k} {m.get(k)} (this run: {v})" for k, v in want.items() if m.get(k) != v]
+    if d["rewards"].shape[0] != n_ep:
+        bad.append(f"{d['rewards'].shape[0]} episodes (this run: {n_ep})")
+    if bad:
+        raise DatasetError(f"{path}: complete file made with other settings: {', '.join(bad)}; "
+                           f"pass --overwrite to replace it, or another --data-dir")
+    return True
 
 
 def run_task(job: tuple[str, Args, int]) -> str:
@@ -653,10 +689,13 @@ def run_task(job: tuple[str, Args, int]) -> str:
     meta["collection_seconds"] = time.time() - t0
     save_npz_atomic(path, arrays, meta)
     if args.behavior == "sac":  # the complete file supersedes the resume checkpoint
+        ck_dir = os.path.join(args.data_dir, "sac_checkpoints")
         for suffix in (".pt", ".partial.npz"):
-            p = os.path.join(args.data_dir, "sac_checkpoints", task + suffix)
+            p = os.path.join(ck_dir, task + suffix)
             if os.path.exists(p):
                 os.remove(p)
+        if os.path.isdir(ck_dir) and not os.listdir(ck_dir):
+            os.rmdir(ck_dir)
     n = arrays["rewards"].size
     return f"{task}: {n} transitions in {time.time() - t0:.1f}s ({n / (time.time() - t0):.0f} steps/s)"
 
@@ -664,7 +703,7 @@ def run_task(job: tuple[str, Args, int]) -> str:
 def main(args: Args) -> None:
     tasks = resolve_tasks(args.tasks)
     os.makedirs(args.data_dir, exist_ok=True)
-    todo = [t for t in tasks if args.overwrite or not is_complete(os.path.join(args.data_dir, f"{t}.npz"))]
+    todo = [t for t in tasks if args.overwrite or not is_complete(os.path.join(args.data_dir, f"{t}.npz"), t, args)]
     for t in tasks:
         if t not in todo:
             print(f"{t}: complete file exists, skipped (--overwrite to re-collect)")

@@ -1,0 +1,348 @@
+"""Stage 4 of GO-Skill: deployment and random-goal evaluation on MetaWorld v3.
+
+Reads:  the final skill checkpoint (`checkpoints/skills.pt`, after enhancement) and the policy
+        checkpoint (`checkpoints/policy.pt`); both models are rebuilt from them alone (the
+        prompts live in the policy checkpoint, no dataset is needed).
+Writes: `<output-dir>/results.json`, `results.md` (the per-task table),
+        `skill_usage_eval.{json,png}` (task x skill usage while acting, paper Figure 7 right).
+
+Paper: Sec. 3.3 and Figure 4 (deployment), Sec. 4 (protocol).
+
+    every H steps (decision point T):  policy(prompt, (r, s, z) history) -> skill index -> codebook -> z_T
+    in between:  decoder(z_T, (z_{T,h}, s_{T+h}, a_{T+h}) since T) -> a_t,  z_{T,h} = G(s_t - s_T)
+
+Protocol: for each task, --episodes-per-task full 500-step episodes, episode e on goal e mod 50
+(one episode per goal at 50, MetaWorld's convention); success = success at any step; return =
+sum of the 500 rewards (the paper's metric). All episodes of all tasks of a wave step together,
+with one batched forward per env step.
+
+Run:  python evaluate.py --skill-checkpoint checkpoints/skills.pt --policy-checkpoint checkpoints/policy.pt
+      python evaluate.py --aggregate runs_a/results.json runs_b/results.json     (mean +- std over seeds)
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Optional
+
+import numpy as np
+import torch
+
+from collect_sac import EPISODE_LEN, N_GOALS, GoSkillError, make_task_env, resolve_tasks
+from extract_skills import CheckpointError, load_skill_model, skill_distribution_outputs
+from train_policy import load_policy
+
+
+@dataclass
+class Args:
+    exp_name: str = "evaluate"
+    """the name of this experiment"""
+    seed: int = 1
+    """torch seed of the evaluation (the policies act deterministically: argmax skill, mean action)"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    cuda: bool = True
+    """run the models on CUDA when available"""
+    track: bool = False
+    """unused here (kept for the common field order)"""
+    output_dir: str = "results"
+    """folder for results.json, results.md and the skill-usage heatmap"""
+    skill_checkpoint: str = "checkpoints/skills.pt"
+    """final skill model (after enhancement); unused for the DT baselines"""
+    policy_checkpoint: str = "checkpoints/policy.pt"
+    """policy from train_policy.py or finetune_ml45.py"""
+    tasks: Optional[str] = None
+    """tasks to evaluate (default: every task of the policy checkpoint)"""
+    episodes_per_task: int = 50
+    """full 500-step episodes per task, episode e on goal e mod 50"""
+    envs_per_task: int = 10
+    """env instances per task stepped together; episodes run in waves of this many (memory: ~21 MB/env)"""
+    target_return: Optional[float] = None
+    """return-to-go at the first decision (default: the return of the task's prompt episode)"""
+    aggregate: list[str] = field(default_factory=list)
+    """instead of evaluating: combine these results.json files (one per training seed) into mean +- std"""
+
+
+# ----------------------------------------------------------------------------------------------
+# Agents: act(obs [N, S]) -> actions [N, A] for N envs at the same env step; observe(rewards [N])
+# ----------------------------------------------------------------------------------------------
+class SeqAgent:
+    """Deployment of a SeqPolicy (Sec. 3.3). GO-Skill: one policy call every H steps, the skill
+    decoder acts in between. DT baselines: H = 1 and the policy's output is the action."""
+
+    def __init__(self, policy, pck: dict, skill_model=None, target_return: Optional[float] = None, device="cpu"):
+        self.policy, self.skill, self.device = policy, skill_model, device
+        self.H = pck["horizon"] if pck["policy"] == "go-skill" else 1
+        self.K, self.scale = policy.K, pck["return_scale"]
+        self.mean, self.std = pck["obs_mean"].to(device), pck["obs_std"].to(device)
+        self.task_index = {t: i for i, t in enumerate(pck["tasks"])}
+        self.prompts, self.targets = pck["prompts"], pck["target_returns"]
+        self.target_return = target_return
+        self.policy_calls = 0  # number of batched policy forwards (tests: exactly one per H steps)
+
+    def reset(self, env_tasks: list[str]) -> None:
+        missing = sorted(set(env_tasks) - set(self.task_index))
+        if missing:
+            raise CheckpointError(f"policy checkpoint: field 'prompts': no prompt for task(s) {', '.join(missing)}")
+        ti = torch.tensor([self.task_index[t] for t in env_tasks])
+        self.prompt = tuple(self.prompts[k][ti].to(self.device) for k in ("rtg", "states", "tokens", "timesteps"))
+        target = [self.target_return if self.target_return is not None else self.targets[t] for t in env_tasks]
+        self.rtg = torch.tensor(target, dtype=torch.float32, device=self.device) / self.scale  # current r_T
+        self.hist = {k: [] for k in ("rtg", "states", "tokens")}
+        self.t, self.decisions, self.reward_since = 0, [], torch.zeros(len(env_tasks), device=self.device)
+
+    @torch.no_grad()
+    def decide(self, s_n: torch.Tensor) -> torch.Tensor:
+        """A policy call at a decision point: history (r, s, z) of the last K decisions -> token."""
+        N = s_n.shape[0]
+        self.hist["rtg"].append(self.rtg.clone())
+        self.hist["states"].append(s_n)
+        self.hist["tokens"].append(torch.zeros(N, self.policy.cfg["token_dim"], device=self.device))  # not yet chosen
+        k0 = max(0, len(self.hist["rtg"]) - self.K)
+        n_dec = len(self.hist["rtg"])
+        hist = (torch.stack(self.hist["rtg"][k0:], 1), torch.stack(self.hist["states"][k0:], 1),
+                torch.stack(self.hist["tokens"][k0:], 1),
+                torch.arange(k0, n_dec, device=self.device).clamp_max(self.policy.cfg["max_timestep"] - 1).repeat(N, 1))
+        out = self.policy(hist, self.prompt)[:, -1]  # prediction at the newest state token
+        self.policy_calls += 1
+        if self.policy.output == "skill_index":
+            idx = out.argmax(-1)
+            token = self.skill.vq.codebook[idx].float()  # skill index -> codebook embedding
+            self.decisions.append(idx)
+        else:
+            idx, token = None, out.float()  # continuous skill embedding, or the action itself (DT)
+        self.hist["tokens"][-1] = token
+        self.idx = idx
+        return token
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        s_n = (torch.as_tensor(obs, dtype=torch.float32, device=self.device) - self.mean) / self.std
+        h = self.t % self.H
+        if h == 0:  # decision point T: new skill, decoder context and reached-goal reference reset
+            if self.t > 0:
+                self.rtg = self.rtg - self.reward_since / self.scale
+                self.reward_since.zero_()
+            token = self.decide(s_n)
+            if self.skill is None:  # DT: the policy output is the action
+                self.t += 1
+                return token.clamp(-1, 1).cpu().numpy()
+            self.z_T = token
+            self.ctx_s = torch.zeros(s_n.shape[0], self.H, s_n.shape[1], device=self.device)
+            self.ctx_a = torch.zeros(s_n.shape[0], self.H, self.skill.act_dim, device=self.device)
+        self.ctx_s[:, h] = s_n
+        reached = self.skill.goals(self.ctx_s[:, : h + 1]) if self.skill.use_rg else None  # z_{T,h} = G(s_t - s_T)
+        a = self.skill.decode(self.z_T, reached, self.ctx_s[:, : h + 1], self.ctx_a[:, : h + 1], self.idx)[:, h]
+        self.ctx_a[:, h] = a
+        self.t += 1
+        return a.float().cpu().numpy()
+
+    def observe(self, rewards: np.ndarray) -> None:
+        self.reward_since += torch.as_tensor(rewards, dtype=torch.float32, device=self.device)
+
+    def skill_usage(self) -> Optional[torch.Tensor]:
+        return torch.stack(self.decisions, 1).cpu() if self.decisions else None  # [N, decisions]
+
+
+class ScriptedAgent:
+    """MetaWorld's scripted experts, for checking the env, goal and success bookkeeping."""
+
+    def reset(self, env_tasks: list[str]) -> None:
+        from metaworld.policies import ENV_POLICY_MAP
+
+        self.policies = [ENV_POLICY_MAP[t]() for t in env_tasks]
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        return np.stack([np.clip(p.get_action(o), -1, 1) for p, o in zip(self.policies, obs.astype(np.float64))])
+
+    def observe(self, rewards: np.ndarray) -> None:
+        pass
+
+    def skill_usage(self):
+        return None
+
+
+# ----------------------------------------------------------------------------------------------
+# The evaluation loop
+# ----------------------------------------------------------------------------------------------
+def run_episodes(agent, tasks: list[str], episodes_per_task: int, benchmark_seed: int, envs_per_task: int = 10,
+                 seed: int = 1, progress: bool = True) -> dict:
+    """Random-goal evaluation: episode e of a task runs on goal e mod 50; waves of envs_per_task per task.
+
+    Returns per task: success [episodes] (any step), returns [episodes] (all 500 steps), skill usage, and
+    timing (env steps / s of the whole loop, and of the envs alone with random actions for comparison).
+    """
+    from tqdm import tqdm
+
+    n_env = min(envs_per_task, episodes_per_task)
+    envs, goals, env_tasks = [], {}, []
+    for t in tasks:
+        for i in range(n_env):
+            env, goals[t] = make_task_env(t, benchmark_seed)
+            env.seed(seed + i)
+            envs.append(env)
+            env_tasks.append(t)
+    out = {t: {"success": [], "returns": [], "usage": []} for t in tasks}
+    steps, t_loop = 0, 0.0
+    n_waves = -(-episodes_per_task // n_env)
+    bar = tqdm(total=n_waves * EPISODE_LEN, desc="evaluate", disable=not (progress and sys.stderr.isatty()))
+    for wave in range(n_waves):
+        live = [k for k, t in enumerate(env_tasks) if wave * n_env + k % n_env < episodes_per_task]
+        obs = []
+        for k in live:
+            envs[k].set_task(goals[env_tasks[k]][(wave * n_env + k % n_env) % N_GOALS])
+            obs.append(envs[k].reset()[0])
+        obs = np.stack(obs)
+        agent.reset([env_tasks[k] for k in live])
+        success, ret = np.zeros(len(live), bool), np.zeros(len(live))
+        t0 = time.time()
+        for _ in range(EPISODE_LEN):
+            actions = agent.act(obs)
+            rew = np.zeros(len(live))
+            for j, k in enumerate(live):
+                obs[j], rew[j], _, _, info = envs[k].step(actions[j])
+                success[j] |= info["success"] > 0
+            ret += rew
+            agent.observe(rew)
+            bar.update(1 / n_waves * n_waves / n_waves if False else 1)
+        t_loop += time.time() - t0
+        steps += len(live) * EPISODE_LEN
+        usage = agent.skill_usage()
+        for j, k in enumerate(live):
+            out[env_tasks[k]]["success"].append(bool(success[j]))
+            out[env_tasks[k]]["returns"].append(float(ret[j]))
+            if usage is not None:
+                out[env_tasks[k]]["usage"].append(usage[j])
+    bar.close()
+    # reference: the same envs stepped with random actions, one episode
+    rng = np.random.default_rng(seed)
+    for env, t in zip(envs, env_tasks):
+        env.set_task(goals[t][0])
+        env.reset()
+    t0 = time.time()
+    for _ in range(EPISODE_LEN):
+        for env in envs:
+            env.step(rng.uniform(-1, 1, 4))
+    raw = len(envs) * EPISODE_LEN / (time.time() - t0)
+    return {"tasks": out, "env_steps_per_second": steps / t_loop, "raw_env_steps_per_second": raw}
+
+
+def summarize(per_task: dict) -> dict:
+    tasks = {t: {"success_rate": float(np.mean(v["success"])), "mean_return": float(np.mean(v["returns"])),
+                 "episodes": len(v["success"])} for t, v in per_task.items()}
+    return {"tasks": tasks, "mean_success_rate": float(np.mean([v["success_rate"] for v in tasks.values()])),
+            "mean_return": float(np.mean([v["mean_return"] for v in tasks.values()]))}
+
+
+def markdown_table(res: dict) -> str:
+    lines = ["| task | success rate | mean return | episodes |", "|---|---|---|---|"]
+    for t, v in res["tasks"].items():
+        if "success_rate_std" in v:
+            lines.append(f"| {t} | {v['success_rate']:.3f} ± {v['success_rate_std']:.3f} | "
+                         f"{v['mean_return']:.1f} ± {v['mean_return_std']:.1f} | {v['episodes']} |")
+        else:
+            lines.append(f"| {t} | {v['success_rate']:.3f} | {v['mean_return']:.1f} | {v['episodes']} |")
+    if "mean_success_rate_std" in res:
+        lines.append(f"| **mean** | **{res['mean_success_rate']:.3f} ± {res['mean_success_rate_std']:.3f}** | "
+                     f"**{res['mean_return']:.1f} ± {res['mean_return_std']:.1f}** | |")
+    else:
+        lines.append(f"| **mean** | **{res['mean_success_rate']:.3f}** | **{res['mean_return']:.1f}** | |")
+    return "\n".join(lines)
+
+
+def write_json(obj: dict, path: str) -> None:
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with open(path + ".tmp", "w") as f:
+        json.dump(obj, f, indent=1)
+    os.replace(path + ".tmp", path)
+
+
+def aggregate(paths: list[str]) -> dict:
+    """Mean +- std over results.json files of different training seeds (the paper reports 5)."""
+    runs = []
+    for p in paths:
+        try:
+            with open(p) as f:
+                runs.append(json.load(f))
+        except (OSError, json.JSONDecodeError) as e:
+            raise GoSkillError(f"{p}: unreadable results file ({type(e).__name__}: {e})") from None
+        for key in ("tasks", "mean_success_rate", "mean_return"):
+            if key not in runs[-1]:
+                raise GoSkillError(f"{p}: key '{key}': missing (not a results.json of evaluate.py)")
+    tasks = list(runs[0]["tasks"])
+    out = {"tasks": {}, "runs": paths}
+    for t in tasks:
+        sr = [r["tasks"][t]["success_rate"] for r in runs]
+        mr = [r["tasks"][t]["mean_return"] for r in runs]
+        out["tasks"][t] = {"success_rate": float(np.mean(sr)), "success_rate_std": float(np.std(sr)),
+                           "mean_return": float(np.mean(mr)), "mean_return_std": float(np.std(mr)),
+                           "episodes": sum(r["tasks"][t]["episodes"] for r in runs)}
+    for key in ("mean_success_rate", "mean_return"):
+        vals = [r[key] for r in runs]
+        out[key], out[f"{key}_std"] = float(np.mean(vals)), float(np.std(vals))
+    return out
+
+
+def load_agent(skill_path: str, policy_path: str, device, target_return=None) -> tuple[SeqAgent, dict]:
+    """Rebuild the deployable agent from the two checkpoints (used by finetune_ml45.py too)."""
+    policy, pck = load_policy(policy_path, device)
+    skill_model = None
+    if pck["policy"] == "go-skill":
+        skill_model, sck = load_skill_model(skill_path, device)
+        if sck["skill_set_id"] != pck["skill_set_id"]:
+            raise CheckpointError(f"{policy_path}: field 'skill_set_id': expected {sck['skill_set_id']} (the skill set "
+                                  f"of {skill_path}), found {pck['skill_set_id']}: trained on another skill checkpoint")
+        if sck.get("stage") != "enhance":
+            print(f"warning: {skill_path} is the skill model before enhancement (stage {sck.get('stage')!r})")
+    return SeqAgent(policy, pck, skill_model, target_return, device), pck
+
+
+def evaluate_and_write(agent, pck: dict, tasks: list[str], args, extra: dict, out_dir: str) -> dict:
+    raw = run_episodes(agent, tasks, args.episodes_per_task, pck["benchmark_seed"], args.envs_per_task, args.seed)
+    res = summarize(raw["tasks"])
+    res.update(extra, seed=args.seed, benchmark_seed=pck["benchmark_seed"], policy=pck["policy"],
+               env_steps_per_second=raw["env_steps_per_second"], raw_env_steps_per_second=raw["raw_env_steps_per_second"])
+    write_json(res, os.path.join(out_dir, "results.json"))
+    table = markdown_table(res)
+    with open(os.path.join(out_dir, "results.md"), "w") as f:
+        f.write(table + "\n")
+    if any(v["usage"] for v in raw["tasks"].values()):  # task x skill usage while acting (Figure 7 right)
+        labels = torch.cat([torch.stack(raw["tasks"][t]["usage"]) for t in tasks])
+        task_of = torch.cat([torch.full((len(raw["tasks"][t]["usage"]),), i) for i, t in enumerate(tasks)])
+        skill_distribution_outputs(labels, task_of[:, None].expand_as(labels)[:, 0], tasks, agent.skill.M, out_dir,
+                                   "skill_usage_eval")
+    print(table)
+    print(f"env steps/s: {raw['env_steps_per_second']:.0f} with the agent, {raw['raw_env_steps_per_second']:.0f} "
+          f"with random actions on the same envs ({raw['env_steps_per_second'] / raw['raw_env_steps_per_second']:.0%})")
+    return res
+
+
+def main(args: Args) -> None:
+    os.makedirs(args.output_dir, exist_ok=True)
+    if args.aggregate:
+        res = aggregate(args.aggregate)
+        write_json(res, os.path.join(args.output_dir, "results.json"))
+        with open(os.path.join(args.output_dir, "results.md"), "w") as f:
+            f.write(markdown_table(res) + "\n")
+        print(markdown_table(res))
+        return
+    torch.manual_seed(args.seed)
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    agent, pck = load_agent(args.skill_checkpoint, args.policy_checkpoint, device, args.target_return)
+    tasks = resolve_tasks(args.tasks) if args.tasks else pck["tasks"]
+    agent.reset(tasks)  # fails early, with one line, on a task the policy has no prompt for
+    evaluate_and_write(agent, pck, tasks, args, {"skill_checkpoint": args.skill_checkpoint if pck["policy"] == "go-skill"
+                                                 else None, "policy_checkpoint": args.policy_checkpoint}, args.output_dir)
+
+
+if __name__ == "__main__":
+    import tyro
+
+    try:
+        main(tyro.cli(Args))
+    except GoSkillError as e:
+        sys.exit(f"error: {e}")
