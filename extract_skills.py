@@ -416,6 +416,36 @@ def sample_uniform_per_class(counts: torch.Tensor, offsets: torch.Tensor, batch:
     return offsets[c] + (torch.rand(batch, generator=gen, device=counts.device) * counts[c]).long()
 
 
+def freeze_encoder_and_codebook(model: SkillModel) -> list:
+    """Enhancement (and fine-tuning) train the decoder alone; returns its parameters."""
+    for p in list(model.goal_encoder.parameters()) + list(model.vq.parameters()) + (
+            list(model.action_encoder.parameters()) if model.ae else []):
+        p.requires_grad_(False)
+    return [p for p in model.parameters() if p.requires_grad]
+
+
+def enhancement_step(model: SkillModel, opt, params: list, data: "EpisodeData", index: tuple, batch: int, args, gen,
+                     amp) -> torch.Tensor:
+    """One decoder-only step on windows sampled uniformly per skill class (Algorithm 1, bottom).
+
+    index = build_skill_index(...) on the device; args needs no_resampling, vq_alpha, grad_clip.
+    """
+    sorted_ep, sorted_t, _, counts, offsets = index
+    if args.no_resampling:  # Table 2 ablation: windows uniform over the data
+        pos = torch.randint(0, len(sorted_ep), (batch,), generator=gen, device=sorted_ep.device)
+    else:
+        pos = sample_uniform_per_class(counts, offsets, batch, gen)
+    obs_w, act_w = data.windows(sorted_ep[pos], sorted_t[pos], model.H)
+    with amp:
+        pred = model(obs_w, act_w, args.vq_alpha)[0]
+        mse = action_mse(pred, act_w).mean()
+    opt.zero_grad(set_to_none=True)
+    mse.backward()
+    torch.nn.utils.clip_grad_norm_(params, args.grad_clip)
+    opt.step()
+    return mse.detach()
+
+
 def skill_distribution_outputs(labels: torch.Tensor, task_of_ep: torch.Tensor, tasks: list[str], M: int,
                                out_dir: str, name: str, writer=None, step: int = 0) -> dict:
     """Task x skill usage table (paper Figure 7): JSON + heatmap PNG (+ TensorBoard figure)."""
@@ -448,6 +478,68 @@ def skill_distribution_outputs(labels: torch.Tensor, task_of_ep: torch.Tensor, t
         writer.add_figure(f"charts/{name}", fig, step)
     plt.close(fig)
     return table
+
+
+def run_extraction(model: SkillModel, data: EpisodeData, args, opt, sched, gen, amp, writer, start: int = 0,
+                   save=None) -> None:
+    """Skill extraction (Algorithm 1, top): G, codebook and decoder on action MSE + L_VQ, an equal
+    batch of windows per task. The codebook is set by k-means on the goal embeddings at
+    --kmeans-init-step (continuous goals reach the decoder before that), and codes unused for
+    --reseed-every steps are re-seeded with current goal embeddings (both: against skill collapse).
+    """
+    from tqdm import tqdm
+
+    H, device = model.H, data.device
+    model.train()
+    usage = torch.zeros(args.n_skills, device=device)  # code counts since the last re-seed
+    t0, bar = time.time(), tqdm(range(start, args.extract_iters), desc="extract", disable=not sys.stderr.isatty())
+    for step in bar:
+        if step == args.kmeans_init_step and model.use_vq:
+            with torch.no_grad():  # codebook <- k-means of early goal embeddings
+                ep, t = data.sample_per_task(max(4096 // len(data.tasks), 64), H, gen)
+                z = torch.cat([model.skill_input(*data.windows(ep[i:i + 4096], t[i:i + 4096], H)).float()
+                               for i in range(0, len(ep), 4096)])
+                model.vq.codebook.copy_(kmeans(z, args.n_skills, 20, gen))
+            usage.zero_()
+        quantize = step >= args.kmeans_init_step or not model.use_vq
+        obs_w, act_w = data.windows(*data.sample_per_task(args.batch_per_task, H, gen), H)  # [B, H+1, S], [B, H, A]
+        with amp:
+            pred, idx, vq_loss, z = model(obs_w, act_w, args.vq_alpha, quantize=quantize)
+            mse = action_mse(pred, act_w).mean()
+            loss = mse + vq_loss
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), args.grad_clip)
+        opt.step()
+        sched.step()
+        if quantize and model.use_vq:
+            usage += torch.bincount(idx, minlength=args.n_skills)
+            if (step + 1 - args.kmeans_init_step) % args.reseed_every == 0:
+                dead = (usage == 0).nonzero().flatten()
+                if len(dead):  # re-seed dead codes with goal embeddings of the current batch
+                    with torch.no_grad():
+                        pick = torch.randint(0, len(z), (len(dead),), generator=gen, device=device)
+                        model.vq.codebook[dead] = z.detach().float()[pick]
+                    writer.add_scalar("charts/codes_reseeded", len(dead), step)
+                usage.zero_()
+        if step % args.log_every == 0 or step == args.extract_iters - 1:
+            p = torch.bincount(idx, minlength=args.n_skills).float() / len(idx)
+            perplexity = torch.exp(-(p * (p + 1e-10).log()).sum()).item()
+            sps = (step + 1 - start) / (time.time() - t0)
+            writer.add_scalar("losses/action_mse", mse.item(), step)
+            writer.add_scalar("losses/vq_loss", vq_loss.item(), step)
+            writer.add_scalar("charts/codes_in_use", int((p > 0).sum()), step)
+            writer.add_scalar("charts/codebook_perplexity", perplexity, step)
+            writer.add_scalar("charts/iters_per_second", sps, step)
+            writer.add_scalar("charts/learning_rate", sched.get_last_lr()[0], step)
+            bar.set_postfix(mse=f"{mse.item():.4f}", codes=int((p > 0).sum()), it_s=f"{sps:.1f}")
+        if (step + 1) % args.save_every == 0:
+            if save is not None:
+                save(step + 1)
+    if start < args.extract_iters:
+        el = time.time() - t0
+        print(f"extraction: {args.extract_iters - start} iterations in {el:.0f}s "
+              f"({el / max(1, args.extract_iters - start):.3f} s/iteration)")
 
 
 def setup(args, n_threads: Optional[int] = None):
@@ -541,60 +633,14 @@ def main(args: Args) -> None:
                 "scheduler": scheduler.state_dict() if scheduler else None, "generator": gen.get_state(), "stats": stats}
 
     # -------- skill extraction: G, codebook and decoder trained together (Algorithm 1, top) --------
-    model.train()
-    usage = torch.zeros(args.n_skills, device=device)  # code counts since the last re-seed
-    t0, bar = time.time(), tqdm(range(start, args.extract_iters), desc="extract", disable=not sys.stderr.isatty())
-    for step in bar:
-        if step == args.kmeans_init_step and model.use_vq:
-            with torch.no_grad():  # codebook <- k-means of early goal embeddings
-                ep, t = data.sample_per_task(max(4096 // len(tasks), 64), H, gen)
-                z = torch.cat([model.skill_input(*data.windows(ep[i:i + 4096], t[i:i + 4096], H)).float()
-                               for i in range(0, len(ep), 4096)])
-                model.vq.codebook.copy_(kmeans(z, args.n_skills, 20, gen))
-            usage.zero_()
-        quantize = step >= args.kmeans_init_step or not model.use_vq
-        obs_w, act_w = data.windows(*data.sample_per_task(args.batch_per_task, H, gen), H)  # [B, H+1, S], [B, H, A]
-        with amp:
-            pred, idx, vq_loss, z = model(obs_w, act_w, args.vq_alpha, quantize=quantize)
-            mse = action_mse(pred, act_w).mean()
-            loss = mse + vq_loss
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), args.grad_clip)
-        opt.step()
-        sched.step()
-        if quantize and model.use_vq:
-            usage += torch.bincount(idx, minlength=args.n_skills)
-            if (step + 1 - args.kmeans_init_step) % args.reseed_every == 0:
-                dead = (usage == 0).nonzero().flatten()
-                if len(dead):  # re-seed dead codes with goal embeddings of the current batch
-                    with torch.no_grad():
-                        pick = torch.randint(0, len(z), (len(dead),), generator=gen, device=device)
-                        model.vq.codebook[dead] = z.detach().float()[pick]
-                    writer.add_scalar("charts/codes_reseeded", len(dead), step)
-                usage.zero_()
-        if step % args.log_every == 0 or step == args.extract_iters - 1:
-            p = torch.bincount(idx, minlength=args.n_skills).float() / len(idx)
-            perplexity = torch.exp(-(p * (p + 1e-10).log()).sum()).item()
-            sps = (step + 1 - start) / (time.time() - t0)
-            writer.add_scalar("losses/action_mse", mse.item(), step)
-            writer.add_scalar("losses/vq_loss", vq_loss.item(), step)
-            writer.add_scalar("charts/codes_in_use", int((p > 0).sum()), step)
-            writer.add_scalar("charts/codebook_perplexity", perplexity, step)
-            writer.add_scalar("charts/iters_per_second", sps, step)
-            writer.add_scalar("charts/learning_rate", sched.get_last_lr()[0], step)
-            bar.set_postfix(mse=f"{mse.item():.4f}", codes=int((p > 0).sum()), it_s=f"{sps:.1f}")
-        if (step + 1) % args.save_every == 0:
-            save_atomic(checkpoint(step + 1, "extract", opt, sched), paths["_last"])
-    if start < args.extract_iters:
-        el = time.time() - t0
-        print(f"extraction: {args.extract_iters - start} iterations in {el:.0f}s "
-              f"({el / max(1, args.extract_iters - start):.3f} s/iteration)")
+    run_extraction(model, data, args, opt, sched, gen, amp, writer, start,
+                   save=lambda step: save_atomic(checkpoint(step, "extract", opt, sched), paths["_last"]))
 
     # -------- label every window (stride 1) with its skill: frozen G and codebook --------
     starts = torch.arange(0, EPISODE_LEN - H + 1)
     labels, _ = label_skills(model, data.obs, data.act, starts, normalized=True)  # [E, W]
-    sorted_ep, sorted_t, classes, counts, offsets = (x.to(device) for x in build_skill_index(labels, starts))
+    index = tuple(x.to(device) for x in build_skill_index(labels, starts))
+    sorted_ep, sorted_t, classes, counts, offsets = index
     table = skill_distribution_outputs(labels.clamp_min(0), data.task_of_ep, tasks, args.n_skills,
                                        args.output_dir, "skill_distribution", writer, args.extract_iters)
     print(f"codes in use over the data: {len(classes)} of {args.n_skills}; windows per code: "
@@ -612,10 +658,7 @@ def main(args: Args) -> None:
         print(f"wrote {paths['_extract']} (train_policy.py can start now)")
 
     # -------- skill enhancement: decoder only, batches uniform over skill classes (Algorithm 1, bottom) --------
-    for p in list(model.goal_encoder.parameters()) + list(model.vq.parameters()) + (
-            list(model.action_encoder.parameters()) if model.ae else []):
-        p.requires_grad_(False)
-    dec_params = [p for p in model.parameters() if p.requires_grad]
+    dec_params = freeze_encoder_and_codebook(model)
     opt_e = torch.optim.AdamW(dec_params, lr=args.lr, weight_decay=args.weight_decay)
     if args.resume and start > args.extract_iters:
         opt_e.load_state_dict(ck["optimizer"])
@@ -624,18 +667,7 @@ def main(args: Args) -> None:
     t0 = time.time()
     bar = tqdm(range(max(start, args.extract_iters), total_iters), desc="enhance", disable=not sys.stderr.isatty())
     for step in bar:
-        if args.no_resampling:  # Table 2 ablation: windows uniform over the data
-            pos = torch.randint(0, len(sorted_ep), (batch,), generator=gen, device=device)
-        else:
-            pos = sample_uniform_per_class(counts, offsets, batch, gen)
-        obs_w, act_w = data.windows(sorted_ep[pos], sorted_t[pos], H)
-        with amp:
-            pred = model(obs_w, act_w, args.vq_alpha)[0]
-            mse = action_mse(pred, act_w).mean()
-        opt_e.zero_grad(set_to_none=True)
-        mse.backward()
-        torch.nn.utils.clip_grad_norm_(dec_params, args.grad_clip)
-        opt_e.step()
+        mse = enhancement_step(model, opt_e, dec_params, data, index, batch, args, gen, amp)
         if step % args.log_every == 0 or step == total_iters - 1:
             sps = (step + 1 - max(start, args.extract_iters)) / (time.time() - t0)
             writer.add_scalar("losses/enhance_action_mse", mse.item(), step)

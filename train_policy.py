@@ -287,6 +287,20 @@ def build_policy(args, skill_model, obs_dim: int, max_timestep: int) -> SeqPolic
                      args.context_len, args.prompt_len, args.policy != "mtdt", output)
 
 
+def policy_step(model, opt, sched, sampler, args, gen, amp):
+    """One step of Algorithm 2: a batch per task with its prompts; focal loss (or MSE) at the state tokens."""
+    hist, prompt, target, mask = sampler.sample(args.batch_per_task, gen)
+    with amp:
+        pred = model(hist, prompt)  # [B, K, out]
+        loss = (policy_loss(model, pred, target, args.focal_gamma) * mask).sum() / mask.sum()
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), args.grad_clip)
+    opt.step()
+    sched.step()
+    return loss.detach(), pred.detach(), target, mask
+
+
 def train_steps(model, opt, sched, sampler, args, gen, amp, n_steps: int, start: int = 0, writer=None, desc="policy",
                 log_prefix: str = ""):
     """The policy's training loop (Algorithm 2); also driven by finetune_ml45.py. Returns the last losses."""
@@ -296,15 +310,7 @@ def train_steps(model, opt, sched, sampler, args, gen, amp, n_steps: int, start:
     losses, t0 = [], time.time()
     bar = tqdm(range(start, start + n_steps), desc=desc, disable=not sys.stderr.isatty())
     for step in bar:
-        hist, prompt, target, mask = sampler.sample(args.batch_per_task, gen)
-        with amp:
-            pred = model(hist, prompt)  # [B, K, out]
-            loss = (policy_loss(model, pred, target, args.focal_gamma) * mask).sum() / mask.sum()
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), args.grad_clip)
-        opt.step()
-        sched.step()
+        loss, pred, target, mask = policy_step(model, opt, sched, sampler, args, gen, amp)
         losses.append(loss.item())
         if writer is not None and (step % args.log_every == 0 or step == start + n_steps - 1):
             sps = (step + 1 - start) / (time.time() - t0)
