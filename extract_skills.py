@@ -213,6 +213,10 @@ class SkillModel(nn.Module):
         self.decoder = CausalTransformer(n_layers, n_heads, d_model, dropout, 1 + self.tokens_per_step * horizon)
         self.action_head = nn.Linear(d_model, act_dim * (n_skills if multi_head else 1))
 
+    @torch.no_grad()
+    def set_normalization(self, mean: torch.Tensor, std: torch.Tensor, act_std: torch.Tensor) -> None:
+        self.obs_mean.copy_(mean), self.obs_std.copy_(std), self.act_std.copy_(act_std)
+
     def normalize(self, obs: torch.Tensor) -> torch.Tensor:
         return (obs - self.obs_mean) / self.obs_std
 
@@ -270,6 +274,14 @@ def action_mse(pred: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
 # ----------------------------------------------------------------------------------------------
 # Data: all tasks' episodes on one device, windows by vectorised indexing
 # ----------------------------------------------------------------------------------------------
+def pooled_stats(data: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """State mean / std pooled over all tasks' observations (official code), and the action std."""
+    obs = np.concatenate([d["observations"].reshape(-1, d["observations"].shape[-1]) for d in data.values()])
+    act = np.concatenate([d["actions"].reshape(-1, d["actions"].shape[-1]) for d in data.values()])
+    return (torch.as_tensor(obs.mean(0)), torch.as_tensor(obs.std(0)).clamp_min(1e-6),
+            torch.as_tensor(act.std(0)).clamp_min(1e-6))
+
+
 class EpisodeData:
     """Episodes of all tasks: obs [E, 501, S] (normalised once), actions [E, 500, A], task id per episode."""
 
@@ -586,16 +598,11 @@ def main(args: Args) -> None:
     device, amp, gen = setup(args)
     data_np = load_datasets(args.data_dir, tasks, args.data_quality)
     benchmark_seed = data_np[tasks[0]]["metadata"]["benchmark_seed"]
-    all_obs = np.concatenate([data_np[t]["observations"].reshape(-1, data_np[t]["observations"].shape[-1]) for t in tasks])
-    mean = torch.as_tensor(all_obs.mean(0))  # pooled over all tasks (official code)
-    std = torch.as_tensor(all_obs.std(0)).clamp_min(1e-6)
-    act_std = torch.as_tensor(np.concatenate([data_np[t]["actions"].reshape(-1, ACT_DIM) for t in tasks]).std(0)).clamp_min(1e-6)
-    del all_obs
+    mean, std, act_std = pooled_stats(data_np)
     data = EpisodeData(data_np, tasks, mean, std, device)
     model_args = model_args_from(args, data.obs.shape[-1])
     model = SkillModel(**model_args).to(device)
-    with torch.no_grad():
-        model.obs_mean.copy_(mean), model.obs_std.copy_(std), model.act_std.copy_(act_std)
+    model.set_normalization(mean, std, act_std)
     H, total_iters = args.horizon, args.extract_iters + args.enhance_iters
     os.makedirs(args.output_dir, exist_ok=True)
     paths = {k: os.path.join(args.output_dir, f"skills{k}.pt") for k in ("_extract", "", "_last")}

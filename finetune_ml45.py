@@ -139,11 +139,8 @@ def main(args: Args) -> None:
     if args.from_scratch:  # same sizes, fresh weights, normalisation from the held-out data
         torch.manual_seed(args.seed)
         skill_model = es.SkillModel(**sck["model_args"]).to(device)
-        all_obs = np.concatenate([d["observations"].reshape(-1, obs_dim) for d in data.values()])
-        mean, std = torch.as_tensor(all_obs.mean(0)), torch.as_tensor(all_obs.std(0)).clamp_min(1e-6)
-        act_std = torch.as_tensor(np.concatenate([d["actions"].reshape(-1, 4) for d in data.values()]).std(0)).clamp_min(1e-6)
-        with torch.no_grad():
-            skill_model.obs_mean.copy_(mean), skill_model.obs_std.copy_(std), skill_model.act_std.copy_(act_std)
+        mean, std, act_std = es.pooled_stats(data)
+        skill_model.set_normalization(mean, std, act_std)
         policy = tp.SeqPolicy(**pck["model_args"]).to(device)
         n_ex = args.scratch_extract_iters if args.scratch_extract_iters is not None else int(0.3 * args.iters)
         xargs = dataclasses.replace(sargs, extract_iters=n_ex, kmeans_init_step=min(sargs.kmeans_init_step, n_ex // 3),

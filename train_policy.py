@@ -35,7 +35,7 @@ import torch.nn.functional as F
 
 from collect_sac import ACT_DIM, EPISODE_LEN, GoSkillError, load_datasets, resolve_tasks
 from extract_skills import (CKPT_VERSION, CausalTransformer, CheckpointError, label_skills, load_checkpoint,
-                            load_skill_model, save_atomic, setup)
+                            load_skill_model, pooled_stats, save_atomic, setup)
 
 
 @dataclass
@@ -269,8 +269,7 @@ def prepare(args, tasks: list[str], device, skill_ck_path: Optional[str]):
                                   f"found {skill_ck['model_args']['obs_dim']}")
         mean, std = skill_model.obs_mean.cpu(), skill_model.obs_std.cpu()
     else:
-        all_obs = np.concatenate([data[t]["observations"].reshape(-1, data[t]["observations"].shape[-1]) for t in tasks])
-        mean, std = torch.as_tensor(all_obs.mean(0)), torch.as_tensor(all_obs.std(0)).clamp_min(1e-6)
+        mean, std, _ = pooled_stats(data)
     horizon = skill_model.H if skill_model is not None else 1
     seqs = {t: build_sequences(args.policy, data[t], skill_model, mean, std, args.return_scale, horizon) for t in tasks}
     return data, skill_model, skill_ck, seqs, mean, std, horizon
