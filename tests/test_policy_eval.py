@@ -1,0 +1,614 @@
+"""Stages 3 and 4 (train_policy.py, evaluate.py): the skill-based policy, its baselines and deployment.
+
+Unit tests check the focal loss (Eq. 9), the decision-point sequences (Sec. 3.2) and the deployment
+loop (Sec. 3.3, Figure 4) on hand-made numbers and tiny in-process models. The end-to-end tests run
+the four stages as a user runs them, `python <stage>.py ...` in subprocesses with tiny settings, the
+working directory a temporary folder (TensorBoard writes `runs/` there), and assert on what they wrote.
+
+The tiny scripted dataset and skill-model runs are built once per pytest session and shared with
+tests/test_skills.py (see `shared`).
+"""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+# The stage scripts set torch's thread count to the number of cores; on a machine that is busy with
+# another job, spinning OpenMP workers make tiny runs ~50x slower. Passive waiting changes no result.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+import collect_sac as cs
+import evaluate as ev
+import extract_skills as es
+import train_policy as tp
+
+REPO = Path(__file__).resolve().parents[1]
+TIMEOUT = 600  # seconds per subprocess: a hung run fails its test instead of the whole job
+TASKS = ["reach-v3", "push-v3"]
+EPISODES = 4
+OBS_DIM, ACT_DIM = cs.OBS_DIM, cs.ACT_DIM
+
+# keep these in sync with tests/test_skills.py (a shared build checks its recorded command)
+COLLECT_ARGS = ["--behavior", "scripted", "--tasks", "reach,push", "--episodes-per-task", str(EPISODES)]
+TINY = ["--tasks", "reach,push", "--n-layers", "1", "--d-model", "32", "--n-heads", "2", "--encoder-hidden", "32",
+        "--kmeans-init-step", "20", "--reseed-every", "20", "--warmup-steps", "10", "--batch-per-task", "8",
+        "--no-cuda"]
+SKILLS_A_ARGS = [*TINY, "--extract-iters", "60", "--enhance-iters", "40", "--log-every", "5"]
+SKILLS_SHORT_ARGS = [*TINY, "--extract-iters", "40", "--enhance-iters", "0", "--save-every", "20", "--log-every", "10"]
+H = 10  # the skill horizon of those runs
+M = 16
+
+pytestmark = pytest.mark.filterwarnings("ignore:Constant.s. may be too high")  # MetaWorld's scripted experts
+
+POLICY_TINY = ["--tasks", "reach,push", "--n-layers", "1", "--d-model", "32", "--n-heads", "2", "--context-len", "4",
+               "--prompt-len", "2", "--warmup-steps", "5", "--log-every", "10", "--no-cuda"]
+POLICY_ARGS = {
+    # the GO-Skill policy of the integration run, long enough to see its loss go down
+    "go-skill": [*POLICY_TINY, "--policy", "go-skill", "--iters", "150", "--batch-per-task", "8"],
+    "prompt-dt": [*POLICY_TINY, "--policy", "prompt-dt", "--iters", "20", "--batch-per-task", "4"],
+    "mtdt": [*POLICY_TINY, "--policy", "mtdt", "--iters", "20", "--batch-per-task", "4"],
+}
+POLICY_KEYS = {"format_version", "kind", "policy", "model_args", "model", "tasks", "prompts", "target_returns",
+               "return_scale", "obs_mean", "obs_std", "horizon", "benchmark_seed", "skill_set_id", "step"}
+
+
+# ----------------------------------------------------------------------------------------------
+# helpers (the subprocess helpers are duplicated in tests/test_skills.py)
+# ----------------------------------------------------------------------------------------------
+def run_stage(script: str, args, cwd: Path, check: bool = True) -> subprocess.CompletedProcess:
+    cwd.mkdir(parents=True, exist_ok=True)
+    proc = subprocess.run([sys.executable, str(REPO / f"{script}.py"), *map(str, args)], cwd=cwd,
+                          capture_output=True, text=True, timeout=TIMEOUT, stdin=subprocess.DEVNULL)
+    if check:
+        assert proc.returncode == 0, describe(proc)
+    return proc
+
+
+def describe(proc) -> str:
+    return (f"{Path(proc.args[1]).name} {' '.join(map(str, proc.args[2:]))} exited {proc.returncode}\n"
+            f"--- stdout ---\n{proc.stdout[-4000:]}\n--- stderr ---\n{proc.stderr[-4000:]}")
+
+
+def assert_one_error_line(proc, *words) -> str:
+    """The run failed with exactly one `error: ...` line on stderr (no traceback) naming `words`."""
+    assert proc.returncode != 0, describe(proc)
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert "Traceback" not in proc.stderr, describe(proc)
+    errors = [ln for ln in lines if ln.startswith("error:")]
+    assert len(errors) == 1 and lines[-1] == errors[0], describe(proc)
+    for w in words:
+        assert w in errors[0], f"{w!r} not in {errors[0]!r}"
+    return errors[0]
+
+
+def no_tmp_files(folder: Path) -> None:
+    if folder.exists():
+        leftovers = [p.name for p in folder.rglob("*") if ".tmp" in p.name]
+        assert not leftovers, f"half-written files left in {folder}: {leftovers}"
+
+
+def shared(tmp_path_factory, name: str, cmd: list, build) -> Path:
+    """`build(folder)` once per pytest session, whichever test file asks first; the other reuses it.
+
+    The folder records the command it was built with; a test file whose command differs fails
+    (the two files' constants drifted apart) instead of silently testing something else.
+    """
+    root = tmp_path_factory.getbasetemp() / "goskill_shared"
+    root.mkdir(exist_ok=True)
+    folder = root / name
+    with open(root / f"{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if (root / f"{name}.failed").exists():
+            pytest.fail(f"shared build {name!r} failed earlier:\n{(root / f'{name}.failed').read_text()}")
+        if (root / f"{name}.done").exists():
+            recorded = json.loads((root / f"{name}.done").read_text())
+            assert recorded == [str(c) for c in cmd], f"shared build {name!r}: built with {recorded}, wanted {cmd}"
+            return folder
+        shutil.rmtree(folder, ignore_errors=True)
+        folder.mkdir()
+        try:
+            build(folder)
+        except BaseException as e:
+            (root / f"{name}.failed").write_text(str(e)[-6000:])
+            raise
+        (root / f"{name}.done").write_text(json.dumps([str(c) for c in cmd]))
+    return folder
+
+
+def save_proc(folder: Path, proc) -> None:
+    (folder / "stdout.txt").write_text(proc.stdout)
+    (folder / "stderr.txt").write_text(proc.stderr)
+
+
+def tb_scalars(cwd: Path, tag: str) -> list[tuple[int, float]]:
+    """(step, value) of a TensorBoard scalar over every run under cwd/runs, sorted by step."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    out = []
+    for run in sorted((cwd / "runs").iterdir()):
+        ea = EventAccumulator(str(run), size_guidance={"scalars": 0})
+        ea.Reload()
+        if tag in ea.Tags()["scalars"]:
+            out += [(e.step, e.value) for e in ea.Scalars(tag)]
+    assert out, f"no TensorBoard scalar {tag!r} under {cwd / 'runs'}"
+    return sorted(out)
+
+
+# ----------------------------------------------------------------------------------------------
+# session fixtures: dataset -> skill model -> policies -> evaluation (each stage a subprocess)
+# ----------------------------------------------------------------------------------------------
+@pytest.fixture(scope="session")
+def dataset(tmp_path_factory) -> Path:
+    """Scripted reach + push, 4 episodes each (noise std 1 -> 0): `<folder>/data/<task>.npz`."""
+    def build(folder):
+        save_proc(folder, run_stage("collect_sac", [*COLLECT_ARGS, "--data-dir", folder / "data"], folder))
+    return shared(tmp_path_factory, "data", COLLECT_ARGS, build) / "data"
+
+
+def _skill_run(tmp_path_factory, dataset, name, args) -> SimpleNamespace:
+    def build(folder):
+        save_proc(folder, run_stage("extract_skills", [*args, "--data-dir", dataset, "--output-dir", folder / "out"],
+                                    folder))
+    folder = shared(tmp_path_factory, name, args, build)
+    return SimpleNamespace(cwd=folder, out=folder / "out", stdout=(folder / "stdout.txt").read_text())
+
+
+@pytest.fixture(scope="session")
+def skills_a(tmp_path_factory, dataset) -> SimpleNamespace:
+    """The tiny skill model: 60 extraction + 40 enhancement iterations."""
+    return _skill_run(tmp_path_factory, dataset, "skills_a", SKILLS_A_ARGS)
+
+
+@pytest.fixture(scope="session")
+def skills_short(tmp_path_factory, dataset) -> SimpleNamespace:
+    """A second skill set (40 extraction iterations, no enhancement): another skill_set_id."""
+    return _skill_run(tmp_path_factory, dataset, "skills_short", SKILLS_SHORT_ARGS)
+
+
+@pytest.fixture(scope="session")
+def policies(tmp_path_factory, dataset, skills_a):
+    """policies(kind) -> the folder of a tiny train_policy.py run (built on first use)."""
+    def get(kind: str) -> SimpleNamespace:
+        def build(folder):
+            extra = ["--skill-checkpoint", skills_a.out / "skills_extract.pt"] if kind == "go-skill" else []
+            save_proc(folder, run_stage("train_policy", [*POLICY_ARGS[kind], *extra, "--data-dir", dataset,
+                                                         "--output-dir", folder / "out"], folder))
+        folder = shared(tmp_path_factory, f"policy_{kind}", POLICY_ARGS[kind], build)
+        return SimpleNamespace(cwd=folder, out=folder / "out", path=folder / "out" / "policy.pt",
+                               stdout=(folder / "stdout.txt").read_text())
+    return get
+
+
+@pytest.fixture(scope="module")
+def evaluation(tmp_path_factory, skills_a, policies) -> SimpleNamespace:
+    """evaluate.py on the GO-Skill pair: 2 episodes per task, 2 envs per task."""
+    cwd = tmp_path_factory.mktemp("evaluate")
+    pol = policies("go-skill")
+    args = ["--skill-checkpoint", skills_a.out / "skills.pt", "--policy-checkpoint", pol.path,
+            "--episodes-per-task", "2", "--envs-per-task", "2", "--output-dir", cwd / "results", "--no-cuda"]
+    proc = run_stage("evaluate", args, cwd)
+    return SimpleNamespace(cwd=cwd, out=cwd / "results", proc=proc, skill=skills_a.out / "skills.pt", policy=pol.path)
+
+
+# ----------------------------------------------------------------------------------------------
+# tiny in-process models for the deployment tests
+# ----------------------------------------------------------------------------------------------
+class CountingPolicy:
+    """Wraps a SeqPolicy: records every call's inputs (what SeqAgent uses of a policy, nothing more)."""
+
+    def __init__(self, inner):
+        self.inner, self.calls = inner, []
+        self.cfg, self.K, self.output = inner.cfg, inner.K, inner.output
+
+    def __call__(self, hist, prompt):
+        self.calls.append((tuple(x.clone() for x in hist), tuple(x.clone() for x in prompt)))
+        return self.inner(hist, prompt)
+
+
+def tiny_agent_parts(kind: str = "go-skill", horizon: int = 4, seed: int = 0, multi_head: bool = False):
+    """(policy, policy-checkpoint dict, skill model or None) with random weights, eval mode."""
+    torch.manual_seed(seed)
+    n_tasks, K, K_star, D = len(TASKS), 3, 2, 8
+    mean, std = torch.randn(OBS_DIM), torch.rand(OBS_DIM) + 0.5
+    skill = None
+    if kind == "go-skill":
+        skill = es.SkillModel(OBS_DIM, ACT_DIM, horizon, 6, D, 1, 2, 16, 0.1, 16, False, False, False, multi_head)
+        with torch.no_grad():
+            skill.vq.codebook.normal_()
+        with torch.no_grad():
+            skill.obs_mean.copy_(mean), skill.obs_std.copy_(std)
+        skill.eval()
+        token_dim, out_dim, output, max_t = D, 6, "skill_index", (cs.EPISODE_LEN - horizon) // horizon + 1
+    else:
+        token_dim, out_dim, output, max_t = ACT_DIM, ACT_DIM, "action", cs.EPISODE_LEN
+    policy = tp.SeqPolicy(OBS_DIM, token_dim, out_dim, max_t, 1, 2, 16, 0.1, K, K_star, kind != "mtdt", output).eval()
+    prompts = {"rtg": torch.rand(n_tasks, K_star) * 3, "states": torch.randn(n_tasks, K_star, OBS_DIM),
+               "tokens": torch.randn(n_tasks, K_star, token_dim),
+               "timesteps": torch.arange(K_star).repeat(n_tasks, 1)}
+    pck = {"policy": kind, "horizon": horizon if kind == "go-skill" else 1, "return_scale": 100.0,
+           "obs_mean": mean, "obs_std": std, "tasks": list(TASKS), "prompts": prompts,
+           "target_returns": {t: 300.0 + 50 * i for i, t in enumerate(TASKS)}}
+    return policy, pck, skill
+
+
+def random_rollout(steps: int, n_env: int, seed: int = 3):
+    rng = np.random.default_rng(seed)
+    return rng.normal(size=(steps, n_env, OBS_DIM)), rng.uniform(0, 10, (steps, n_env))
+
+
+def fake_task_data(n_ep: int = 3, seed: int = 0) -> dict:
+    rng = np.random.default_rng(seed)
+    return {"observations": rng.normal(size=(n_ep, cs.EPISODE_LEN + 1, OBS_DIM)).astype(np.float32),
+            "actions": rng.uniform(-1, 1, (n_ep, cs.EPISODE_LEN, ACT_DIM)).astype(np.float32),
+            "rewards": rng.uniform(0, 10, (n_ep, cs.EPISODE_LEN)).astype(np.float32)}
+
+
+# ----------------------------------------------------------------------------------------------
+# 1. focal loss (Eq. 9), returns-to-go and decision-point sequences (Sec. 3.2)
+# ----------------------------------------------------------------------------------------------
+LOGITS = torch.tensor([[2.0, 0.5, -1.0], [0.1, 0.2, 0.3], [-0.5, 3.0, 0.0]])
+TARGET = torch.tensor([0, 2, 0])
+
+
+def test_focal_loss_gamma0_is_cross_entropy():
+    fl = tp.focal_loss(LOGITS, TARGET, 0.0)
+    assert torch.allclose(fl, F.cross_entropy(LOGITS, TARGET, reduction="none"), atol=1e-6)
+    # per element over any leading shape [B, L, M]
+    logits = torch.randn(2, 5, 7)
+    target = torch.randint(0, 7, (2, 5))
+    fl = tp.focal_loss(logits, target, 0.0)
+    assert fl.shape == (2, 5)
+    assert torch.allclose(fl, F.cross_entropy(logits.view(-1, 7), target.view(-1), reduction="none").view(2, 5),
+                          atol=1e-6)
+
+
+def test_focal_loss_gamma2_by_hand():
+    expected = []
+    for row, t in zip(LOGITS.tolist(), TARGET.tolist()):
+        p = math.exp(row[t]) / sum(math.exp(x) for x in row)  # softmax by hand
+        expected.append(-((1 - p) ** 2) * math.log(p))
+    fl = tp.focal_loss(LOGITS, TARGET, 2.0)
+    assert fl.tolist() == pytest.approx(expected, rel=1e-5)
+    # row 0: p = e^2 / (e^2 + e^0.5 + e^-1) = 7.389056 / 9.405656 = 0.785597, -log p = 0.241311,
+    # FL = (1 - 0.785597)^2 * 0.241311 = 0.045969 * 0.241311 = 0.011093
+    assert fl[0].item() == pytest.approx(0.011093, rel=1e-4)
+    # well-classified rows are down-weighted more than hard ones
+    ce = F.cross_entropy(LOGITS, TARGET, reduction="none")
+    assert (fl < ce).all() and (fl / ce)[0] < (fl / ce)[2]
+
+
+def test_returns_to_go_at_decision_points():
+    rewards = np.stack([np.arange(500, dtype=np.float32), np.ones(500, np.float32),
+                        np.where(np.arange(500) == 250, 7.0, 0.0).astype(np.float32)])
+    starts = np.arange(0, 500 - H + 1, H)  # 0, 10, ..., 490
+    rtg = tp.returns_to_go(rewards, starts)
+    assert rtg.shape == (3, 50)
+    for j, s in enumerate(starts):
+        assert rtg[0, j] == pytest.approx(499 * 500 / 2 - s * (s - 1) / 2)  # sum_{t=s}^{499} t
+        assert rtg[1, j] == 500 - s
+        assert rtg[2, j] == (7.0 if s <= 250 else 0.0)
+
+
+@pytest.mark.parametrize("horizon", [10, 7])
+def test_build_sequences_go_skill(horizon):
+    torch.manual_seed(0)
+    skill = es.SkillModel(OBS_DIM, ACT_DIM, horizon, 6, 8, 1, 2, 16, 0.0, 16, False, False, False, False)
+    with torch.no_grad():
+        skill.vq.codebook.normal_()
+    mean, std = torch.randn(OBS_DIM), torch.rand(OBS_DIM) + 0.5
+    with torch.no_grad():
+        skill.obs_mean.copy_(mean), skill.obs_std.copy_(std)
+    data = fake_task_data()
+    seq = tp.build_sequences("go-skill", data, skill, mean, std, 1000.0, horizon)
+    starts = np.arange(0, cs.EPISODE_LEN - horizon + 1, horizon)
+    n_dec = len(starts)
+    assert seq["timesteps"].tolist() == list(range(n_dec))
+    obs = torch.as_tensor(data["observations"])
+    assert torch.allclose(seq["states"], (obs[:, starts] - mean) / std, atol=1e-6)
+    idx, emb = es.label_skills(skill, obs, torch.as_tensor(data["actions"]), torch.as_tensor(starts))
+    assert seq["targets"].shape == (3, n_dec) and torch.equal(seq["targets"], idx)
+    assert torch.allclose(seq["tokens"], skill.vq.codebook.detach()[idx], atol=1e-6)
+    assert torch.allclose(seq["rtg"], torch.as_tensor(tp.returns_to_go(data["rewards"], starts)) / 1000.0)
+    assert torch.allclose(seq["returns"], torch.as_tensor(data["rewards"]).sum(1), rtol=1e-5)
+
+
+def test_build_sequences_dt_baselines_every_step():
+    data = fake_task_data()
+    mean, std = torch.zeros(OBS_DIM), torch.ones(OBS_DIM) * 2
+    seq = tp.build_sequences("prompt-dt", data, None, mean, std, 100.0, 1)
+    assert seq["timesteps"].tolist() == list(range(cs.EPISODE_LEN))
+    assert torch.equal(seq["tokens"], torch.as_tensor(data["actions"])) and torch.equal(seq["targets"], seq["tokens"])
+    assert torch.allclose(seq["states"], torch.as_tensor(data["observations"][:, :500]) / 2)
+    assert torch.allclose(seq["rtg"][:, 0] * 100, torch.as_tensor(data["rewards"]).sum(1), rtol=1e-5)
+
+
+# ----------------------------------------------------------------------------------------------
+# 2. deployment (Sec. 3.3): one policy call every H steps, reached goals against s_T
+# ----------------------------------------------------------------------------------------------
+def test_deployment_decides_every_H_steps_and_resets_the_reference():
+    Hd, N = 4, 2
+    policy, pck, skill = tiny_agent_parts("go-skill", Hd)
+    wrapped = CountingPolicy(policy)
+    agent = ev.SeqAgent(wrapped, pck, skill)
+    agent.reset(TASKS)
+    steps = 3 * Hd + 2
+    obs, rew = random_rollout(steps, N)
+    norm = lambda o: (torch.as_tensor(o, dtype=torch.float32) - pck["obs_mean"]) / pck["obs_std"]
+    actions = []
+    for t in range(steps):
+        a = agent.act(obs[t])
+        assert a.shape == (N, ACT_DIM) and np.abs(a).max() <= 1
+        actions.append(torch.as_tensor(a))
+        assert len(wrapped.calls) == t // Hd + 1 == agent.policy_calls, f"step {t}"
+        T = (t // Hd) * Hd
+        assert torch.allclose(agent.ctx_s[:, 0], norm(obs[T]), atol=1e-6), f"step {t}: reference is not s_{T}"
+        # the action is the decoder's on the window since T, as in training (Eq. 7): z_{T,h} = G(s_t - s_T)
+        h = t - T
+        window = torch.stack([norm(obs[T + i]) for i in range(h + 1)], 1)
+        acts = torch.stack([*actions[T:t], torch.zeros(N, ACT_DIM)], 1)
+        idx = agent.decisions[-1]
+        with torch.no_grad():
+            ref = skill.decode(skill.vq.codebook[idx], skill.goals(window), window, acts, idx)[:, h]
+        assert torch.allclose(torch.as_tensor(a), ref, atol=1e-5), f"step {t}"
+        agent.observe(rew[t])
+    assert agent.policy_calls == 4 and len(agent.decisions) == 4
+    scale = pck["return_scale"]
+    target = torch.tensor([pck["target_returns"][t] for t in TASKS])
+    for k, (hist, prompt) in enumerate(wrapped.calls):
+        rtg, states, tokens, timesteps = hist
+        n = min(k + 1, policy.K)
+        assert rtg.shape == (N, n) and states.shape == (N, n, OBS_DIM)
+        # the return-to-go drops by the rewards observed before this decision / return_scale
+        expected = target / scale - torch.as_tensor(rew[: k * Hd].sum(0), dtype=torch.float32) / scale
+        assert torch.allclose(rtg[:, -1], expected, atol=1e-5), f"decision {k}"
+        assert torch.allclose(states[:, -1], norm(obs[k * Hd]), atol=1e-6)
+        assert timesteps[0].tolist() == list(range(k + 1 - n, k + 1))
+        for j in range(n - 1):  # earlier decisions' tokens are the codebook rows of the chosen skills
+            d = k + 1 - n + j
+            assert torch.allclose(tokens[:, j], skill.vq.codebook[agent.decisions[d]], atol=1e-6)
+        assert torch.equal(prompt[1], pck["prompts"]["states"])  # each env gets its own task's prompt
+
+
+@pytest.mark.parametrize("kind", ["go-skill", "go-skill-multi-head", "prompt-dt", "mtdt"])
+def test_batched_agent_equals_one_env_at_a_time(kind):
+    policy, pck, skill = tiny_agent_parts(kind.removesuffix("-multi-head"), 4, multi_head=kind.endswith("head"))
+    env_tasks = ["reach-v3", "push-v3", "reach-v3"]
+    steps = 2 * 4 + 3
+    obs, rew = random_rollout(steps, len(env_tasks), seed=5)
+    batched = ev.SeqAgent(policy, pck, skill)
+    batched.reset(env_tasks)
+    singles = [ev.SeqAgent(policy, pck, skill) for _ in env_tasks]
+    for agent, t in zip(singles, env_tasks):
+        agent.reset([t])
+    diff_rows = False
+    for t in range(steps):
+        a_b = batched.act(obs[t])
+        a_s = np.concatenate([agent.act(obs[t][i:i + 1]) for i, agent in enumerate(singles)])
+        np.testing.assert_allclose(a_b, a_s, atol=1e-5, err_msg=f"step {t}")
+        diff_rows |= not np.allclose(a_b[0], a_b[1], atol=1e-4)
+        batched.observe(rew[t])
+        for i, agent in enumerate(singles):
+            agent.observe(rew[t][i:i + 1])
+    assert diff_rows  # the envs really got different actions (the comparison means something)
+    if skill is not None:
+        assert torch.equal(batched.skill_usage(), torch.cat([a.skill_usage() for a in singles]))
+
+
+# ----------------------------------------------------------------------------------------------
+# 3. the four stages end to end
+# ----------------------------------------------------------------------------------------------
+def test_integration_four_stages(dataset, skills_a, policies, evaluation):
+    assert sorted(p.name for p in dataset.glob("*.npz")) == ["push-v3.npz", "reach-v3.npz"]
+    assert (skills_a.out / "skills_extract.pt").exists() and (skills_a.out / "skills.pt").exists()
+    pol = policies("go-skill")
+    pck = torch.load(pol.path, weights_only=True)
+    assert POLICY_KEYS <= set(pck), POLICY_KEYS - set(pck)
+    sck = torch.load(skills_a.out / "skills_extract.pt", weights_only=True)
+    assert pck["policy"] == "go-skill" and pck["step"] == 150 and pck["tasks"] == TASKS
+    assert pck["skill_set_id"] == sck["skill_set_id"] and pck["horizon"] == H
+    assert pck["model_args"]["output"] == "skill_index" and pck["model_args"]["out_dim"] == M
+    assert torch.equal(pck["obs_mean"], sck["obs_mean"]) and torch.equal(pck["obs_std"], sck["obs_std"])
+    d = cs.load_datasets(str(dataset), TASKS)
+    for t in TASKS:  # the evaluation target return: the best episode's return
+        assert pck["target_returns"][t] == pytest.approx(float(d[t]["rewards"].sum(1).max()), rel=1e-5)
+    assert pck["prompts"]["states"].shape == (len(TASKS), 2, OBS_DIM)
+
+    res = json.loads((evaluation.out / "results.json").read_text())
+    for key in ("tasks", "mean_success_rate", "mean_return", "skill_checkpoint", "policy_checkpoint", "seed"):
+        assert key in res, key
+    assert sorted(res["tasks"]) == sorted(TASKS)
+    for t, v in res["tasks"].items():
+        assert {"success_rate", "mean_return", "episodes"} <= set(v)
+        assert v["episodes"] == 2 and 0 <= v["success_rate"] <= 1 and math.isfinite(v["mean_return"])
+    assert res["mean_success_rate"] == pytest.approx(np.mean([v["success_rate"] for v in res["tasks"].values()]))
+    assert res["mean_return"] == pytest.approx(np.mean([v["mean_return"] for v in res["tasks"].values()]))
+    assert res["skill_checkpoint"] == str(evaluation.skill) and res["policy_checkpoint"] == str(evaluation.policy)
+    assert res["seed"] == 1
+    md = (evaluation.out / "results.md").read_text()
+    assert all(t in md for t in TASKS) and "mean" in md
+    png = (evaluation.out / "skill_usage_eval.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"
+    usage = json.loads((evaluation.out / "skill_usage_eval.json").read_text())
+    n_dec = -(-cs.EPISODE_LEN // H)  # decisions per episode
+    assert np.array(usage["counts"]).shape == (len(TASKS), M)
+    assert np.array(usage["counts"]).sum(1).tolist() == [2 * n_dec] * len(TASKS)
+    no_tmp_files(evaluation.out)
+
+
+def test_policy_loss_goes_down(policies):
+    pol = policies("go-skill")
+    vals = [v for _, v in tb_scalars(pol.cwd, "losses/policy_loss")]
+    assert len(vals) >= 15
+    first, last = np.mean(vals[:4]), np.mean(vals[-4:])
+    assert last < 0.85 * first, f"policy loss did not go down: first {vals[:4]}, last {vals[-4:]}"
+    assert "iteration 150: loss" in pol.stdout
+
+
+def test_scripted_expert_scores_in_the_evaluation_loop():
+    tasks = ["reach-v3", "drawer-close-v3", "button-press-topdown-v3"]
+
+    class Recorder(ev.ScriptedAgent):  # remembers the first observation of each wave
+        first = None
+
+        def reset(self, env_tasks):
+            super().reset(env_tasks)
+            self.fresh = True
+
+        def act(self, obs):
+            if self.fresh:
+                Recorder.first, self.fresh = obs.copy(), False
+            return super().act(obs)
+
+    raw = ev.run_episodes(Recorder(), tasks, 3, 0, envs_per_task=3, seed=1, progress=False)
+    for t in tasks:
+        assert len(raw["tasks"][t]["success"]) == 3 and len(raw["tasks"][t]["returns"]) == 3
+        sr = np.mean(raw["tasks"][t]["success"])
+        assert sr >= 0.8, f"{t}: scripted expert success {sr}"
+        assert min(raw["tasks"][t]["returns"]) > 0
+    res = ev.summarize(raw["tasks"])
+    assert res["mean_success_rate"] >= 0.8
+    # episode e of a task runs on the task's goal e (the goal is the last 3 observation entries)
+    env, goals = cs.make_task_env("reach-v3", 0)
+    for e in range(3):
+        env.set_task(goals[e])
+        assert np.allclose(Recorder.first[e, -3:], env.reset()[0][-3:]), f"episode {e} is not on goal {e}"
+    assert not np.allclose(Recorder.first[0, -3:], Recorder.first[1, -3:])
+
+
+# ----------------------------------------------------------------------------------------------
+# 4. the policy variants
+# ----------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("kind", ["go-skill", "prompt-dt", "mtdt"])
+def test_policy_variant_trains_and_acts(kind, policies, skills_a):
+    pol = policies(kind)
+    pck = torch.load(pol.path, weights_only=True)
+    assert pck["policy"] == kind and pck["model_args"]["use_prompt"] == (kind != "mtdt")
+    assert pck["model_args"]["output"] == ("skill_index" if kind == "go-skill" else "action")
+    assert (pck["skill_set_id"] is None) == (kind != "go-skill")
+    agent, pck2 = ev.load_agent(str(skills_a.out / "skills.pt"), str(pol.path), "cpu")
+    assert (agent.skill is None) == (kind != "go-skill") and agent.H == (H if kind == "go-skill" else 1)
+    raw = ev.run_episodes(agent, ["reach-v3"], 1, pck2["benchmark_seed"], envs_per_task=1, progress=False)
+    r = raw["tasks"]["reach-v3"]
+    assert len(r["success"]) == 1 and math.isfinite(r["returns"][0]) and r["returns"][0] > 0
+    assert agent.policy_calls == (cs.EPISODE_LEN // H if kind == "go-skill" else cs.EPISODE_LEN)
+    if kind == "go-skill":
+        usage = r["usage"][0]
+        assert usage.shape == (cs.EPISODE_LEN // H,) and usage.min() >= 0 and usage.max() < M
+
+
+def test_mtdt_sees_no_prompt(policies):
+    outs = {}
+    for kind in ("mtdt", "prompt-dt"):
+        policy, pck = tp.load_policy(str(policies(kind).path))
+        assert policy.use_prompt == (kind == "prompt-dt")
+        g = torch.Generator().manual_seed(0)
+        K = policy.K
+        hist = (torch.rand(2, K, generator=g), torch.randn(2, K, OBS_DIM, generator=g),
+                torch.rand(2, K, ACT_DIM, generator=g) * 2 - 1, torch.arange(K).repeat(2, 1))
+        p = pck["prompts"]
+        prompt = (p["rtg"], p["states"], p["tokens"], p["timesteps"])
+        other = (p["rtg"] + 1.0, p["states"] + torch.randn(p["states"].shape, generator=g), -p["tokens"],
+                 p["timesteps"] + 3)
+        with torch.no_grad():
+            outs[kind] = (policy(hist, prompt), policy(hist, other))
+    assert torch.equal(*outs["mtdt"]), "MTDT's output depends on the prompt"
+    assert not torch.allclose(*outs["prompt-dt"], atol=1e-5)  # Prompt-DT's does (the check can fail)
+
+    # the deployed MTDT agent acts the same with altered prompts
+    policy, pck = tp.load_policy(str(policies("mtdt").path))
+    pck_other = {**pck, "prompts": {k: v + 1 for k, v in pck["prompts"].items()}}
+    env, goals = cs.make_task_env("reach-v3", 0)
+    env.set_task(goals[0])
+    obs = env.reset()[0][None]
+    a, b = ev.SeqAgent(policy, pck), ev.SeqAgent(policy, pck_other)
+    a.reset(["reach-v3"]), b.reset(["reach-v3"])
+    for _ in range(20):
+        act = a.act(obs)
+        assert np.array_equal(act, b.act(obs))
+        obs, r, *_ = env.step(act[0])
+        obs = obs[None]
+        a.observe(np.array([r])), b.observe(np.array([r]))
+
+
+# ----------------------------------------------------------------------------------------------
+# 5. bad input to evaluate.py: one line, nothing written
+# ----------------------------------------------------------------------------------------------
+def _evaluate_fails(cwd: Path, skill, policy, *extra) -> subprocess.CompletedProcess:
+    out = cwd / "results"
+    proc = run_stage("evaluate", ["--skill-checkpoint", skill, "--policy-checkpoint", policy, "--episodes-per-task",
+                                  "1", "--envs-per-task", "1", "--output-dir", out, "--no-cuda", *extra], cwd, check=False)
+    assert not (out / "results.json").exists()
+    no_tmp_files(out)
+    return proc
+
+
+def test_evaluate_with_another_skill_set_is_one_error_line(tmp_path, skills_short, policies):
+    pol = policies("go-skill")
+    proc = _evaluate_fails(tmp_path, skills_short.out / "skills.pt", pol.path)
+    assert_one_error_line(proc, "skill_set_id", str(pol.path))
+
+
+def test_evaluate_task_without_prompt_is_one_error_line(tmp_path, skills_a, policies):
+    proc = _evaluate_fails(tmp_path, skills_a.out / "skills.pt", policies("go-skill").path, "--tasks", "drawer-close")
+    assert_one_error_line(proc, "drawer-close-v3", "prompt")
+
+
+@pytest.mark.parametrize("missing", ["policy", "skill"])
+def test_evaluate_missing_checkpoint_is_one_error_line(tmp_path, skills_a, policies, missing):
+    skill, policy = skills_a.out / "skills.pt", policies("go-skill").path
+    if missing == "policy":
+        policy = tmp_path / "nope" / "policy.pt"
+    else:
+        skill = tmp_path / "nope" / "skills.pt"
+    proc = _evaluate_fails(tmp_path, skill, policy)
+    assert_one_error_line(proc, str(tmp_path / "nope"), "not found")
+
+
+# ----------------------------------------------------------------------------------------------
+# 6. --aggregate: mean and std over seeds
+# ----------------------------------------------------------------------------------------------
+def test_aggregate_mean_and_std_by_hand(tmp_path):
+    import tyro
+
+    a = {"tasks": {"reach-v3": {"success_rate": 1.0, "mean_return": 4000.0, "episodes": 50},
+                   "push-v3": {"success_rate": 0.5, "mean_return": 1000.0, "episodes": 50}},
+         "mean_success_rate": 0.75, "mean_return": 2500.0}
+    b = {"tasks": {"reach-v3": {"success_rate": 0.8, "mean_return": 3000.0, "episodes": 50},
+                   "push-v3": {"success_rate": 0.1, "mean_return": 600.0, "episodes": 50}},
+         "mean_success_rate": 0.45, "mean_return": 1800.0}
+    for name, r in (("a.json", a), ("b.json", b)):
+        (tmp_path / name).write_text(json.dumps(r))
+    out = tmp_path / "agg"
+    ev.main(tyro.cli(ev.Args, args=["--aggregate", str(tmp_path / "a.json"), str(tmp_path / "b.json"),
+                                    "--output-dir", str(out)]))
+    res = json.loads((out / "results.json").read_text())
+    # two seeds: mean = (x1 + x2) / 2, std = |x1 - x2| / 2 (numpy's population std, as the code documents)
+    want = {"reach-v3": (0.9, 0.1, 3500.0, 500.0), "push-v3": (0.3, 0.2, 800.0, 200.0)}
+    for t, (sr, sr_std, ret, ret_std) in want.items():
+        v = res["tasks"][t]
+        assert v["success_rate"] == pytest.approx(sr) and v["success_rate_std"] == pytest.approx(sr_std)
+        assert v["mean_return"] == pytest.approx(ret) and v["mean_return_std"] == pytest.approx(ret_std)
+        assert v["episodes"] == 100
+    assert res["mean_success_rate"] == pytest.approx(0.6) and res["mean_success_rate_std"] == pytest.approx(0.15)
+    assert res["mean_return"] == pytest.approx(2150.0) and res["mean_return_std"] == pytest.approx(350.0)
+    md = (out / "results.md").read_text()
+    assert "0.900 ± 0.100" in md and "0.600 ± 0.150" in md
+    no_tmp_files(out)
+    # a file that is not a results.json: one GoSkillError line
+    (tmp_path / "bad.json").write_text(json.dumps({"tasks": {}}))
+    with pytest.raises(cs.GoSkillError, match="mean_success_rate") as e:
+        ev.aggregate([str(tmp_path / "a.json"), str(tmp_path / "bad.json")])
+    assert "\n" not in str(e.value)

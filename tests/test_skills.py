@@ -1,0 +1,690 @@
+"""Stage 2 (extract_skills.py): goal encoder, VQ codebook, causal skill decoder, extraction + enhancement.
+
+Unit tests import the model pieces and check them against the paper (Sec. 3.1, Eq. 3-7, Algorithm 1)
+on hand-made numbers. The end-to-end tests run `python extract_skills.py ...` in a subprocess with
+tiny settings, the data and outputs in temporary folders and the working directory set to a
+temporary folder (TensorBoard writes `runs/` there); they assert on what the runs wrote.
+
+The tiny scripted dataset and the tiny skill-model runs are built once per pytest session and
+shared with tests/test_policy_eval.py (see `shared`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+# The stage scripts set torch's thread count to the number of cores; on a machine that is busy with
+# another job, spinning OpenMP workers make tiny runs ~50x slower. Passive waiting changes no result.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+import collect_sac as cs
+import extract_skills as es
+
+REPO = Path(__file__).resolve().parents[1]
+TIMEOUT = 600  # seconds per subprocess: a hung run fails its test instead of the whole job
+TASKS = ["reach-v3", "push-v3"]
+EPISODES = 4
+OBS_DIM, ACT_DIM = cs.OBS_DIM, cs.ACT_DIM
+
+# keep these in sync with tests/test_policy_eval.py (a shared build checks its recorded command)
+COLLECT_ARGS = ["--behavior", "scripted", "--tasks", "reach,push", "--episodes-per-task", str(EPISODES)]
+TINY = ["--tasks", "reach,push", "--n-layers", "1", "--d-model", "32", "--n-heads", "2", "--encoder-hidden", "32",
+        "--kmeans-init-step", "20", "--reseed-every", "20", "--warmup-steps", "10", "--batch-per-task", "8",
+        "--no-cuda"]
+SKILLS_A_ARGS = [*TINY, "--extract-iters", "60", "--enhance-iters", "40", "--log-every", "5"]
+SKILLS_SHORT_ARGS = [*TINY, "--extract-iters", "40", "--enhance-iters", "0", "--save-every", "20", "--log-every", "10"]
+H_DEFAULT, M_DEFAULT = 10, 16
+CKPT_KEYS = {"model_args", "model", "obs_mean", "obs_std", "tasks", "benchmark_seed", "optimizer", "step",
+             "skill_set_id"}
+
+
+# ----------------------------------------------------------------------------------------------
+# helpers (the subprocess helpers are duplicated in tests/test_policy_eval.py)
+# ----------------------------------------------------------------------------------------------
+def run_stage(script: str, args, cwd: Path, check: bool = True) -> subprocess.CompletedProcess:
+    cwd.mkdir(parents=True, exist_ok=True)
+    proc = subprocess.run([sys.executable, str(REPO / f"{script}.py"), *map(str, args)], cwd=cwd,
+                          capture_output=True, text=True, timeout=TIMEOUT, stdin=subprocess.DEVNULL)
+    if check:
+        assert proc.returncode == 0, describe(proc)
+    return proc
+
+
+def describe(proc) -> str:
+    return (f"{Path(proc.args[1]).name} {' '.join(map(str, proc.args[2:]))} exited {proc.returncode}\n"
+            f"--- stdout ---\n{proc.stdout[-4000:]}\n--- stderr ---\n{proc.stderr[-4000:]}")
+
+
+def assert_one_error_line(proc, *words) -> str:
+    """The run failed with exactly one `error: ...` line on stderr (no traceback) naming `words`."""
+    assert proc.returncode != 0, describe(proc)
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert "Traceback" not in proc.stderr, describe(proc)
+    errors = [ln for ln in lines if ln.startswith("error:")]
+    assert len(errors) == 1 and lines[-1] == errors[0], describe(proc)
+    for w in words:
+        assert w in errors[0], f"{w!r} not in {errors[0]!r}"
+    return errors[0]
+
+
+def with_flag(args: list, flag: str, value: str) -> list:
+    """`args` with the value of `flag` replaced."""
+    i = args.index(flag)
+    return [*args[:i + 1], value, *args[i + 2:]]
+
+
+def no_tmp_files(folder: Path) -> None:
+    if folder.exists():
+        leftovers = [p.name for p in folder.rglob("*") if ".tmp" in p.name]
+        assert not leftovers, f"half-written files left in {folder}: {leftovers}"
+
+
+def shared(tmp_path_factory, name: str, cmd: list, build) -> Path:
+    """`build(folder)` once per pytest session, whichever test file asks first; the other reuses it.
+
+    The folder records the command it was built with; a test file whose command differs fails
+    (the two files' constants drifted apart) instead of silently testing something else.
+    """
+    root = tmp_path_factory.getbasetemp() / "goskill_shared"
+    root.mkdir(exist_ok=True)
+    folder = root / name
+    with open(root / f"{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if (root / f"{name}.failed").exists():
+            pytest.fail(f"shared build {name!r} failed earlier:\n{(root / f'{name}.failed').read_text()}")
+        if (root / f"{name}.done").exists():
+            recorded = json.loads((root / f"{name}.done").read_text())
+            assert recorded == [str(c) for c in cmd], f"shared build {name!r}: built with {recorded}, wanted {cmd}"
+            return folder
+        shutil.rmtree(folder, ignore_errors=True)
+        folder.mkdir()
+        try:
+            build(folder)
+        except BaseException as e:
+            (root / f"{name}.failed").write_text(str(e)[-6000:])
+            raise
+        (root / f"{name}.done").write_text(json.dumps([str(c) for c in cmd]))
+    return folder
+
+
+def save_proc(folder: Path, proc) -> None:
+    (folder / "stdout.txt").write_text(proc.stdout)
+    (folder / "stderr.txt").write_text(proc.stderr)
+
+
+def tb_scalars(cwd: Path, tag: str) -> list[tuple[int, float]]:
+    """(step, value) of a TensorBoard scalar over every run under cwd/runs, sorted by step."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    out = []
+    for run in sorted((cwd / "runs").iterdir()):
+        ea = EventAccumulator(str(run), size_guidance={"scalars": 0})
+        ea.Reload()
+        if tag in ea.Tags()["scalars"]:
+            out += [(e.step, e.value) for e in ea.Scalars(tag)]
+    assert out, f"no TensorBoard scalar {tag!r} under {cwd / 'runs'}"
+    return sorted(out)
+
+
+def tiny_model(seed: int = 0, **kw) -> es.SkillModel:
+    cfg = dict(obs_dim=OBS_DIM, act_dim=ACT_DIM, horizon=6, n_skills=8, skill_dim=16, n_layers=2, n_heads=2,
+               d_model=32, dropout=0.1, encoder_hidden=32, no_reached_goal=False, continuous_skills=False,
+               action_encoder=False, multi_head=False)
+    cfg.update(kw)
+    torch.manual_seed(seed)
+    model = es.SkillModel(**cfg)
+    with torch.no_grad():
+        model.vq.codebook.normal_()  # spread-out codes, so windows pick different ones
+    return model
+
+
+def random_windows(model: es.SkillModel, B: int = 8, seed: int = 1):
+    g = torch.Generator().manual_seed(seed)
+    obs = torch.randn(B, model.H + 1, OBS_DIM, generator=g)
+    act = torch.rand(B, model.H, ACT_DIM, generator=g) * 2 - 1
+    return obs, act
+
+
+# ----------------------------------------------------------------------------------------------
+# session fixtures: the tiny dataset and the tiny skill-model runs
+# ----------------------------------------------------------------------------------------------
+@pytest.fixture(scope="session")
+def dataset(tmp_path_factory) -> Path:
+    """Scripted reach + push, 4 episodes each (noise std 1 -> 0): `<folder>/data/<task>.npz`."""
+    def build(folder):
+        save_proc(folder, run_stage("collect_sac", [*COLLECT_ARGS, "--data-dir", folder / "data"], folder))
+    return shared(tmp_path_factory, "data", COLLECT_ARGS, build) / "data"
+
+
+@pytest.fixture(scope="session")
+def skills_a(tmp_path_factory, dataset) -> SimpleNamespace:
+    """The tiny skill model: 60 extraction + 40 enhancement iterations; outputs in `<folder>/out`."""
+    def build(folder):
+        save_proc(folder, run_stage("extract_skills", [*SKILLS_A_ARGS, "--data-dir", dataset,
+                                                       "--output-dir", folder / "out"], folder))
+    folder = shared(tmp_path_factory, "skills_a", SKILLS_A_ARGS, build)
+    return SimpleNamespace(cwd=folder, out=folder / "out", stdout=(folder / "stdout.txt").read_text())
+
+
+@pytest.fixture(scope="session")
+def skills_short(tmp_path_factory, dataset) -> SimpleNamespace:
+    """Another skill set: 40 extraction iterations, no enhancement, `skills_last.pt` every 20."""
+    def build(folder):
+        save_proc(folder, run_stage("extract_skills", [*SKILLS_SHORT_ARGS, "--data-dir", dataset,
+                                                       "--output-dir", folder / "out"], folder))
+    folder = shared(tmp_path_factory, "skills_short", SKILLS_SHORT_ARGS, build)
+    return SimpleNamespace(cwd=folder, out=folder / "out", stdout=(folder / "stdout.txt").read_text())
+
+
+# ----------------------------------------------------------------------------------------------
+# 1. vector quantisation (Eq. 3, 5) and its straight-through gradient
+# ----------------------------------------------------------------------------------------------
+def hand_vq():
+    vq = es.VectorQuantizer(3, 2)
+    with torch.no_grad():
+        vq.codebook.copy_(torch.tensor([[0.0, 0.0], [1.0, 1.0], [-2.0, 0.0]]))
+    z = torch.tensor([[0.2, 0.1], [0.9, 1.3], [-1.5, 0.2]], requires_grad=True)
+    return vq, z
+
+
+def test_vq_nearest_code_by_l2():
+    vq = es.VectorQuantizer(3, 2)
+    with torch.no_grad():
+        vq.codebook.copy_(torch.tensor([[0.0, 0.0], [3.0, 0.0], [0.0, 5.0]]))
+    # (1, 0) is nearest to code 0 by L2 although its dot product with code 1 is the largest;
+    # (1.6, 0) is 1.4 from code 1 and 1.6 from code 0
+    z = torch.tensor([[1.0, 0.0], [2.9, 0.5], [0.1, 4.0], [1.6, 0.0], [-3.0, -3.0], [0.2, 2.6]])
+    assert vq.nearest(z).tolist() == [0, 1, 2, 1, 0, 2]
+    assert vq.nearest(z.view(2, 3, 2)).tolist() == [[0, 1, 2], [1, 0, 2]]  # any leading shape
+    z_q, idx, _ = vq(z, 0.25)
+    assert idx.tolist() == [0, 1, 2, 1, 0, 2]
+    assert torch.allclose(z_q, vq.codebook[idx], atol=1e-6)
+
+
+def test_vq_loss_is_eq3_on_hand_example():
+    vq, z = hand_vq()
+    alpha = 0.25
+    z_q, idx, loss = vq(z, alpha)
+    assert idx.tolist() == [0, 1, 2]
+    # squared distances to the chosen codes, by hand: 0.2^2+0.1^2, 0.1^2+0.3^2, 0.5^2+0.2^2
+    sq = [0.05, 0.10, 0.29]
+    expected = (1 + alpha) * sum(sq) / 3  # ||sg[z]-e||^2 + alpha ||z-sg[e]||^2, mean over the batch
+    assert loss.item() == pytest.approx(expected, rel=1e-5)
+    assert loss.item() == pytest.approx(0.18333333, rel=1e-5)
+
+
+def test_vq_loss_terms_reach_only_their_side():
+    """Codebook term -> codebook only; commitment term (alpha) -> z only."""
+    grads = {}
+    for alpha in (0.0, 0.25):
+        vq, z = hand_vq()
+        _, idx, loss = vq(z, alpha)
+        loss.backward()
+        grads[alpha] = (z.grad.clone(), vq.codebook.grad.clone())
+    e = torch.tensor([[0.0, 0.0], [1.0, 1.0], [-2.0, 0.0]])
+    zv = torch.tensor([[0.2, 0.1], [0.9, 1.3], [-1.5, 0.2]])
+    # alpha = 0: only the codebook term is left, and z gets nothing from it
+    assert torch.count_nonzero(grads[0.0][0]) == 0
+    # d/de_j of 1/B sum_i ||z_i - e_j||^2 = 2 (e_j - z_i) / B for the rows that chose j, whatever alpha
+    assert torch.allclose(grads[0.0][1], 2 * (e - zv) / 3, atol=1e-6)
+    assert torch.allclose(grads[0.25][1], grads[0.0][1], atol=1e-7)
+    # the commitment term's gradient on z: alpha * 2 (z - e) / B
+    assert torch.allclose(grads[0.25][0], 0.25 * 2 * (zv - e) / 3, atol=1e-6)
+
+
+def test_vq_straight_through_gradient_reaches_z():
+    vq, z = hand_vq()
+    alpha = 0.25
+    z_q, idx, loss = vq(z, alpha)
+    assert torch.allclose(z_q, vq.codebook[idx].detach(), atol=1e-6)  # forward value: the chosen code
+    w = torch.tensor([[1.0, -2.0], [0.5, 3.0], [-1.0, 0.25]])
+    ((w * z_q).sum() + loss).backward()
+    commit = alpha * 2 * (z.detach() - vq.codebook[idx].detach()) / 3
+    assert torch.count_nonzero(z.grad) > 0
+    assert torch.allclose(z.grad, w + commit, atol=1e-6)  # d(w.z_q)/dz = w (straight-through) + commitment
+    # the codebook receives only the codebook term (2 (e - z) / B), nothing through z_q
+    assert torch.allclose(vq.codebook.grad, 2 * (vq.codebook[idx].detach() - z.detach()) / 3, atol=1e-6)
+
+
+def test_vq_unused_codes_get_no_gradient():
+    vq, z = hand_vq()
+    with torch.no_grad():
+        vq.codebook[2] = torch.tensor([50.0, 50.0])  # now nobody picks code 2
+    _, idx, loss = vq(z, 0.25)
+    assert 2 not in idx.tolist()
+    loss.backward()
+    assert torch.count_nonzero(vq.codebook.grad[2]) == 0 and torch.count_nonzero(vq.codebook.grad[:2]) > 0
+
+
+# ----------------------------------------------------------------------------------------------
+# 2. goals (Eq. 4, 6) and the causal decoder (Eq. 7)
+# ----------------------------------------------------------------------------------------------
+def test_goals_are_against_the_window_start():
+    model = tiny_model().eval()
+    obs, act = random_windows(model)
+    with torch.no_grad():
+        g = model.goals(obs)
+        assert g.shape == (obs.shape[0], model.H + 1, 16)
+        # z_{t,0} = G(0)
+        assert torch.allclose(g[:, 0], model.goal_encoder(torch.zeros(obs.shape[0], OBS_DIM)), atol=1e-6)
+        for h in range(model.H + 1):  # z_{t,h} = G(s_{t+h} - s_t)
+            assert torch.allclose(g[:, h], model.goal_encoder(obs[:, h] - obs[:, 0]), atol=1e-6)
+        # the quantised vector is z_{t,H} = G(s_{t+H} - s_t) (Eq. 4)
+        assert torch.allclose(model.skill_input(obs, act), model.goal_encoder(obs[:, -1] - obs[:, 0]), atol=1e-6)
+        # forward = decoder(nearest code of z_{t,H}, reached goals z_{t,0..H-1}, s_{t..t+H-1}, a_{t..t+H-1})
+        pred, idx, _, z = model(obs, act, 0.25)
+        assert torch.equal(idx, model.vq.nearest(z))
+        ref = model.decode(model.vq.codebook[idx], model.goals(obs[:, :-1]), obs[:, :-1], act, idx)
+        assert torch.allclose(pred, ref, atol=1e-6)
+        assert pred.shape == act.shape and pred.abs().max() <= 1
+
+
+@pytest.mark.parametrize("kw", [{}, {"no_reached_goal": True}, {"multi_head": True}],
+                         ids=["default", "no-reached-goal", "multi-head"])
+def test_decoder_is_causal(kw):
+    model = tiny_model(**kw).eval()
+    obs, act = random_windows(model)
+    H = model.H
+    with torch.no_grad():
+        pred, idx, _, _ = model(obs, act, 0.25)
+        for h in range(H):
+            # a_{t+h}: the prediction of a_{t+h} and earlier must not see it; later ones do
+            a2 = act.clone()
+            a2[:, h] += 0.7
+            p2, idx2, _, _ = model(obs, a2, 0.25)
+            assert torch.equal(idx2, idx)
+            assert torch.allclose(p2[:, : h + 1], pred[:, : h + 1], atol=1e-6), f"a_(t+{h}) leaks into step <= {h}"
+            if h + 1 < H:
+                assert not torch.allclose(p2[:, h + 1:], pred[:, h + 1:], atol=1e-4)
+            if h + 1 < H:  # s_{t+h+1} (s_{t+H} would change the skill itself)
+                o2 = obs.clone()
+                o2[:, h + 1] += 0.7
+                p3, idx3, _, _ = model(o2, act, 0.25)
+                assert torch.equal(idx3, idx)
+                assert torch.allclose(p3[:, : h + 1], pred[:, : h + 1], atol=1e-6), f"s_(t+{h + 1}) leaks into step <= {h}"
+                assert not torch.allclose(p3[:, h + 1], pred[:, h + 1], atol=1e-4)
+            # s_{t+h} itself changes the prediction at step h
+            o3 = obs.clone()
+            o3[:, h] += 0.7
+            p4 = model.decode(model.vq.codebook[idx], model.goals(o3[:, :-1]) if model.use_rg else None,
+                              o3[:, :-1], act, idx)
+            assert not torch.allclose(p4[:, h], pred[:, h], atol=1e-4), f"s_(t+{h}) not used at step {h}"
+
+
+def test_decoder_multi_head_uses_the_head_of_the_skill():
+    model = tiny_model(multi_head=True).eval()
+    obs, act = random_windows(model, B=4)
+    skill = model.vq.codebook[:4].detach()
+    reached = model.goals(obs[:, :-1])
+    with torch.no_grad():
+        outs = [model.decode(skill, reached, obs[:, :-1], act, torch.full((4,), j)) for j in range(model.M)]
+        x_all = model.action_head.weight.shape[0]
+        assert x_all == model.M * ACT_DIM
+        assert not torch.allclose(outs[0], outs[1], atol=1e-4)  # another code, another head
+        # mixed indices = the rows of the per-code results
+        mixed = model.decode(skill, reached, obs[:, :-1], act, torch.tensor([3, 0, 5, 3]))
+        for b, j in enumerate([3, 0, 5, 3]):
+            assert torch.allclose(mixed[b], outs[j][b], atol=1e-6)
+
+
+# ----------------------------------------------------------------------------------------------
+# 3. ablations: every flag builds and trains
+# ----------------------------------------------------------------------------------------------
+ABLATIONS = {
+    "default": {},
+    "no-reached-goal": {"no_reached_goal": True},
+    "continuous-skills": {"continuous_skills": True},
+    "action-encoder": {"action_encoder": True, "no_reached_goal": True},
+    "multi-head": {"multi_head": True},
+    "horizon-3-skills-4-dim-8": {"horizon": 3, "n_skills": 4, "skill_dim": 8},
+    "horizon-25": {"horizon": 25},
+}
+
+
+@pytest.mark.parametrize("name", list(ABLATIONS))
+def test_ablation_model_trains_one_step(name):
+    kw = ABLATIONS[name]
+    model = tiny_model(**kw).train()
+    H, D = model.H, model.cfg["skill_dim"]
+    obs, act = random_windows(model, B=12)
+    assert model.tokens_per_step == (2 if kw.get("no_reached_goal") else 3)
+    before = {k: v.detach().clone() for k, v in model.named_parameters()}
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-2)
+    pred, idx, vq_loss, z = model(obs, act, 0.25)
+    assert pred.shape == (12, H, ACT_DIM) and z.shape == (12, D) and idx.shape == (12,)
+    if kw.get("continuous_skills"):
+        assert (idx == -1).all() and vq_loss.item() == 0
+    else:
+        assert ((0 <= idx) & (idx < model.M)).all() and vq_loss.item() > 0
+    loss = es.action_mse(pred, act).mean() + vq_loss
+    assert torch.isfinite(loss)
+    opt.zero_grad()
+    loss.backward()
+    opt.step()
+    changed = {k for k, v in model.named_parameters() if not torch.equal(v, before[k])}
+    prefixes = lambda names, p: any(n.startswith(p) for n in names)
+    assert prefixes(changed, "decoder.") and prefixes(changed, "action_head")
+    if kw.get("action_encoder"):  # skill from the actions: the goal encoder is unused
+        assert prefixes(changed, "action_encoder.") and not prefixes(changed, "goal_encoder.")
+    else:
+        assert prefixes(changed, "goal_encoder.") and model.action_encoder is None
+    assert ("vq.codebook" in changed) == (not kw.get("continuous_skills"))
+    assert prefixes(changed, "embed_goal") == (not kw.get("no_reached_goal"))
+
+
+def test_action_encoder_skill_comes_from_the_actions():
+    model = tiny_model(action_encoder=True, no_reached_goal=True).eval()
+    obs, act = random_windows(model)
+    with torch.no_grad():
+        z = model.skill_input(obs, act)
+        assert torch.allclose(model.skill_input(obs + 1.0, act), z)  # states do not matter
+        assert not torch.allclose(model.skill_input(obs, act.flip(1)), z, atol=1e-4)
+
+
+def test_check_args_rejects_bad_combinations():
+    with pytest.raises(cs.GoSkillError, match="--no-reached-goal"):
+        es.check_args(es.Args(action_encoder=True))
+    with pytest.raises(cs.GoSkillError, match="continuous"):
+        es.check_args(es.Args(multi_head=True, continuous_skills=True))
+    with pytest.raises(cs.GoSkillError, match="n-heads"):
+        es.check_args(es.Args(d_model=30, n_heads=4))
+    es.check_args(es.Args(action_encoder=True, no_reached_goal=True))
+
+
+def fake_episode_data(H: int, n_ep: int = 3, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    data = {t: {"observations": rng.normal(size=(n_ep, cs.EPISODE_LEN + 1, OBS_DIM)).astype(np.float32),
+                "actions": rng.uniform(-1, 1, (n_ep, cs.EPISODE_LEN, ACT_DIM)).astype(np.float32)} for t in TASKS}
+    return es.EpisodeData(data, TASKS, torch.zeros(OBS_DIM), torch.ones(OBS_DIM), torch.device("cpu"))
+
+
+@pytest.mark.parametrize("no_resampling", [False, True])
+def test_no_resampling_flag_and_frozen_encoder_in_enhancement(no_resampling, monkeypatch):
+    model = tiny_model().train()
+    data = fake_episode_data(model.H)
+    starts = torch.arange(0, cs.EPISODE_LEN - model.H + 1)
+    labels, _ = es.label_skills(model, data.obs, data.act, starts, normalized=True)
+    model.train()
+    index = es.build_skill_index(labels, starts)
+    calls = []
+    orig = es.sample_uniform_per_class
+    monkeypatch.setattr(es, "sample_uniform_per_class", lambda *a, **k: calls.append(1) or orig(*a, **k))
+    params = es.freeze_encoder_and_codebook(model)
+    frozen = {k: v.detach().clone() for k, v in model.named_parameters()
+              if k.startswith(("goal_encoder.", "vq."))}
+    trained = {k: v.detach().clone() for k, v in model.named_parameters() if k.startswith("decoder.")}
+    opt = torch.optim.AdamW(params, lr=1e-2)
+    args = SimpleNamespace(no_resampling=no_resampling, vq_alpha=0.25, grad_clip=1.0)
+    mse = es.enhancement_step(model, opt, params, data, index, 16, args, torch.Generator().manual_seed(0),
+                              contextlib.nullcontext())
+    assert torch.isfinite(mse)
+    assert len(calls) == (0 if no_resampling else 1)
+    p = dict(model.named_parameters())
+    assert all(torch.equal(p[k], v) for k, v in frozen.items()), "enhancement moved the goal encoder / codebook"
+    assert any(not torch.equal(p[k], v) for k, v in trained.items()), "enhancement did not train the decoder"
+
+
+def test_action_encoder_needs_no_reached_goal_one_error_line(tmp_path):
+    proc = run_stage("extract_skills", [*TINY, "--action-encoder", "--data-dir", tmp_path / "nodata",
+                                        "--output-dir", tmp_path / "out"], tmp_path / "cwd", check=False)
+    assert_one_error_line(proc, "--action-encoder", "--no-reached-goal")
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("flags", [["--action-encoder", "--no-reached-goal"], ["--continuous-skills"]],
+                         ids=["action-encoder", "continuous-skills"])
+def test_ablation_end_to_end(flags, dataset, tmp_path):
+    out = tmp_path / "out"
+    proc = run_stage("extract_skills", [*TINY, *flags, "--extract-iters", "30", "--enhance-iters", "20",
+                                        "--log-every", "10", "--data-dir", dataset, "--output-dir", out],
+                     tmp_path, check=False)
+    assert proc.returncode == 0, describe(proc)
+    model, ck = es.load_skill_model(str(out / "skills.pt"))
+    assert ck["step"] == 50
+    if "--continuous-skills" in flags:
+        assert ck["model_args"]["continuous_skills"] and not model.use_vq
+    else:
+        assert ck["model_args"]["action_encoder"] and ck["model_args"]["no_reached_goal"] and model.ae
+    d = cs.load_datasets(str(dataset), TASKS)
+    obs = torch.as_tensor(d["reach-v3"]["observations"][:1])
+    idx, emb = es.label_skills(model, obs, torch.as_tensor(d["reach-v3"]["actions"][:1]), torch.arange(0, 491, 10))
+    assert torch.isfinite(emb).all() and emb.shape == (1, 50, ck["model_args"]["skill_dim"])
+    if "--continuous-skills" in flags:
+        assert (idx == -1).all()
+    assert (out / "skill_distribution.json").exists()
+    no_tmp_files(out)
+
+
+# ----------------------------------------------------------------------------------------------
+# 4. skill enhancement: uniform resampling over skill classes
+# ----------------------------------------------------------------------------------------------
+def test_uniform_resampling_balances_imbalanced_classes():
+    sizes = {3: 10000, 7: 100, 12: 10}  # class id -> number of windows
+    E, W = 10, 1011
+    lab = torch.cat([torch.full((n,), c) for c, n in sizes.items()])
+    labels = lab[torch.randperm(len(lab), generator=torch.Generator().manual_seed(0))].view(E, W)
+    starts = torch.arange(W) * 2  # window start t of column w is 2w
+    ep, t, classes, counts, offsets = es.build_skill_index(labels, starts)
+    assert classes.tolist() == [3, 7, 12] and counts.tolist() == [10000, 100, 10]
+    assert offsets.tolist() == [0, 10000, 10100]
+    lab_sorted = labels[ep, t // 2]
+    for c, n, o in zip(classes.tolist(), counts.tolist(), offsets.tolist()):
+        assert (lab_sorted[o:o + n] == c).all()
+    assert len(set(zip(ep.tolist(), t.tolist()))) == E * W  # every window once
+
+    n = 30000
+    pos = es.sample_uniform_per_class(counts, offsets, n, torch.Generator().manual_seed(1))
+    frac = torch.bincount(lab_sorted[pos], minlength=13)[[3, 7, 12]].float() / n
+    assert torch.allclose(frac, torch.full((3,), 1 / 3), atol=0.02), frac
+    # within a class, windows are uniform too: each of class 12's 10 windows ~ n/3/10 times
+    per_window = torch.bincount(pos[lab_sorted[pos] == 12] - 10100, minlength=10).float()
+    assert per_window.min() > 0.8 * n / 30 and per_window.max() < 1.2 * n / 30
+    # uniform window sampling would not balance them
+    uni = torch.randint(0, len(lab_sorted), (n,), generator=torch.Generator().manual_seed(2))
+    frac_u = torch.bincount(lab_sorted[uni], minlength=13)[[3, 7, 12]].float() / n
+    assert frac_u[0] > 0.95 and frac_u[2] < 0.01
+
+
+# ----------------------------------------------------------------------------------------------
+# 5. the end-to-end run: training curves, checkpoints, labels and the skill distribution
+# ----------------------------------------------------------------------------------------------
+def test_extraction_action_loss_goes_down(skills_a):
+    vals = [v for _, v in tb_scalars(skills_a.cwd, "losses/action_mse")]
+    assert len(vals) >= 10
+    first, last = np.mean(vals[:3]), np.mean(vals[-3:])
+    assert last < 0.75 * first, f"action MSE did not go down: first {vals[:3]}, last {vals[-3:]}"
+
+
+def test_extraction_uses_more_than_one_code(skills_a):
+    codes = tb_scalars(skills_a.cwd, "charts/codes_in_use")
+    after_kmeans = [v for s, v in codes if s >= 20]
+    assert after_kmeans and min(after_kmeans) > 1, codes
+    stats = json.loads((skills_a.out / "skill_stats.json").read_text())
+    assert stats["codes_in_use"] > 1
+    assert set(stats["mse_per_skill_after_extraction"]) == set(stats["windows_per_code"])
+    assert set(stats["mse_per_skill_after_enhancement"]) == set(stats["windows_per_code"])
+
+
+@pytest.mark.parametrize("name,step,stage", [("skills_extract.pt", 60, "extract"), ("skills.pt", 100, "enhance")])
+def test_checkpoints_load_with_weights_only(skills_a, dataset, name, step, stage):
+    ck = torch.load(skills_a.out / name, map_location="cpu", weights_only=True)
+    assert CKPT_KEYS <= set(ck), CKPT_KEYS - set(ck)
+    assert ck["step"] == step and ck["stage"] == stage and ck["format_version"] == es.CKPT_VERSION
+    assert ck["tasks"] == TASKS and ck["benchmark_seed"] == 0
+    assert ck["model_args"]["horizon"] == H_DEFAULT and ck["model_args"]["n_skills"] == M_DEFAULT
+    assert ck["model_args"]["d_model"] == 32 and ck["model_args"]["n_layers"] == 1
+    assert ck["obs_mean"].shape == (OBS_DIM,) and (ck["obs_std"] > 0).all()
+    # obs_mean / obs_std: pooled over all tasks' observations
+    d = cs.load_datasets(str(dataset), TASKS)
+    all_obs = np.concatenate([d[t]["observations"].reshape(-1, OBS_DIM) for t in TASKS])
+    assert np.allclose(ck["obs_mean"].numpy(), all_obs.mean(0), atol=1e-4)
+    assert torch.equal(ck["model"]["obs_mean"], ck["obs_mean"])
+    no_tmp_files(skills_a.out)
+
+
+def test_enhancement_keeps_encoder_and_codebook_and_one_skill_set(skills_a):
+    ext = torch.load(skills_a.out / "skills_extract.pt", weights_only=True)
+    fin = torch.load(skills_a.out / "skills.pt", weights_only=True)
+    assert ext["skill_set_id"] == fin["skill_set_id"] and isinstance(fin["skill_set_id"], str)
+    for k, v in ext["model"].items():
+        if k.startswith(("goal_encoder.", "vq.", "obs_", "act_std")):
+            assert torch.equal(v, fin["model"][k]), f"{k} changed during enhancement"
+    assert any(not torch.equal(v, fin["model"][k]) for k, v in ext["model"].items() if k.startswith("decoder."))
+
+
+def test_load_skill_model_rebuilds_the_trained_model(skills_a, dataset):
+    model, ck = es.load_skill_model(str(skills_a.out / "skills.pt"))
+    assert not model.training
+    for k, v in ck["model"].items():
+        assert torch.equal(model.state_dict()[k], v), k
+    manual = es.SkillModel(**ck["model_args"])
+    manual.load_state_dict(ck["model"])
+    manual.eval()
+    d = cs.load_datasets(str(dataset), TASKS)
+    obs = model.normalize(torch.as_tensor(d["push-v3"]["observations"][:2, 100:111]))
+    act = torch.as_tensor(d["push-v3"]["actions"][:2, 100:110])
+    with torch.no_grad():
+        a, i, _, _ = model(obs, act, 0.25)
+        b, j, _, _ = manual(obs, act, 0.25)
+    assert torch.equal(i, j) and torch.allclose(a, b, atol=1e-6)
+    assert torch.equal(model.obs_mean, ck["obs_mean"]) and torch.equal(model.obs_std, ck["obs_std"])
+
+
+def test_label_skills_indices_and_embeddings(skills_a, dataset):
+    model, _ = es.load_skill_model(str(skills_a.out / "skills.pt"))
+    d = cs.load_datasets(str(dataset), TASKS)
+    obs = torch.as_tensor(d["reach-v3"]["observations"])
+    act = torch.as_tensor(d["reach-v3"]["actions"])
+    starts = torch.arange(0, cs.EPISODE_LEN - model.H + 1)
+    idx, emb = es.label_skills(model, obs, act, starts)
+    assert idx.shape == (EPISODES, len(starts)) and emb.shape == (EPISODES, len(starts), model.cfg["skill_dim"])
+    assert idx.dtype == torch.long and idx.min() >= 0 and idx.max() < model.M
+    assert torch.allclose(emb, model.vq.codebook.detach()[idx], atol=1e-6)
+    assert len(idx.unique()) > 1
+    # the label is the nearest code of G(s_{t+H} - s_t) of the normalised window, for any start
+    for e, t in [(0, 0), (1, 37), (3, cs.EPISODE_LEN - model.H)]:
+        w = model.normalize(obs[e:e + 1, t:t + model.H + 1])
+        with torch.no_grad():
+            assert model.vq.nearest(model.skill_input(w, act[e:e + 1, t:t + model.H])).item() == idx[e, t].item()
+    # chunking does not change the result
+    idx2, emb2 = es.label_skills(model, obs, act, starts, chunk=700)
+    assert torch.equal(idx, idx2) and torch.allclose(emb, emb2)
+
+
+def test_skill_distribution_outputs(skills_a, dataset):
+    table = json.loads((skills_a.out / "skill_distribution.json").read_text())
+    counts = np.array(table["counts"])
+    assert table["tasks"] == TASKS and table["n_skills"] == M_DEFAULT
+    assert counts.shape == (len(TASKS), M_DEFAULT)
+    n_windows = EPISODES * (cs.EPISODE_LEN + 1 - H_DEFAULT)  # stride-1 windows of one task
+    assert counts.sum(1).tolist() == [n_windows] * len(TASKS)
+    assert np.allclose(np.array(table["fraction"]).sum(1), 1.0, atol=1e-3)
+    stats = json.loads((skills_a.out / "skill_stats.json").read_text())
+    assert stats["codes_in_use"] == int((counts.sum(0) > 0).sum())
+    assert {int(k): v for k, v in stats["windows_per_code"].items()} == \
+        {j: int(c) for j, c in enumerate(counts.sum(0)) if c > 0}
+    png = (skills_a.out / "skill_distribution.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 1000
+    # the labels in the table are those of the frozen model
+    model, _ = es.load_skill_model(str(skills_a.out / "skills_extract.pt"))
+    d = cs.load_datasets(str(dataset), TASKS)
+    idx, _ = es.label_skills(model, torch.as_tensor(d["push-v3"]["observations"]),
+                             torch.as_tensor(d["push-v3"]["actions"]), torch.arange(0, cs.EPISODE_LEN - H_DEFAULT + 1))
+    assert np.bincount(idx.flatten().numpy(), minlength=M_DEFAULT).tolist() == counts[1].tolist()
+
+
+# ----------------------------------------------------------------------------------------------
+# 6. --resume
+# ----------------------------------------------------------------------------------------------
+def test_resume_continues_the_step_count(skills_short, dataset, tmp_path):
+    out = tmp_path / "out"
+    shutil.copytree(skills_short.out, out)
+    first = torch.load(out / "skills_last.pt", weights_only=True)
+    assert first["step"] == 40
+    proc = run_stage("extract_skills", [*TINY, "--extract-iters", "40", "--enhance-iters", "30", "--save-every", "20",
+                                        "--log-every", "10", "--resume", "--data-dir", dataset, "--output-dir", out],
+                     tmp_path / "cwd", check=False)
+    assert proc.returncode == 0, describe(proc)
+    assert "resumed" in proc.stdout and "at iteration 40" in proc.stdout, proc.stdout
+    final = torch.load(out / "skills.pt", weights_only=True)
+    assert final["step"] == 70 and final["stage"] == "enhance"
+    assert torch.load(out / "skills_last.pt", weights_only=True)["step"] == 70
+    assert final["skill_set_id"] == first["skill_set_id"]  # the same skill set, continued
+    for k, v in first["model"].items():
+        if k.startswith(("goal_encoder.", "vq.")):
+            assert torch.equal(v, final["model"][k]), k
+    steps = [s for s, _ in tb_scalars(tmp_path / "cwd", "losses/enhance_action_mse")]
+    assert min(steps) >= 40 and max(steps) == 69
+    no_tmp_files(out)
+
+
+def test_resume_with_other_model_args_is_one_error_line(skills_short, dataset, tmp_path):
+    out = tmp_path / "out"
+    shutil.copytree(skills_short.out, out)
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    proc = run_stage("extract_skills", [*with_flag(TINY, "--d-model", "64"), "--extract-iters", "40", "--enhance-iters", "30", "--resume",
+                                        "--data-dir", dataset, "--output-dir", out], tmp_path / "cwd", check=False)
+    assert_one_error_line(proc, "model_args", "d_model")
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before  # nothing rewritten
+    no_tmp_files(out)
+
+
+# ----------------------------------------------------------------------------------------------
+# 7. bad input: one clear line, nothing half-written
+# ----------------------------------------------------------------------------------------------
+def test_wrong_observation_size_is_one_error_line(dataset, tmp_path):
+    bad = tmp_path / "data"
+    bad.mkdir()
+    shutil.copy(dataset / "push-v3.npz", bad / "push-v3.npz")
+    arrays = cs.empty_episodes(2)
+    arrays["observations"] = np.zeros((2, cs.EPISODE_LEN + 1, OBS_DIM - 1), np.float32)
+    cs.save_npz_atomic(str(bad / "reach-v3.npz"), arrays, cs.read_metadata(str(dataset / "reach-v3.npz")))
+    out = tmp_path / "out"
+    proc = run_stage("extract_skills", [*TINY, "--extract-iters", "5", "--enhance-iters", "0", "--data-dir", bad,
+                                        "--output-dir", out], tmp_path / "cwd", check=False)
+    assert_one_error_line(proc, "reach-v3.npz", "observations", "39")
+    assert not out.exists() or not any(out.iterdir())
+
+
+def test_task_missing_from_data_dir_is_one_error_line(dataset, tmp_path):
+    out = tmp_path / "out"
+    proc = run_stage("extract_skills", [*with_flag(TINY, "--tasks", "reach,drawer-close"), "--extract-iters", "5", "--enhance-iters", "0", "--data-dir", dataset,
+                                        "--output-dir", out], tmp_path / "cwd", check=False)
+    assert_one_error_line(proc, "drawer-close-v3")
+    assert not out.exists() or not any(out.iterdir())
+
+
+def test_checkpoint_of_another_format_version(tmp_path, skills_a):
+    ck = torch.load(skills_a.out / "skills.pt", weights_only=True)
+    ck["format_version"] = 999
+    torch.save(ck, tmp_path / "v999.pt")
+    with pytest.raises(es.CheckpointError) as e:
+        es.load_checkpoint(str(tmp_path / "v999.pt"), "skill_model")
+    msg = str(e.value)
+    assert "format_version" in msg and "999" in msg and "v999.pt" in msg and "\n" not in msg
+    with pytest.raises(es.CheckpointError, match="format_version"):
+        es.load_skill_model(str(tmp_path / "v999.pt"))
+    # a policy checkpoint is not a skill model; a truncated file and a missing one are one line too
+    ck["format_version"] = es.CKPT_VERSION
+    ck["kind"] = "policy"
+    torch.save(ck, tmp_path / "policy.pt")
+    with pytest.raises(es.CheckpointError, match="kind"):
+        es.load_checkpoint(str(tmp_path / "policy.pt"), "skill_model")
+    (tmp_path / "trunc.pt").write_bytes((skills_a.out / "skills.pt").read_bytes()[:1000])
+    for p in ("trunc.pt", "missing.pt"):
+        with pytest.raises(es.CheckpointError) as e:
+            es.load_checkpoint(str(tmp_path / p), "skill_model")
+        assert p in str(e.value) and "\n" not in str(e.value)
