@@ -274,6 +274,10 @@ def aggregate(paths: list[str]) -> dict:
             if key not in runs[-1]:
                 raise GoSkillError(f"{p}: key '{key}': missing (not a results.json of evaluate.py)")
     tasks = list(runs[0]["tasks"])
+    for p, r in zip(paths, runs):
+        if set(r["tasks"]) != set(tasks):
+            raise GoSkillError(f"{p}: key 'tasks': expected the tasks of {paths[0]} ({', '.join(tasks)}), "
+                               f"found {', '.join(r['tasks'])}")
     out = {"tasks": {}, "runs": paths}
     for t in tasks:
         sr = [r["tasks"][t]["success_rate"] for r in runs]

@@ -28,6 +28,7 @@ import os
 import random
 import sys
 import time
+import uuid
 from dataclasses import asdict, dataclass
 from typing import Literal, Optional
 
@@ -535,7 +536,7 @@ def run_extraction(model: SkillModel, data: EpisodeData, args, opt, sched, gen, 
                     writer.add_scalar("charts/codes_reseeded", len(dead), step)
                 usage.zero_()
         if step % args.log_every == 0 or step == args.extract_iters - 1:
-            p = torch.bincount(idx, minlength=args.n_skills).float() / len(idx)
+            p = torch.bincount(idx.clamp_min(0), minlength=args.n_skills).float() / len(idx)  # -1: continuous
             perplexity = torch.exp(-(p * (p + 1e-10).log()).sum()).item()
             sps = (step + 1 - start) / (time.time() - t0)
             writer.add_scalar("losses/action_mse", mse.item(), step)
@@ -562,7 +563,8 @@ def setup(args, n_threads: Optional[int] = None):
     torch.backends.cudnn.deterministic = args.torch_deterministic
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
     if device.type == "cpu":
-        torch.set_num_threads(n_threads or os.cpu_count() or 1)
+        # all cores unless OMP_NUM_THREADS says otherwise (on a shared machine, spinning threads are slow)
+        torch.set_num_threads(n_threads or int(os.environ.get("OMP_NUM_THREADS", 0)) or os.cpu_count() or 1)
     amp = torch.autocast("cuda", dtype=torch.bfloat16, enabled=device.type == "cuda")
     gen = torch.Generator(device=device)
     gen.manual_seed(args.seed)
@@ -617,16 +619,14 @@ def main(args: Args) -> None:
             raise CheckpointError(f"{paths['_last']}: field 'model_args' differs from this run's args in {', '.join(diff)}")
         model.load_state_dict(ck["model"])
         start, stats = int(ck["step"]), ck.get("stats", {})
-        if start > args.extract_iters:  # enhancement optimiser (decoder only) is rebuilt below
-            pass
-        else:
+        if ck["stage"] == "extract":  # an "enhance" checkpoint holds the decoder-only optimiser (below)
             opt.load_state_dict(ck["optimizer"])
             sched.load_state_dict(ck["scheduler"])
         gen.set_state(ck["generator"].to(gen.device) if gen.device.type != "cpu" else ck["generator"])
         print(f"resumed from {paths['_last']} at iteration {start}")
 
     run_name = f"{args.exp_name}__{args.seed}__{int(time.time())}"
-    skill_set = ck["skill_set_id"] if start else f"{run_name}__{os.getpid()}"  # kept across --resume
+    skill_set = ck["skill_set_id"] if start else uuid.uuid4().hex  # names this encoder + codebook; kept across --resume
     writer = SummaryWriter(os.path.join("runs", run_name))
     writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))
     n_params = sum(p.numel() for p in model.parameters())
@@ -667,7 +667,7 @@ def main(args: Args) -> None:
     # -------- skill enhancement: decoder only, batches uniform over skill classes (Algorithm 1, bottom) --------
     dec_params = freeze_encoder_and_codebook(model)
     opt_e = torch.optim.AdamW(dec_params, lr=args.lr, weight_decay=args.weight_decay)
-    if args.resume and start > args.extract_iters:
+    if start and ck["stage"] == "enhance":
         opt_e.load_state_dict(ck["optimizer"])
     batch = len(tasks) * args.batch_per_task  # same batch size as extraction
     model.train()
@@ -691,7 +691,7 @@ def main(args: Args) -> None:
               f"({el / max(1, total_iters - max(start, args.extract_iters)):.3f} s/iteration)")
 
     stats["mse_per_skill_after_enhancement"] = {str(k): v for k, v in per_skill_mse(model, data, eval_sets, amp).items()}
-    final = checkpoint(total_iters, "enhance", opt_e)
+    final = checkpoint(total_iters, "enhance", opt_e) if args.enhance_iters else checkpoint(total_iters, "extract", opt, sched)
     save_atomic(final, paths[""])
     save_atomic(final, paths["_last"])
     with open(os.path.join(args.output_dir, "skill_stats.json.tmp"), "w") as f:
