@@ -1,9 +1,60 @@
-"""Shared test setup: make the repository's stage scripts importable (`import collect_sac`)
-whatever directory pytest is started from."""
+"""Shared test setup: the repository's stage scripts importable (`import collect_sac`) whatever
+directory pytest is started from (tests/helpers.py puts the repository on sys.path), and the
+session fixtures that every test file reuses.
 
-import sys
+Session fixtures: the tiny scripted dataset -> the tiny skill-model runs -> the tiny policies,
+each stage a subprocess run once per pytest session (see `helpers.shared`).
+"""
+
+from __future__ import annotations
+
 from pathlib import Path
+from types import SimpleNamespace
 
-REPO = Path(__file__).resolve().parents[1]
-if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
+import pytest
+
+from helpers import COLLECT_ARGS, POLICY_ARGS, SKILLS_A_ARGS, SKILLS_SHORT_ARGS, run_stage, save_proc, shared
+
+
+@pytest.fixture(scope="session")
+def dataset(tmp_path_factory) -> Path:
+    """Scripted reach + push, 4 episodes each (noise std 1 -> 0): `<folder>/data/<task>.npz`."""
+    def build(folder):
+        save_proc(folder, run_stage("collect_sac", [*COLLECT_ARGS, "--data-dir", folder / "data"], folder))
+    return shared(tmp_path_factory, "data", COLLECT_ARGS, build) / "data"
+
+
+def _skill_run(tmp_path_factory, dataset, name, args) -> SimpleNamespace:
+    def build(folder):
+        save_proc(folder, run_stage("extract_skills", [*args, "--data-dir", dataset, "--output-dir", folder / "out"],
+                                    folder))
+    folder = shared(tmp_path_factory, name, args, build)
+    return SimpleNamespace(cwd=folder, out=folder / "out", stdout=(folder / "stdout.txt").read_text())
+
+
+@pytest.fixture(scope="session")
+def skills_a(tmp_path_factory, dataset) -> SimpleNamespace:
+    """The tiny skill model: 60 extraction + 40 enhancement iterations; outputs in `<folder>/out`."""
+    return _skill_run(tmp_path_factory, dataset, "skills_a", SKILLS_A_ARGS)
+
+
+@pytest.fixture(scope="session")
+def skills_short(tmp_path_factory, dataset) -> SimpleNamespace:
+    """Another skill set (another skill_set_id): 40 extraction iterations, no enhancement,
+    `skills_last.pt` every 20."""
+    return _skill_run(tmp_path_factory, dataset, "skills_short", SKILLS_SHORT_ARGS)
+
+
+@pytest.fixture(scope="session")
+def policies(tmp_path_factory, dataset, skills_a):
+    """policies(kind) -> the folder of a tiny train_policy.py run (built on first use);
+    the go-skill policy is trained on skills_a's `skills_extract.pt`."""
+    def get(kind: str) -> SimpleNamespace:
+        def build(folder):
+            extra = ["--skill-checkpoint", skills_a.out / "skills_extract.pt"] if kind == "go-skill" else []
+            save_proc(folder, run_stage("train_policy", [*POLICY_ARGS[kind], *extra, "--data-dir", dataset,
+                                                         "--output-dir", folder / "out"], folder))
+        folder = shared(tmp_path_factory, f"policy_{kind}", POLICY_ARGS[kind], build)
+        return SimpleNamespace(cwd=folder, out=folder / "out", path=folder / "out" / "policy.pt",
+                               stdout=(folder / "stdout.txt").read_text())
+    return get

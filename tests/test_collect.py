@@ -12,7 +12,6 @@ import os
 import platform
 import shutil
 import subprocess
-import sys
 from importlib.metadata import version
 from pathlib import Path
 from types import SimpleNamespace
@@ -21,10 +20,7 @@ import numpy as np
 import pytest
 
 import collect_sac as cs
-
-REPO = Path(__file__).resolve().parents[1]
-COLLECT = REPO / "collect_sac.py"
-TIMEOUT = 600  # seconds, per subprocess; a hung run fails the test instead of the whole job
+from helpers import TIMEOUT, describe, run_stage, stage_cmd  # TIMEOUT: seconds per subprocess
 
 SCRIPTED_TASKS = ["reach-v3", "push-v3"]
 SCRIPTED_ARGS = ["--behavior", "scripted", "--tasks", "reach-v3,push", "--episodes-per-task", "3",
@@ -42,21 +38,11 @@ SAC_STOP_AFTER = 700
 # helpers
 # ----------------------------------------------------------------------------------------------
 def _cmd(args) -> list[str]:
-    return [sys.executable, str(COLLECT), *map(str, args)]
+    return stage_cmd("collect_sac", args)
 
 
 def run_collect(args, cwd: Path, check: bool = True) -> subprocess.CompletedProcess:
-    cwd.mkdir(parents=True, exist_ok=True)
-    proc = subprocess.run(_cmd(args), cwd=cwd, capture_output=True, text=True, timeout=TIMEOUT,
-                          stdin=subprocess.DEVNULL)
-    if check:
-        assert proc.returncode == 0, describe(proc)
-    return proc
-
-
-def describe(proc) -> str:
-    return (f"collect_sac.py {' '.join(proc.args[2:])} exited {proc.returncode}\n"
-            f"--- stdout ---\n{proc.stdout[-4000:]}\n--- stderr ---\n{proc.stderr[-4000:]}")
+    return run_stage("collect_sac", args, cwd, check)
 
 
 def raw_arrays(path) -> tuple[dict, dict]:

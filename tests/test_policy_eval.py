@@ -5,19 +5,16 @@ loop (Sec. 3.3, Figure 4) on hand-made numbers and tiny in-process models. The e
 the four stages as a user runs them, `python <stage>.py ...` in subprocesses with tiny settings, the
 working directory a temporary folder (TensorBoard writes `runs/` there), and assert on what they wrote.
 
-The tiny scripted dataset and skill-model runs are built once per pytest session and shared with
-tests/test_skills.py (see `shared`).
+The tiny scripted dataset, skill-model runs and policies are session fixtures (tests/conftest.py),
+built once per pytest session and shared with the other test files.
 """
 
 from __future__ import annotations
 
-import fcntl
 import json
 import math
 import os
-import shutil
 import subprocess
-import sys
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -34,164 +31,19 @@ import collect_sac as cs
 import evaluate as ev
 import extract_skills as es
 import train_policy as tp
-
-REPO = Path(__file__).resolve().parents[1]
-TIMEOUT = 600  # seconds per subprocess: a hung run fails its test instead of the whole job
-TASKS = ["reach-v3", "push-v3"]
-EPISODES = 4
-OBS_DIM, ACT_DIM = cs.OBS_DIM, cs.ACT_DIM
-
-# keep these in sync with tests/test_skills.py (a shared build checks its recorded command)
-COLLECT_ARGS = ["--behavior", "scripted", "--tasks", "reach,push", "--episodes-per-task", str(EPISODES)]
-TINY = ["--tasks", "reach,push", "--n-layers", "1", "--d-model", "32", "--n-heads", "2", "--encoder-hidden", "32",
-        "--kmeans-init-step", "20", "--reseed-every", "20", "--warmup-steps", "10", "--batch-per-task", "8",
-        "--no-cuda"]
-SKILLS_A_ARGS = [*TINY, "--extract-iters", "60", "--enhance-iters", "40", "--log-every", "5"]
-SKILLS_SHORT_ARGS = [*TINY, "--extract-iters", "40", "--enhance-iters", "0", "--save-every", "20", "--log-every", "10"]
-H = 10  # the skill horizon of those runs
-M = 16
+from helpers import ACT_DIM, OBS_DIM, TASKS, assert_one_error_line, no_tmp_files, run_stage, tb_scalars
+from helpers import H_DEFAULT as H  # the skill horizon of the shared skill runs
+from helpers import M_DEFAULT as M  # their number of skills
 
 pytestmark = pytest.mark.filterwarnings("ignore:Constant.s. may be too high")  # MetaWorld's scripted experts
 
-POLICY_TINY = ["--tasks", "reach,push", "--n-layers", "1", "--d-model", "32", "--n-heads", "2", "--context-len", "4",
-               "--prompt-len", "2", "--warmup-steps", "5", "--log-every", "10", "--no-cuda"]
-POLICY_ARGS = {
-    # the GO-Skill policy of the integration run, long enough to see its loss go down
-    "go-skill": [*POLICY_TINY, "--policy", "go-skill", "--iters", "150", "--batch-per-task", "8"],
-    "prompt-dt": [*POLICY_TINY, "--policy", "prompt-dt", "--iters", "20", "--batch-per-task", "4"],
-    "mtdt": [*POLICY_TINY, "--policy", "mtdt", "--iters", "20", "--batch-per-task", "4"],
-}
 POLICY_KEYS = {"format_version", "kind", "policy", "model_args", "model", "tasks", "prompts", "target_returns",
                "return_scale", "obs_mean", "obs_std", "horizon", "benchmark_seed", "skill_set_id", "step"}
 
 
 # ----------------------------------------------------------------------------------------------
-# helpers (the subprocess helpers are duplicated in tests/test_skills.py)
+# module fixture: evaluate.py on the GO-Skill pair (the session fixtures are in tests/conftest.py)
 # ----------------------------------------------------------------------------------------------
-def run_stage(script: str, args, cwd: Path, check: bool = True) -> subprocess.CompletedProcess:
-    cwd.mkdir(parents=True, exist_ok=True)
-    proc = subprocess.run([sys.executable, str(REPO / f"{script}.py"), *map(str, args)], cwd=cwd,
-                          capture_output=True, text=True, timeout=TIMEOUT, stdin=subprocess.DEVNULL)
-    if check:
-        assert proc.returncode == 0, describe(proc)
-    return proc
-
-
-def describe(proc) -> str:
-    return (f"{Path(proc.args[1]).name} {' '.join(map(str, proc.args[2:]))} exited {proc.returncode}\n"
-            f"--- stdout ---\n{proc.stdout[-4000:]}\n--- stderr ---\n{proc.stderr[-4000:]}")
-
-
-def assert_one_error_line(proc, *words) -> str:
-    """The run failed with exactly one `error: ...` line on stderr (no traceback) naming `words`."""
-    assert proc.returncode != 0, describe(proc)
-    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
-    assert "Traceback" not in proc.stderr, describe(proc)
-    errors = [ln for ln in lines if ln.startswith("error:")]
-    assert len(errors) == 1 and lines[-1] == errors[0], describe(proc)
-    for w in words:
-        assert w in errors[0], f"{w!r} not in {errors[0]!r}"
-    return errors[0]
-
-
-def no_tmp_files(folder: Path) -> None:
-    if folder.exists():
-        leftovers = [p.name for p in folder.rglob("*") if ".tmp" in p.name]
-        assert not leftovers, f"half-written files left in {folder}: {leftovers}"
-
-
-def shared(tmp_path_factory, name: str, cmd: list, build) -> Path:
-    """`build(folder)` once per pytest session, whichever test file asks first; the other reuses it.
-
-    The folder records the command it was built with; a test file whose command differs fails
-    (the two files' constants drifted apart) instead of silently testing something else.
-    """
-    root = tmp_path_factory.getbasetemp() / "goskill_shared"
-    root.mkdir(exist_ok=True)
-    folder = root / name
-    with open(root / f"{name}.lock", "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        if (root / f"{name}.failed").exists():
-            pytest.fail(f"shared build {name!r} failed earlier:\n{(root / f'{name}.failed').read_text()}")
-        if (root / f"{name}.done").exists():
-            recorded = json.loads((root / f"{name}.done").read_text())
-            assert recorded == [str(c) for c in cmd], f"shared build {name!r}: built with {recorded}, wanted {cmd}"
-            return folder
-        shutil.rmtree(folder, ignore_errors=True)
-        folder.mkdir()
-        try:
-            build(folder)
-        except BaseException as e:
-            (root / f"{name}.failed").write_text(str(e)[-6000:])
-            raise
-        (root / f"{name}.done").write_text(json.dumps([str(c) for c in cmd]))
-    return folder
-
-
-def save_proc(folder: Path, proc) -> None:
-    (folder / "stdout.txt").write_text(proc.stdout)
-    (folder / "stderr.txt").write_text(proc.stderr)
-
-
-def tb_scalars(cwd: Path, tag: str) -> list[tuple[int, float]]:
-    """(step, value) of a TensorBoard scalar over every run under cwd/runs, sorted by step."""
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-    out = []
-    for run in sorted((cwd / "runs").iterdir()):
-        ea = EventAccumulator(str(run), size_guidance={"scalars": 0})
-        ea.Reload()
-        if tag in ea.Tags()["scalars"]:
-            out += [(e.step, e.value) for e in ea.Scalars(tag)]
-    assert out, f"no TensorBoard scalar {tag!r} under {cwd / 'runs'}"
-    return sorted(out)
-
-
-# ----------------------------------------------------------------------------------------------
-# session fixtures: dataset -> skill model -> policies -> evaluation (each stage a subprocess)
-# ----------------------------------------------------------------------------------------------
-@pytest.fixture(scope="session")
-def dataset(tmp_path_factory) -> Path:
-    """Scripted reach + push, 4 episodes each (noise std 1 -> 0): `<folder>/data/<task>.npz`."""
-    def build(folder):
-        save_proc(folder, run_stage("collect_sac", [*COLLECT_ARGS, "--data-dir", folder / "data"], folder))
-    return shared(tmp_path_factory, "data", COLLECT_ARGS, build) / "data"
-
-
-def _skill_run(tmp_path_factory, dataset, name, args) -> SimpleNamespace:
-    def build(folder):
-        save_proc(folder, run_stage("extract_skills", [*args, "--data-dir", dataset, "--output-dir", folder / "out"],
-                                    folder))
-    folder = shared(tmp_path_factory, name, args, build)
-    return SimpleNamespace(cwd=folder, out=folder / "out", stdout=(folder / "stdout.txt").read_text())
-
-
-@pytest.fixture(scope="session")
-def skills_a(tmp_path_factory, dataset) -> SimpleNamespace:
-    """The tiny skill model: 60 extraction + 40 enhancement iterations."""
-    return _skill_run(tmp_path_factory, dataset, "skills_a", SKILLS_A_ARGS)
-
-
-@pytest.fixture(scope="session")
-def skills_short(tmp_path_factory, dataset) -> SimpleNamespace:
-    """A second skill set (40 extraction iterations, no enhancement): another skill_set_id."""
-    return _skill_run(tmp_path_factory, dataset, "skills_short", SKILLS_SHORT_ARGS)
-
-
-@pytest.fixture(scope="session")
-def policies(tmp_path_factory, dataset, skills_a):
-    """policies(kind) -> the folder of a tiny train_policy.py run (built on first use)."""
-    def get(kind: str) -> SimpleNamespace:
-        def build(folder):
-            extra = ["--skill-checkpoint", skills_a.out / "skills_extract.pt"] if kind == "go-skill" else []
-            save_proc(folder, run_stage("train_policy", [*POLICY_ARGS[kind], *extra, "--data-dir", dataset,
-                                                         "--output-dir", folder / "out"], folder))
-        folder = shared(tmp_path_factory, f"policy_{kind}", POLICY_ARGS[kind], build)
-        return SimpleNamespace(cwd=folder, out=folder / "out", path=folder / "out" / "policy.pt",
-                               stdout=(folder / "stdout.txt").read_text())
-    return get
-
-
 @pytest.fixture(scope="module")
 def evaluation(tmp_path_factory, skills_a, policies) -> SimpleNamespace:
     """evaluate.py on the GO-Skill pair: 2 episodes per task, 2 envs per task."""

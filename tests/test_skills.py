@@ -5,20 +5,16 @@ on hand-made numbers. The end-to-end tests run `python extract_skills.py ...` in
 tiny settings, the data and outputs in temporary folders and the working directory set to a
 temporary folder (TensorBoard writes `runs/` there); they assert on what the runs wrote.
 
-The tiny scripted dataset and the tiny skill-model runs are built once per pytest session and
-shared with tests/test_policy_eval.py (see `shared`).
+The tiny scripted dataset and the tiny skill-model runs are session fixtures (tests/conftest.py),
+built once per pytest session and shared with the other test files.
 """
 
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import json
 import os
 import shutil
-import subprocess
-import sys
-from pathlib import Path
 from types import SimpleNamespace
 
 # The stage scripts set torch's thread count to the number of cores; on a machine that is busy with
@@ -28,117 +24,19 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import numpy as np
 import pytest
 import torch
-import torch.nn.functional as F
 
 import collect_sac as cs
 import extract_skills as es
+from helpers import (ACT_DIM, EPISODES, H_DEFAULT, M_DEFAULT, OBS_DIM, TASKS, TINY, assert_one_error_line, describe,
+                     no_tmp_files, run_stage, tb_scalars, with_flag)
 
-REPO = Path(__file__).resolve().parents[1]
-TIMEOUT = 600  # seconds per subprocess: a hung run fails its test instead of the whole job
-TASKS = ["reach-v3", "push-v3"]
-EPISODES = 4
-OBS_DIM, ACT_DIM = cs.OBS_DIM, cs.ACT_DIM
-
-# keep these in sync with tests/test_policy_eval.py (a shared build checks its recorded command)
-COLLECT_ARGS = ["--behavior", "scripted", "--tasks", "reach,push", "--episodes-per-task", str(EPISODES)]
-TINY = ["--tasks", "reach,push", "--n-layers", "1", "--d-model", "32", "--n-heads", "2", "--encoder-hidden", "32",
-        "--kmeans-init-step", "20", "--reseed-every", "20", "--warmup-steps", "10", "--batch-per-task", "8",
-        "--no-cuda"]
-SKILLS_A_ARGS = [*TINY, "--extract-iters", "60", "--enhance-iters", "40", "--log-every", "5"]
-SKILLS_SHORT_ARGS = [*TINY, "--extract-iters", "40", "--enhance-iters", "0", "--save-every", "20", "--log-every", "10"]
-H_DEFAULT, M_DEFAULT = 10, 16
 CKPT_KEYS = {"model_args", "model", "obs_mean", "obs_std", "tasks", "benchmark_seed", "optimizer", "step",
              "skill_set_id"}
 
 
 # ----------------------------------------------------------------------------------------------
-# helpers (the subprocess helpers are duplicated in tests/test_policy_eval.py)
+# helpers (the subprocess helpers and the session fixtures are in tests/helpers.py and tests/conftest.py)
 # ----------------------------------------------------------------------------------------------
-def run_stage(script: str, args, cwd: Path, check: bool = True) -> subprocess.CompletedProcess:
-    cwd.mkdir(parents=True, exist_ok=True)
-    proc = subprocess.run([sys.executable, str(REPO / f"{script}.py"), *map(str, args)], cwd=cwd,
-                          capture_output=True, text=True, timeout=TIMEOUT, stdin=subprocess.DEVNULL)
-    if check:
-        assert proc.returncode == 0, describe(proc)
-    return proc
-
-
-def describe(proc) -> str:
-    return (f"{Path(proc.args[1]).name} {' '.join(map(str, proc.args[2:]))} exited {proc.returncode}\n"
-            f"--- stdout ---\n{proc.stdout[-4000:]}\n--- stderr ---\n{proc.stderr[-4000:]}")
-
-
-def assert_one_error_line(proc, *words) -> str:
-    """The run failed with exactly one `error: ...` line on stderr (no traceback) naming `words`."""
-    assert proc.returncode != 0, describe(proc)
-    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
-    assert "Traceback" not in proc.stderr, describe(proc)
-    errors = [ln for ln in lines if ln.startswith("error:")]
-    assert len(errors) == 1 and lines[-1] == errors[0], describe(proc)
-    for w in words:
-        assert w in errors[0], f"{w!r} not in {errors[0]!r}"
-    return errors[0]
-
-
-def with_flag(args: list, flag: str, value: str) -> list:
-    """`args` with the value of `flag` replaced."""
-    i = args.index(flag)
-    return [*args[:i + 1], value, *args[i + 2:]]
-
-
-def no_tmp_files(folder: Path) -> None:
-    if folder.exists():
-        leftovers = [p.name for p in folder.rglob("*") if ".tmp" in p.name]
-        assert not leftovers, f"half-written files left in {folder}: {leftovers}"
-
-
-def shared(tmp_path_factory, name: str, cmd: list, build) -> Path:
-    """`build(folder)` once per pytest session, whichever test file asks first; the other reuses it.
-
-    The folder records the command it was built with; a test file whose command differs fails
-    (the two files' constants drifted apart) instead of silently testing something else.
-    """
-    root = tmp_path_factory.getbasetemp() / "goskill_shared"
-    root.mkdir(exist_ok=True)
-    folder = root / name
-    with open(root / f"{name}.lock", "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        if (root / f"{name}.failed").exists():
-            pytest.fail(f"shared build {name!r} failed earlier:\n{(root / f'{name}.failed').read_text()}")
-        if (root / f"{name}.done").exists():
-            recorded = json.loads((root / f"{name}.done").read_text())
-            assert recorded == [str(c) for c in cmd], f"shared build {name!r}: built with {recorded}, wanted {cmd}"
-            return folder
-        shutil.rmtree(folder, ignore_errors=True)
-        folder.mkdir()
-        try:
-            build(folder)
-        except BaseException as e:
-            (root / f"{name}.failed").write_text(str(e)[-6000:])
-            raise
-        (root / f"{name}.done").write_text(json.dumps([str(c) for c in cmd]))
-    return folder
-
-
-def save_proc(folder: Path, proc) -> None:
-    (folder / "stdout.txt").write_text(proc.stdout)
-    (folder / "stderr.txt").write_text(proc.stderr)
-
-
-def tb_scalars(cwd: Path, tag: str) -> list[tuple[int, float]]:
-    """(step, value) of a TensorBoard scalar over every run under cwd/runs, sorted by step."""
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-    out = []
-    for run in sorted((cwd / "runs").iterdir()):
-        ea = EventAccumulator(str(run), size_guidance={"scalars": 0})
-        ea.Reload()
-        if tag in ea.Tags()["scalars"]:
-            out += [(e.step, e.value) for e in ea.Scalars(tag)]
-    assert out, f"no TensorBoard scalar {tag!r} under {cwd / 'runs'}"
-    return sorted(out)
-
-
 def tiny_model(seed: int = 0, **kw) -> es.SkillModel:
     cfg = dict(obs_dim=OBS_DIM, act_dim=ACT_DIM, horizon=6, n_skills=8, skill_dim=16, n_layers=2, n_heads=2,
                d_model=32, dropout=0.1, encoder_hidden=32, no_reached_goal=False, continuous_skills=False,
@@ -156,37 +54,6 @@ def random_windows(model: es.SkillModel, B: int = 8, seed: int = 1):
     obs = torch.randn(B, model.H + 1, OBS_DIM, generator=g)
     act = torch.rand(B, model.H, ACT_DIM, generator=g) * 2 - 1
     return obs, act
-
-
-# ----------------------------------------------------------------------------------------------
-# session fixtures: the tiny dataset and the tiny skill-model runs
-# ----------------------------------------------------------------------------------------------
-@pytest.fixture(scope="session")
-def dataset(tmp_path_factory) -> Path:
-    """Scripted reach + push, 4 episodes each (noise std 1 -> 0): `<folder>/data/<task>.npz`."""
-    def build(folder):
-        save_proc(folder, run_stage("collect_sac", [*COLLECT_ARGS, "--data-dir", folder / "data"], folder))
-    return shared(tmp_path_factory, "data", COLLECT_ARGS, build) / "data"
-
-
-@pytest.fixture(scope="session")
-def skills_a(tmp_path_factory, dataset) -> SimpleNamespace:
-    """The tiny skill model: 60 extraction + 40 enhancement iterations; outputs in `<folder>/out`."""
-    def build(folder):
-        save_proc(folder, run_stage("extract_skills", [*SKILLS_A_ARGS, "--data-dir", dataset,
-                                                       "--output-dir", folder / "out"], folder))
-    folder = shared(tmp_path_factory, "skills_a", SKILLS_A_ARGS, build)
-    return SimpleNamespace(cwd=folder, out=folder / "out", stdout=(folder / "stdout.txt").read_text())
-
-
-@pytest.fixture(scope="session")
-def skills_short(tmp_path_factory, dataset) -> SimpleNamespace:
-    """Another skill set: 40 extraction iterations, no enhancement, `skills_last.pt` every 20."""
-    def build(folder):
-        save_proc(folder, run_stage("extract_skills", [*SKILLS_SHORT_ARGS, "--data-dir", dataset,
-                                                       "--output-dir", folder / "out"], folder))
-    folder = shared(tmp_path_factory, "skills_short", SKILLS_SHORT_ARGS, build)
-    return SimpleNamespace(cwd=folder, out=folder / "out", stdout=(folder / "stdout.txt").read_text())
 
 
 # ----------------------------------------------------------------------------------------------

@@ -1,0 +1,147 @@
+"""Helpers and constants shared by the test files: `from helpers import ...`.
+
+pytest's default (prepend) import mode puts tests/ on sys.path, so this module is importable from
+the test files and tests/conftest.py whatever directory pytest is started from. The session
+fixtures built with these (dataset, skills_a, skills_short, policies) are in tests/conftest.py.
+
+The end-to-end tests run a stage as a user runs it, `python <stage>.py ...` in a subprocess with
+tiny settings, the working directory a temporary folder (TensorBoard writes `runs/` there), and
+assert on what the run wrote.
+"""
+
+from __future__ import annotations
+
+import os
+
+# The stage scripts set torch's thread count to the number of cores; on a machine that is busy with
+# another job, spinning OpenMP workers make tiny runs ~50x slower. Passive waiting changes no result.
+# Set before torch is imported (here or in a stage subprocess, which inherits the environment).
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import fcntl
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:  # the stage scripts, importable (`import collect_sac`)
+    sys.path.insert(0, str(REPO))
+
+import collect_sac as cs
+
+TIMEOUT = 600  # seconds per subprocess: a hung run fails its test instead of the whole job
+TASKS = ["reach-v3", "push-v3"]
+EPISODES = 4
+OBS_DIM, ACT_DIM = cs.OBS_DIM, cs.ACT_DIM
+
+# the session fixtures' settings (tests/conftest.py): scripted data, two tiny skill runs, tiny policies
+COLLECT_ARGS = ["--behavior", "scripted", "--tasks", "reach,push", "--episodes-per-task", str(EPISODES)]
+TINY = ["--tasks", "reach,push", "--n-layers", "1", "--d-model", "32", "--n-heads", "2", "--encoder-hidden", "32",
+        "--kmeans-init-step", "20", "--reseed-every", "20", "--warmup-steps", "10", "--batch-per-task", "8",
+        "--no-cuda"]
+SKILLS_A_ARGS = [*TINY, "--extract-iters", "60", "--enhance-iters", "40", "--log-every", "5"]
+SKILLS_SHORT_ARGS = [*TINY, "--extract-iters", "40", "--enhance-iters", "0", "--save-every", "20", "--log-every", "10"]
+H_DEFAULT, M_DEFAULT = 10, 16  # the skill horizon and codebook size of those runs (extract_skills.py defaults)
+
+POLICY_TINY = ["--tasks", "reach,push", "--n-layers", "1", "--d-model", "32", "--n-heads", "2", "--context-len", "4",
+               "--prompt-len", "2", "--warmup-steps", "5", "--log-every", "10", "--no-cuda"]
+POLICY_ARGS = {
+    # the GO-Skill policy of the integration run, long enough to see its loss go down
+    "go-skill": [*POLICY_TINY, "--policy", "go-skill", "--iters", "150", "--batch-per-task", "8"],
+    "prompt-dt": [*POLICY_TINY, "--policy", "prompt-dt", "--iters", "20", "--batch-per-task", "4"],
+    "mtdt": [*POLICY_TINY, "--policy", "mtdt", "--iters", "20", "--batch-per-task", "4"],
+}
+
+
+def stage_cmd(script: str, args) -> list[str]:
+    """The command line of `python <script>.py args...` (the repository's copy of the stage)."""
+    return [sys.executable, str(REPO / f"{script}.py"), *map(str, args)]
+
+
+def run_stage(script: str, args, cwd: Path, check: bool = True) -> subprocess.CompletedProcess:
+    cwd.mkdir(parents=True, exist_ok=True)
+    proc = subprocess.run(stage_cmd(script, args), cwd=cwd, capture_output=True, text=True, timeout=TIMEOUT,
+                          stdin=subprocess.DEVNULL)
+    if check:
+        assert proc.returncode == 0, describe(proc)
+    return proc
+
+
+def describe(proc) -> str:
+    return (f"{Path(proc.args[1]).name} {' '.join(map(str, proc.args[2:]))} exited {proc.returncode}\n"
+            f"--- stdout ---\n{proc.stdout[-4000:]}\n--- stderr ---\n{proc.stderr[-4000:]}")
+
+
+def assert_one_error_line(proc, *words) -> str:
+    """The run failed with exactly one `error: ...` line on stderr (no traceback) naming `words`."""
+    assert proc.returncode != 0, describe(proc)
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert "Traceback" not in proc.stderr, describe(proc)
+    errors = [ln for ln in lines if ln.startswith("error:")]
+    assert len(errors) == 1 and lines[-1] == errors[0], describe(proc)
+    for w in words:
+        assert w in errors[0], f"{w!r} not in {errors[0]!r}"
+    return errors[0]
+
+
+def with_flag(args: list, flag: str, value: str) -> list:
+    """`args` with the value of `flag` replaced."""
+    i = args.index(flag)
+    return [*args[:i + 1], value, *args[i + 2:]]
+
+
+def no_tmp_files(folder: Path) -> None:
+    if folder.exists():
+        leftovers = [p.name for p in folder.rglob("*") if ".tmp" in p.name]
+        assert not leftovers, f"half-written files left in {folder}: {leftovers}"
+
+
+def shared(tmp_path_factory, name: str, cmd: list, build) -> Path:
+    """`build(folder)` once per pytest session, whichever test asks first; later ones reuse it.
+
+    The folder records the command it was built with; a request with another command fails
+    instead of silently testing something else.
+    """
+    root = tmp_path_factory.getbasetemp() / "goskill_shared"
+    root.mkdir(exist_ok=True)
+    folder = root / name
+    with open(root / f"{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if (root / f"{name}.failed").exists():
+            pytest.fail(f"shared build {name!r} failed earlier:\n{(root / f'{name}.failed').read_text()}")
+        if (root / f"{name}.done").exists():
+            recorded = json.loads((root / f"{name}.done").read_text())
+            assert recorded == [str(c) for c in cmd], f"shared build {name!r}: built with {recorded}, wanted {cmd}"
+            return folder
+        shutil.rmtree(folder, ignore_errors=True)
+        folder.mkdir()
+        try:
+            build(folder)
+        except BaseException as e:
+            (root / f"{name}.failed").write_text(str(e)[-6000:])
+            raise
+        (root / f"{name}.done").write_text(json.dumps([str(c) for c in cmd]))
+    return folder
+
+
+def save_proc(folder: Path, proc) -> None:
+    (folder / "stdout.txt").write_text(proc.stdout)
+    (folder / "stderr.txt").write_text(proc.stderr)
+
+
+def tb_scalars(cwd: Path, tag: str) -> list[tuple[int, float]]:
+    """(step, value) of a TensorBoard scalar over every run under cwd/runs, sorted by step."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    out = []
+    for run in sorted((cwd / "runs").iterdir()):
+        ea = EventAccumulator(str(run), size_guidance={"scalars": 0})
+        ea.Reload()
+        if tag in ea.Tags()["scalars"]:
+            out += [(e.step, e.value) for e in ea.Scalars(tag)]
+    assert out, f"no TensorBoard scalar {tag!r} under {cwd / 'runs'}"
+    return sorted(out)
