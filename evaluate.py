@@ -17,7 +17,8 @@ sum of the 500 rewards (the paper's metric). All episodes of all tasks of a wave
 with one batched forward per env step.
 
 Run:  python evaluate.py --skill-checkpoint checkpoints/skills.pt --policy-checkpoint checkpoints/policy.pt
-      python evaluate.py --aggregate runs_a/results.json runs_b/results.json     (mean +- std over seeds)
+      python evaluate.py --aggregate s1/results.json s2/results.json --output-dir agg   (mean +- std over seeds)
+      python evaluate.py --plot results/*/*/results.json --output-dir results          (bar chart, Figure 5)
 """
 
 from __future__ import annotations
@@ -65,6 +66,8 @@ class Args:
     """return-to-go at the first decision (default: the return of the task's prompt episode)"""
     aggregate: list[str] = field(default_factory=list)
     """instead of evaluating: combine these results.json files (one per training seed) into mean +- std"""
+    plot: list[str] = field(default_factory=list)
+    """instead of evaluating: bar chart (like Figure 5) of `<quality>/<method>/results.json` files -> comparison.png"""
 
 
 # ----------------------------------------------------------------------------------------------
@@ -208,7 +211,7 @@ def run_episodes(agent, tasks: list[str], episodes_per_task: int, benchmark_seed
                 success[j] |= info["success"] > 0
             ret += rew
             agent.observe(rew)
-            bar.update(1 / n_waves * n_waves / n_waves if False else 1)
+            bar.update(1)
         t_loop += time.time() - t0
         steps += len(live) * EPISODE_LEN
         usage = agent.skill_usage()
@@ -291,6 +294,39 @@ def aggregate(paths: list[str]) -> dict:
     return out
 
 
+def plot_comparison(paths: list[str], out_png: str) -> None:
+    """Bars with error bars of mean success rate and return (paper Figure 5). Each file's label is
+    its folder path: `<quality>/<method>/results.json` (aggregated with --aggregate, or one seed)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups: dict = {}
+    for p in paths:
+        with open(p) as f:
+            r = json.load(f)
+        method, quality = os.path.basename(os.path.dirname(os.path.abspath(p))), os.path.basename(
+            os.path.dirname(os.path.dirname(os.path.abspath(p))))
+        groups.setdefault(quality, {})[method] = r
+    methods = sorted({m for g in groups.values() for m in g})
+    fig, axes = plt.subplots(1, 2, figsize=(4 + 1.2 * len(groups) * len(methods), 3.5))
+    for ax, key, label in zip(axes, ("mean_success_rate", "mean_return"), ("success rate", "return (500 steps)")):
+        width = 0.8 / max(1, len(methods))
+        for j, m in enumerate(methods):
+            xs = [i + j * width for i, q in enumerate(groups) if m in groups[q]]
+            ys = [groups[q][m][key] for q in groups if m in groups[q]]
+            es = [groups[q][m].get(f"{key}_std", 0.0) for q in groups if m in groups[q]]
+            ax.bar(xs, ys, width, yerr=es, capsize=3, label=m)
+        ax.set_xticks([i + 0.4 - width / 2 for i in range(len(groups))], list(groups))
+        ax.set_ylabel(label)
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=120)
+    plt.close(fig)
+    print(f"wrote {out_png}")
+
+
 def load_agent(skill_path: str, policy_path: str, device, target_return=None) -> tuple[SeqAgent, dict]:
     """Rebuild the deployable agent from the two checkpoints (used by finetune_ml45.py too)."""
     policy, pck = load_policy(policy_path, device)
@@ -327,6 +363,9 @@ def evaluate_and_write(agent, pck: dict, tasks: list[str], args, extra: dict, ou
 
 def main(args: Args) -> None:
     os.makedirs(args.output_dir, exist_ok=True)
+    if args.plot:
+        plot_comparison(args.plot, os.path.join(args.output_dir, "comparison.png"))
+        return
     if args.aggregate:
         res = aggregate(args.aggregate)
         write_json(res, os.path.join(args.output_dir, "results.json"))
