@@ -721,7 +721,7 @@ def main(args: Args) -> None:
         print(f"collected {len(todo)} task(s) in {time.time() - t0:.1f}s")
 
     # Summary of the data under each quality split (loaded back through the validating loader)
-    print(f"\n| task | split | episodes | transitions | mean return | success rate |\n|---|---|---|---|---|---|")
+    print("\n| task | split | episodes | transitions | mean return | success rate |\n|---|---|---|---|---|---|")
     for quality in ("near-optimal", "sub-optimal"):
         data = load_datasets(args.data_dir, tasks, quality)
         rows = {t: dataset_summary(d) for t, d in data.items()}

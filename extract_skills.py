@@ -23,7 +23,6 @@ Run:  python extract_skills.py --tasks mt10 --data-dir data          (paper defa
 from __future__ import annotations
 
 import json
-import math
 import os
 import random
 import sys
@@ -648,14 +647,14 @@ def main(args: Args) -> None:
     labels, _ = label_skills(model, data.obs, data.act, starts, normalized=True)  # [E, W]
     index = tuple(x.to(device) for x in build_skill_index(labels, starts))
     sorted_ep, sorted_t, classes, counts, offsets = index
-    table = skill_distribution_outputs(labels.clamp_min(0), data.task_of_ep, tasks, args.n_skills,
+    skill_distribution_outputs(labels.clamp_min(0), data.task_of_ep, tasks, args.n_skills,
                                        args.output_dir, "skill_distribution", writer, args.extract_iters)
     print(f"codes in use over the data: {len(classes)} of {args.n_skills}; windows per code: "
           f"{dict(zip(classes.tolist(), counts.tolist()))}")
     eval_gen = torch.Generator(device=device)
     eval_gen.manual_seed(12345)
     eval_sets = {}
-    for j, (c, n, o) in enumerate(zip(classes.tolist(), counts.tolist(), offsets.tolist())):
+    for c, n, o in zip(classes.tolist(), counts.tolist(), offsets.tolist()):
         pos = o + torch.randperm(n, generator=eval_gen, device=device)[:256]
         eval_sets[c] = (sorted_ep[pos], sorted_t[pos])
     if start <= args.extract_iters:
