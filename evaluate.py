@@ -373,6 +373,9 @@ def main(args: Args) -> None:
             f.write(markdown_table(res) + "\n")
         print(markdown_table(res))
         return
+    for flag, value in (("--episodes-per-task", args.episodes_per_task), ("--envs-per-task", args.envs_per_task)):
+        if value < 1:
+            raise GoSkillError(f"{flag} {value}: expected a whole number >= 1")
     torch.manual_seed(args.seed)
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
     agent, pck = load_agent(args.skill_checkpoint, args.policy_checkpoint, device, args.target_return)

@@ -32,6 +32,7 @@ import dataclasses
 import os
 import sys
 import time
+import uuid
 from dataclasses import asdict, dataclass
 from typing import Optional
 
@@ -104,6 +105,12 @@ def main(args: Args) -> None:
     tasks = resolve_tasks(args.tasks)
     if not 0 < args.expert_fraction <= 1:
         raise GoSkillError(f"--expert-fraction {args.expert_fraction}: expected a value in (0, 1]")
+    for flag, value in (("--iters", args.iters), ("--eval-every", args.eval_every),
+                        ("--episodes-per-task", args.episodes_per_task), ("--envs-per-task", args.envs_per_task)):
+        if value < 1:
+            raise GoSkillError(f"{flag} {value}: expected a whole number >= 1")
+    if args.scratch_extract_iters is not None and args.scratch_extract_iters < 0:
+        raise GoSkillError(f"--scratch-extract-iters {args.scratch_extract_iters}: expected >= 0")
     device, amp, gen = es.setup(args)
     skill_model, sck = es.load_skill_model(args.skill_checkpoint, device)
     policy, pck = tp.load_policy(args.policy_checkpoint, device)
@@ -130,8 +137,9 @@ def main(args: Args) -> None:
     print(f"fine-tuning data: {sizes} (the last {args.expert_fraction:.0%} of each task's episodes in collection order)")
 
     # the pre-trained models' own args: sizes, loss settings, and the policy's batch
-    sargs = dataclasses.replace(es.Args(**sck["args"]), lr=args.lr, seed=args.seed)
-    pargs = dataclasses.replace(tp.Args(**pck["args"]), lr=args.lr, warmup_steps=args.warmup_steps, seed=args.seed,
+    this_run = dict(lr=args.lr, seed=args.seed, tasks=args.tasks, data_dir=args.data_dir, data_quality="near-optimal")
+    sargs = dataclasses.replace(es.Args(**sck["args"]), **this_run)
+    pargs = dataclasses.replace(tp.Args(**pck["args"]), **this_run, warmup_steps=args.warmup_steps,
                                 batch_per_task=args.batch_per_task or pck["args"]["batch_per_task"])
     mean, std = skill_model.obs_mean.cpu(), skill_model.obs_std.cpu()
     writer = SummaryWriter(os.path.join("runs", f"{args.exp_name}__{args.seed}__{int(time.time())}"))
@@ -150,7 +158,7 @@ def main(args: Args) -> None:
         opt = torch.optim.AdamW(skill_model.parameters(), lr=args.lr, weight_decay=sargs.weight_decay)
         sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / max(1, args.warmup_steps)))
         es.run_extraction(skill_model, ep_data, xargs, opt, sched, gen, amp, writer)
-        skill_set_id = f"{skill_set_id}__scratch__{args.exp_name}__{os.getpid()}"
+        skill_set_id = uuid.uuid4().hex  # a new skill set
         print(f"from scratch: extracted skills on the held-out tasks for {n_ex} iterations")
 
     # frozen encoder + codebook: label every window for enhancement, every decision point for the policy
@@ -176,7 +184,7 @@ def main(args: Args) -> None:
 
     def skill_ck(step):
         return {**sck, "model_args": skill_model.cfg, "model": skill_model.state_dict(), "obs_mean": mean, "obs_std": std,
-                "tasks": tasks, "benchmark_seed": benchmark_seed, "stage": "enhance", "skill_set_id": skill_set_id,
+                "tasks": tasks, "benchmark_seed": benchmark_seed, "stage": "enhance", "skill_set_id": skill_set_id, "args": asdict(sargs), "data_quality": "near-optimal",
                 "step": step, "optimizer": opt_d.state_dict(), "finetune_args": asdict(args),
                 "pretrained_skills": args.skill_checkpoint}
 
