@@ -682,6 +682,12 @@ def run_task(job: tuple[str, Args, int]) -> str:
     import torch
 
     torch.set_num_threads(1)  # one thread per worker process
+    if mp.parent_process() is not None:  # a worker: tqdm's default multiprocessing lock leaks a semaphore
+        import threading
+
+        from tqdm import tqdm
+
+        tqdm.set_lock(threading.RLock())
     path = os.path.join(args.data_dir, f"{task}.npz")
     t0 = time.time()
     collect = collect_scripted if args.behavior == "scripted" else collect_sac
