@@ -399,20 +399,23 @@ def collect_scripted(task: str, args: Args, position: int = 0) -> tuple[dict, di
         env.set_task(goals[d["goal_index"][ep]])
         obs, _ = env.reset()
         d["observations"][ep, 0] = obs
-        noise = rng.standard_normal((EPISODE_LEN, ACT_DIM))
+        noise = stds[ep] * rng.standard_normal((EPISODE_LEN, ACT_DIM))
+        random_actions = np.isinf(stds[ep])
+        obs_l, act_l, step_l = [], [], []  # filled per step, stored per episode (less per-step overhead)
         for t in range(EPISODE_LEN):
-            if np.isinf(stds[ep]):
+            if random_actions:
                 act = rng.uniform(-1.0, 1.0, ACT_DIM)
             else:
-                act = np.clip(policy.get_action(obs) + stds[ep] * noise[t], -1.0, 1.0)
+                act = np.clip(policy.get_action(obs) + noise[t], -1.0, 1.0)
             act = act.astype(np.float32)  # step with exactly the stored action, so replays match
             obs, rew, term, trunc, info = env.step(act)
-            d["observations"][ep, t + 1] = obs
-            d["actions"][ep, t] = act
-            d["rewards"][ep, t] = rew
-            d["terminals"][ep, t] = term
-            d["timeouts"][ep, t] = trunc
-            d["success"][ep, t] = info["success"] > 0
+            obs_l.append(obs)
+            act_l.append(act)
+            step_l.append((rew, term, trunc, info["success"] > 0))
+        d["observations"][ep, 1:] = obs_l
+        d["actions"][ep] = act_l
+        rew, term, trunc, succ = zip(*step_l)
+        d["rewards"][ep], d["terminals"][ep], d["timeouts"][ep], d["success"][ep] = rew, term, trunc, succ
     d["noise_std"] = np.where(np.isinf(stds), -1.0, stds).astype(np.float32)  # -1 = uniform random
     return d, make_metadata(task, args)
 
