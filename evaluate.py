@@ -34,7 +34,7 @@ import numpy as np
 import torch
 
 from collect_sac import EPISODE_LEN, N_GOALS, GoSkillError, make_task_env, resolve_tasks
-from extract_skills import CheckpointError, load_skill_model, skill_distribution_outputs
+from extract_skills import CheckpointError, load_skill_model, skill_distribution_outputs, write_json
 from train_policy import load_policy
 
 
@@ -255,13 +255,6 @@ def markdown_table(res: dict) -> str:
     else:
         lines.append(f"| **mean** | **{res['mean_success_rate']:.3f}** | **{res['mean_return']:.1f}** | |")
     return "\n".join(lines)
-
-
-def write_json(obj: dict, path: str) -> None:
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    with open(path + ".tmp", "w") as f:
-        json.dump(obj, f, indent=1)
-    os.replace(path + ".tmp", path)
 
 
 def aggregate(paths: list[str]) -> dict:

@@ -352,6 +352,21 @@ def save_atomic(obj: dict, path: str) -> None:
     os.replace(tmp, path)
 
 
+def write_json(obj: dict, path: str) -> None:
+    """Atomic JSON write (temporary file, then rename)."""
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with open(path + ".tmp", "w") as f:
+        json.dump(obj, f, indent=1)
+    os.replace(path + ".tmp", path)
+
+
+def make_optimizer(model: nn.Module, args):
+    """AdamW (lr, weight_decay) with a linear warm-up over args.warmup_steps; every training stage uses it."""
+    opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / max(1, args.warmup_steps)))
+    return opt, sched
+
+
 def load_checkpoint(path: str, kind: str, device="cpu") -> dict:
     """torch.load(weights_only=True) with one-line errors naming the file and the field."""
     if not os.path.exists(path):
@@ -472,10 +487,7 @@ def skill_distribution_outputs(labels: torch.Tensor, task_of_ep: torch.Tensor, t
         counts[i] = np.bincount(lab[task_of_ep.cpu().numpy() == i].ravel(), minlength=M)[:M]
     frac = counts / np.maximum(counts.sum(1, keepdims=True), 1)
     table = {"tasks": tasks, "n_skills": M, "counts": counts.tolist(), "fraction": frac.round(5).tolist()}
-    tmp = os.path.join(out_dir, f"{name}.json.tmp")
-    with open(tmp, "w") as f:
-        json.dump(table, f, indent=1)
-    os.replace(tmp, os.path.join(out_dir, f"{name}.json"))
+    write_json(table, os.path.join(out_dir, f"{name}.json"))
     fig, ax = plt.subplots(figsize=(0.45 * M + 2.5, 0.3 * len(tasks) + 1.5))
     im = ax.imshow(frac, cmap="viridis", aspect="auto", vmin=0)
     ax.set_xticks(range(M))
@@ -608,8 +620,7 @@ def main(args: Args) -> None:
     os.makedirs(args.output_dir, exist_ok=True)
     paths = {k: os.path.join(args.output_dir, f"skills{k}.pt") for k in ("_extract", "", "_last")}
 
-    opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / max(1, args.warmup_steps)))
+    opt, sched = make_optimizer(model, args)
     start, stats = 0, {}
     if args.resume and os.path.exists(paths["_last"]):
         ck = load_checkpoint(paths["_last"], "skill_model", device)
@@ -693,9 +704,7 @@ def main(args: Args) -> None:
     final = checkpoint(total_iters, "enhance", opt_e) if args.enhance_iters else checkpoint(total_iters, "extract", opt, sched)
     save_atomic(final, paths[""])
     save_atomic(final, paths["_last"])
-    with open(os.path.join(args.output_dir, "skill_stats.json.tmp"), "w") as f:
-        json.dump(stats, f, indent=1)
-    os.replace(os.path.join(args.output_dir, "skill_stats.json.tmp"), os.path.join(args.output_dir, "skill_stats.json"))
+    write_json(stats, os.path.join(args.output_dir, "skill_stats.json"))
     print("\n| skill | windows | MSE after extraction | MSE after enhancement |\n|---|---|---|---|")
     for k in sorted(map(int, stats["windows_per_code"])):
         print(f"| {k} | {stats['windows_per_code'][str(k)]} | {stats['mse_per_skill_after_extraction'][str(k)]:.4f} | "

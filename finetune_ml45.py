@@ -42,7 +42,7 @@ import torch
 import extract_skills as es
 import train_policy as tp
 from collect_sac import EPISODE_LEN, GoSkillError, load_datasets, resolve_tasks
-from evaluate import SeqAgent, evaluate_and_write, run_episodes, summarize, write_json
+from evaluate import SeqAgent, evaluate_and_write, run_episodes, summarize
 
 
 @dataclass
@@ -155,8 +155,7 @@ def main(args: Args) -> None:
                                     reseed_every=min(sargs.reseed_every, max(1, n_ex // 5)),
                                     warmup_steps=args.warmup_steps, save_every=10**9)
         ep_data = es.EpisodeData(data, tasks, mean, std, device)
-        opt = torch.optim.AdamW(skill_model.parameters(), lr=args.lr, weight_decay=sargs.weight_decay)
-        sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / max(1, args.warmup_steps)))
+        opt, sched = es.make_optimizer(skill_model, xargs)  # xargs: this run's lr and warm-up
         es.run_extraction(skill_model, ep_data, xargs, opt, sched, gen, amp, writer)
         skill_set_id = uuid.uuid4().hex  # a new skill set
         print(f"from scratch: extracted skills on the held-out tasks for {n_ex} iterations")
@@ -173,7 +172,7 @@ def main(args: Args) -> None:
     seqs = {t: tp.build_sequences(pck["policy"], data[t], skill_model, mean, std, pargs.return_scale, H) for t in tasks}
     prompts = tp.make_prompts(seqs, pargs.prompt_len, pargs.prompt_top_episodes)
     sampler = tp.SequenceSampler(seqs, prompts, pargs.context_len, pargs.prompt_len, device)
-    opt_p, sched_p = tp.make_optimizer(policy, pargs)
+    opt_p, sched_p = es.make_optimizer(policy, pargs)
     prompts_eval = tp.eval_prompt(prompts, pargs.prompt_len, seqs[tasks[0]]["timesteps"])
     dec_batch = len(tasks) * 2 * pargs.batch_per_task
 
@@ -224,7 +223,7 @@ def main(args: Args) -> None:
         "iters": args.iters}, args.output_dir)
     curve.append({"iteration": args.iters, "mean_success_rate": res["mean_success_rate"],
                   "mean_return": res["mean_return"], "tasks": res["tasks"]})
-    write_json({"from_scratch": args.from_scratch, "curve": curve, "args": asdict(args)},
+    es.write_json({"from_scratch": args.from_scratch, "curve": curve, "args": asdict(args)},
                os.path.join(args.output_dir, "curve.json"))
     writer.close()
 

@@ -35,7 +35,7 @@ import torch.nn.functional as F
 
 from collect_sac import ACT_DIM, EPISODE_LEN, GoSkillError, load_datasets, resolve_tasks
 from extract_skills import (CKPT_VERSION, CausalTransformer, CheckpointError, label_skills, load_checkpoint,
-                            load_skill_model, pooled_stats, save_atomic, setup)
+                            load_skill_model, make_optimizer, pooled_stats, save_atomic, setup)
 
 
 @dataclass
@@ -331,12 +331,6 @@ def policy_checkpoint(model, opt, sched, args, tasks, prompts_eval, target_retur
             "skill_set_id": skill_ck["skill_set_id"] if skill_ck else None, "data_quality": args.data_quality,
             "args": asdict(args), "step": step, "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
             **(extra or {})}
-
-
-def make_optimizer(model, args):
-    opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / max(1, args.warmup_steps)))
-    return opt, sched
 
 
 def main(args: Args) -> None:
