@@ -259,16 +259,7 @@ def markdown_table(res: dict) -> str:
 
 def aggregate(paths: list[str]) -> dict:
     """Mean +- std over results.json files of different training seeds (the paper reports 5)."""
-    runs = []
-    for p in paths:
-        try:
-            with open(p) as f:
-                runs.append(json.load(f))
-        except (OSError, json.JSONDecodeError) as e:
-            raise GoSkillError(f"{p}: unreadable results file ({type(e).__name__}: {e})") from None
-        for key in ("tasks", "mean_success_rate", "mean_return"):
-            if key not in runs[-1]:
-                raise GoSkillError(f"{p}: key '{key}': missing (not a results.json of evaluate.py)")
+    runs = [read_results(p) for p in paths]
     tasks = list(runs[0]["tasks"])
     for p, r in zip(paths, runs):
         if set(r["tasks"]) != set(tasks):
@@ -287,9 +278,23 @@ def aggregate(paths: list[str]) -> dict:
     return out
 
 
+def read_results(p: str) -> dict:
+    """One results.json of evaluate.py (a run or an aggregate), checked for the keys the summaries use."""
+    try:
+        with open(p) as f:
+            r = json.load(f)
+    except (OSError, json.JSONDecodeError) as e:
+        raise GoSkillError(f"{p}: unreadable results file ({type(e).__name__}: {e})") from None
+    for key in ("tasks", "mean_success_rate", "mean_return"):
+        if not isinstance(r, dict) or key not in r:
+            raise GoSkillError(f"{p}: key '{key}': missing (not a results.json of evaluate.py)")
+    return r
+
+
 def plot_comparison(paths: list[str], out_png: str) -> None:
     """Bars with error bars of mean success rate and return (paper Figure 5). Each file's label is
-    its folder path: `<quality>/<method>/results.json` (aggregated with --aggregate, or one seed)."""
+    its folder path: `<quality>/<method>/results.json` (aggregated with --aggregate, or one seed).
+    Writes `comparison.png` and the same numbers as a table, `comparison.md`, next to it."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -297,8 +302,7 @@ def plot_comparison(paths: list[str], out_png: str) -> None:
 
     groups: dict = {}
     for p in paths:
-        with open(p) as f:
-            r = json.load(f)
+        r = read_results(p)
         method, quality = os.path.basename(os.path.dirname(os.path.abspath(p))), os.path.basename(
             os.path.dirname(os.path.dirname(os.path.abspath(p))))
         groups.setdefault(quality, {})[method] = r
@@ -318,6 +322,30 @@ def plot_comparison(paths: list[str], out_png: str) -> None:
     fig.savefig(out_png, dpi=120)
     plt.close(fig)
     print(f"wrote {out_png}")
+    table = comparison_table(groups)
+    with open(os.path.join(os.path.dirname(out_png), "comparison.md"), "w") as f:
+        f.write(table + "\n")
+    print(table)
+
+
+def comparison_table(groups: dict) -> str:
+    """The numbers behind the bars: one row per method, one column pair per data quality."""
+    qualities = list(groups)
+    methods = sorted({m for g in groups.values() for m in g})
+    head = "| method | " + " | ".join(f"{q} success | {q} return" for q in qualities) + " | seeds |"
+    lines = [head, "|---" * (2 * len(qualities) + 2) + "|"]
+    for m in methods:
+        cells, seeds = [], set()
+        for q in qualities:
+            r = groups[q].get(m)
+            if r is None:
+                cells += ["", ""]
+                continue
+            seeds.add(len(r.get("runs", [None])))  # an aggregated file lists its runs; a single run is 1
+            cells += [f"{r['mean_success_rate']:.3f} ± {r.get('mean_success_rate_std', 0.0):.3f}",
+                      f"{r['mean_return']:.0f} ± {r.get('mean_return_std', 0.0):.0f}"]
+        lines.append(f"| {m} | " + " | ".join(cells) + f" | {'/'.join(map(str, sorted(seeds)))} |")
+    return "\n".join(lines)
 
 
 def load_agent(skill_path: str, policy_path: str, device, target_return=None) -> tuple[SeqAgent, dict]:

@@ -464,3 +464,34 @@ def test_aggregate_mean_and_std_by_hand(tmp_path):
     with pytest.raises(cs.GoSkillError, match="mean_success_rate") as e:
         ev.aggregate([str(tmp_path / "a.json"), str(tmp_path / "bad.json")])
     assert "\n" not in str(e.value)
+
+
+# ----------------------------------------------------------------------------------------------
+# 7. --plot: the bar chart of the comparison and the table behind it
+# ----------------------------------------------------------------------------------------------
+def test_plot_writes_chart_and_table(tmp_path):
+    import tyro
+
+    def res(sr, sr_std, ret, ret_std, runs):
+        return {"tasks": {"reach-v3": {"success_rate": sr, "mean_return": ret, "episodes": 10}},
+                "mean_success_rate": sr, "mean_success_rate_std": sr_std, "mean_return": ret,
+                "mean_return_std": ret_std, "runs": [f"s{i}/results.json" for i in range(runs)]}
+    files = {("near-optimal", "go-skill"): res(0.7, 0.05, 3000.0, 120.0, 3),
+             ("near-optimal", "mtdt"): res(0.4, 0.1, 2000.0, 300.0, 3),
+             ("sub-optimal", "go-skill"): res(0.6, 0.0, 2500.0, 0.0, 3)}
+    paths = []
+    for (q, m), r in files.items():
+        (tmp_path / q / m).mkdir(parents=True)
+        (tmp_path / q / m / "results.json").write_text(json.dumps(r))
+        paths.append(str(tmp_path / q / m / "results.json"))
+    out = tmp_path / "out"
+    ev.main(tyro.cli(ev.Args, args=["--plot", *paths, "--output-dir", str(out)]))
+    assert (out / "comparison.png").stat().st_size > 1000
+    rows = {line.split("|")[1].strip(): line for line in (out / "comparison.md").read_text().splitlines()[2:]}
+    assert set(rows) == {"go-skill", "mtdt"}
+    assert "0.700 ± 0.050 | 3000 ± 120 | 0.600 ± 0.000 | 2500 ± 0" in rows["go-skill"]
+    assert "0.400 ± 0.100 | 2000 ± 300 |  |  | 3" in rows["mtdt"]  # no sub-optimal run: empty cells
+    # a file that is not a results.json: one GoSkillError line naming it
+    (tmp_path / "bad.json").write_text("[1, 2]")
+    with pytest.raises(cs.GoSkillError, match="bad.json: key 'tasks'"):
+        ev.main(tyro.cli(ev.Args, args=["--plot", str(tmp_path / "bad.json"), "--output-dir", str(out)]))
