@@ -18,7 +18,7 @@ with one batched forward per env step.
 
 Run:  python evaluate.py --skill-checkpoint checkpoints/skills.pt --policy-checkpoint checkpoints/policy.pt
       python evaluate.py --aggregate s1/results.json s2/results.json --output-dir agg   (mean +- std over seeds)
-      python evaluate.py --plot results/*/*/results.json --output-dir results          (bar chart, Figure 5)
+      python evaluate.py --plot results/*/*/results.json --output-dir results          (comparison.png + comparison.md, Figure 5)
 """
 
 from __future__ import annotations
