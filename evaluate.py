@@ -34,7 +34,7 @@ import numpy as np
 import torch
 
 from collect_sac import EPISODE_LEN, N_GOALS, GoSkillError, make_task_env, resolve_tasks
-from extract_skills import CheckpointError, load_skill_model, skill_distribution_outputs, write_json
+from extract_skills import CheckpointError, load_skill_model, skill_distribution_outputs, write_json, write_text
 from train_policy import load_policy
 
 
@@ -323,8 +323,7 @@ def plot_comparison(paths: list[str], out_png: str) -> None:
     plt.close(fig)
     print(f"wrote {out_png}")
     table = comparison_table(groups)
-    with open(os.path.join(os.path.dirname(out_png), "comparison.md"), "w") as f:
-        f.write(table + "\n")
+    write_text(table + "\n", os.path.join(os.path.dirname(out_png), "comparison.md"))
     print(table)
 
 
@@ -348,6 +347,13 @@ def comparison_table(groups: dict) -> str:
     return "\n".join(lines)
 
 
+def require_counts(*flags: tuple[str, int]) -> None:
+    """Counts such as --episodes-per-task must be >= 1: one error line naming the flag, before any work."""
+    for flag, value in flags:
+        if value < 1:
+            raise GoSkillError(f"{flag} {value}: expected a whole number >= 1")
+
+
 def load_agent(skill_path: str, policy_path: str, device, target_return=None) -> tuple[SeqAgent, dict]:
     """Rebuild the deployable agent from the two checkpoints (used by finetune_ml45.py too)."""
     policy, pck = load_policy(policy_path, device)
@@ -369,8 +375,7 @@ def evaluate_and_write(agent, pck: dict, tasks: list[str], args, extra: dict, ou
                env_steps_per_second=raw["env_steps_per_second"], raw_env_steps_per_second=raw["raw_env_steps_per_second"])
     write_json(res, os.path.join(out_dir, "results.json"))
     table = markdown_table(res)
-    with open(os.path.join(out_dir, "results.md"), "w") as f:
-        f.write(table + "\n")
+    write_text(table + "\n", os.path.join(out_dir, "results.md"))
     if any(v["usage"] for v in raw["tasks"].values()):  # task x skill usage while acting (Figure 7 right)
         labels = torch.cat([torch.stack(raw["tasks"][t]["usage"]) for t in tasks])
         task_of = torch.cat([torch.full((len(raw["tasks"][t]["usage"]),), i) for i, t in enumerate(tasks)])
@@ -390,13 +395,10 @@ def main(args: Args) -> None:
     if args.aggregate:
         res = aggregate(args.aggregate)
         write_json(res, os.path.join(args.output_dir, "results.json"))
-        with open(os.path.join(args.output_dir, "results.md"), "w") as f:
-            f.write(markdown_table(res) + "\n")
+        write_text(markdown_table(res) + "\n", os.path.join(args.output_dir, "results.md"))
         print(markdown_table(res))
         return
-    for flag, value in (("--episodes-per-task", args.episodes_per_task), ("--envs-per-task", args.envs_per_task)):
-        if value < 1:
-            raise GoSkillError(f"{flag} {value}: expected a whole number >= 1")
+    require_counts(("--episodes-per-task", args.episodes_per_task), ("--envs-per-task", args.envs_per_task))
     torch.manual_seed(args.seed)
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
     agent, pck = load_agent(args.skill_checkpoint, args.policy_checkpoint, device, args.target_return)

@@ -352,12 +352,16 @@ def save_atomic(obj: dict, path: str) -> None:
     os.replace(tmp, path)
 
 
-def write_json(obj: dict, path: str) -> None:
-    """Atomic JSON write (temporary file, then rename)."""
+def write_text(text: str, path: str) -> None:
+    """Atomic text write (temporary file, then rename): a good file is never left half-overwritten."""
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     with open(path + ".tmp", "w") as f:
-        json.dump(obj, f, indent=1)
+        f.write(text)
     os.replace(path + ".tmp", path)
+
+
+def write_json(obj: dict, path: str) -> None:
+    write_text(json.dumps(obj, indent=1), path)
 
 
 def make_optimizer(model: nn.Module, args):
@@ -659,7 +663,7 @@ def main(args: Args) -> None:
     index = tuple(x.to(device) for x in build_skill_index(labels, starts))
     sorted_ep, sorted_t, classes, counts, offsets = index
     skill_distribution_outputs(labels.clamp_min(0), data.task_of_ep, tasks, args.n_skills,
-                                       args.output_dir, "skill_distribution", writer, args.extract_iters)
+                               args.output_dir, "skill_distribution", writer, args.extract_iters)
     print(f"codes in use over the data: {len(classes)} of {args.n_skills}; windows per code: "
           f"{dict(zip(classes.tolist(), counts.tolist()))}")
     eval_gen = torch.Generator(device=device)

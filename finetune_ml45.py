@@ -42,7 +42,7 @@ import torch
 import extract_skills as es
 import train_policy as tp
 from collect_sac import EPISODE_LEN, GoSkillError, load_datasets, resolve_tasks
-from evaluate import SeqAgent, evaluate_and_write, run_episodes, summarize
+from evaluate import SeqAgent, evaluate_and_write, require_counts, run_episodes, summarize
 
 
 @dataclass
@@ -105,10 +105,8 @@ def main(args: Args) -> None:
     tasks = resolve_tasks(args.tasks)
     if not 0 < args.expert_fraction <= 1:
         raise GoSkillError(f"--expert-fraction {args.expert_fraction}: expected a value in (0, 1]")
-    for flag, value in (("--iters", args.iters), ("--eval-every", args.eval_every),
-                        ("--episodes-per-task", args.episodes_per_task), ("--envs-per-task", args.envs_per_task)):
-        if value < 1:
-            raise GoSkillError(f"{flag} {value}: expected a whole number >= 1")
+    require_counts(("--iters", args.iters), ("--eval-every", args.eval_every),
+                   ("--episodes-per-task", args.episodes_per_task), ("--envs-per-task", args.envs_per_task))
     if args.scratch_extract_iters is not None and args.scratch_extract_iters < 0:
         raise GoSkillError(f"--scratch-extract-iters {args.scratch_extract_iters}: expected >= 0")
     device, amp, gen = es.setup(args)
@@ -183,9 +181,9 @@ def main(args: Args) -> None:
 
     def skill_ck(step):
         return {**sck, "model_args": skill_model.cfg, "model": skill_model.state_dict(), "obs_mean": mean, "obs_std": std,
-                "tasks": tasks, "benchmark_seed": benchmark_seed, "stage": "enhance", "skill_set_id": skill_set_id, "args": asdict(sargs), "data_quality": "near-optimal",
-                "step": step, "optimizer": opt_d.state_dict(), "finetune_args": asdict(args),
-                "pretrained_skills": args.skill_checkpoint}
+                "tasks": tasks, "benchmark_seed": benchmark_seed, "stage": "enhance", "skill_set_id": skill_set_id,
+                "args": asdict(sargs), "data_quality": "near-optimal", "step": step, "optimizer": opt_d.state_dict(),
+                "finetune_args": asdict(args), "pretrained_skills": args.skill_checkpoint}
 
     def evaluate_now(step):
         agent = SeqAgent(policy.eval(), policy_ck(step), skill_model.eval(), None, device)
@@ -224,7 +222,7 @@ def main(args: Args) -> None:
     curve.append({"iteration": args.iters, "mean_success_rate": res["mean_success_rate"],
                   "mean_return": res["mean_return"], "tasks": res["tasks"]})
     es.write_json({"from_scratch": args.from_scratch, "curve": curve, "args": asdict(args)},
-               os.path.join(args.output_dir, "curve.json"))
+                  os.path.join(args.output_dir, "curve.json"))
     writer.close()
 
 

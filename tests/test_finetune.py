@@ -284,8 +284,8 @@ def test_dt_baseline_policy_is_one_error_line(pretrained, policies, heldout, tmp
 
 @pytest.mark.parametrize("flag", ["--eval-every", "--episodes-per-task", "--envs-per-task"])
 def test_zero_counts_are_one_error_line(flag, pretrained, heldout, tmp_path):
-    """Fails at present: `--eval-every 0` evaluates iteration 0 and then dies with a ZeroDivisionError
-    traceback in the training loop; `--episodes-per-task 0` / `--envs-per-task 0` die with one in
-    evaluate.run_episodes. Expected: one `error:` line naming the flag before any work, nothing written."""
+    """A zero count once gave a traceback (`--eval-every 0` a ZeroDivisionError in the training loop,
+    `--episodes-per-task 0` / `--envs-per-task 0` one in evaluate.run_episodes). Expected: one `error:`
+    line naming the flag before any work, nothing written."""
     finetune_fails(tmp_path, pretrained.skill, pretrained.policy, heldout, flag, args=with_flag(FT_TINY, flag, "0"))
 
