@@ -43,7 +43,8 @@ import numpy as np
 
 warnings.filterwarnings("ignore", message="Constant.s. may be too high")  # MetaWorld scripted policies
 
-FORMAT_VERSION = 1  # bump when the .npz schema changes; the loader refuses other versions
+FORMAT_VERSION = 2  # bump when the .npz schema changes; the loader refuses other versions
+# v2: random-goal setting (a fresh object/goal position per episode) and `rand_vec` per episode
 EPISODE_LEN = 500  # MetaWorld's max_path_length: step 500 returns truncated=True
 OBS_DIM = 39  # 18 current + 18 previous hand/object features + 3 goal
 ACT_DIM = 4
@@ -96,7 +97,10 @@ class Args:
     tasks: str = "mt10"
     """a named set (mt10, mt30, mt50, ml45-train, ml45-test) or a comma list of task names"""
     benchmark_seed: int = 0
-    """seed of MetaWorld's goal sampling (`metaworld.MT1(task, seed=...)`): fixes the 50 goals"""
+    """seed of `metaworld.MT1(task, seed=...)` (the env's task data; with --goals fixed also the 50 goals)"""
+    goals: Literal["random", "fixed"] = "random"
+    """random: the paper's random-goal setting, a fresh object/goal position at every reset from the env's
+    seeded RNG; fixed: MetaWorld's convention, episode e on the e mod 50-th of the 50 pre-sampled goals"""
     behavior: Literal["sac", "scripted"] = "sac"
     """`sac`: SAC-Replay (the paper's data); `scripted`: noisy scripted expert (fast stand-in)"""
     overwrite: bool = False
@@ -181,9 +185,54 @@ def make_task_env(task: str, benchmark_seed: int):
     return env, list(benchmark.train_tasks)
 
 
-def task_seed(seed: int, task: str) -> int:
-    """A per-task seed that does not depend on the task's position in --tasks."""
-    return (seed * 1_000_003 + zlib.crc32(task.encode())) % (2**31)
+def task_seed(seed: int, task: str, stream: str = "data") -> int:
+    """A per-task seed that does not depend on the task's position in --tasks.
+
+    `stream` separates the seed streams: "data" (collection) and "eval" (evaluate.py) hash to
+    different seeds, so evaluation positions are fresh draws, not the data's.
+    """
+    salt = task if stream == "data" else f"{stream}/{task}"
+    return (seed * 1_000_003 + zlib.crc32(salt.encode())) % (2**31)
+
+
+class GoalSampler:
+    """Where each episode of one env starts: the random-goal setting, or MetaWorld's 50 fixed goals.
+
+    random (paper, appendix A: "both objects and goals are reset randomly at the start of each
+    episode"; official release: `_freeze_rand_vec = False`): after `set_task`, every `reset()` draws a
+    fresh position from the env's own RNG, seeded once with `seed`. fixed: episode e on goal e mod 50.
+    `reset(env)` -> (obs, rand_vec), rand_vec being the position the episode runs on (3-6 floats).
+    """
+
+    def __init__(self, env, goals: list, mode: str, seed: int):
+        if mode not in ("random", "fixed"):
+            raise GoSkillError(f"--goals: expected random or fixed, found {mode!r}")
+        self.env, self.goals, self.mode, self.episode = env, goals, mode, 0
+        env.set_task(goals[0])
+        env.seed(seed)
+        if mode == "random":
+            env._freeze_rand_vec = False
+            env.seeded_rand_vec = True
+
+    def goal_index(self) -> int:
+        """The fixed goal of the next episode, or -1 (random)."""
+        return self.episode % N_GOALS if self.mode == "fixed" else -1
+
+    def reset(self):
+        if self.mode == "fixed":
+            self.env.set_task(self.goals[self.episode % N_GOALS])
+        self.episode += 1
+        obs, _ = self.env.reset()
+        return obs, np.array(self.env._last_rand_vec, dtype=np.float64)
+
+
+def replay_reset(env, goals: list, rand_vec: np.ndarray):
+    """Reset `env` onto a stored episode's position (its `rand_vec`): stepping the stored actions from
+    here reproduces the episode (observations to ~1e-8, rewards to ~1e-7)."""
+    env.set_task(goals[0])
+    env._last_rand_vec = np.array(rand_vec, dtype=np.float64).copy()
+    env._freeze_rand_vec = True
+    return env.reset()[0]
 
 
 def package_versions() -> dict:
@@ -211,7 +260,7 @@ class DatasetError(GoSkillError):
     """A dataset file is missing, truncated, foreign or inconsistent."""
 
 
-def empty_episodes(n: int) -> dict[str, np.ndarray]:
+def empty_episodes(n: int, rand_vec_dim: int) -> dict[str, np.ndarray]:
     """Pre-allocated arrays for `n` full episodes (the on-disk schema, minus metadata)."""
     return {
         "observations": np.zeros((n, EPISODE_LEN + 1, OBS_DIM), np.float32),  # s_0..s_500
@@ -220,7 +269,8 @@ def empty_episodes(n: int) -> dict[str, np.ndarray]:
         "terminals": np.zeros((n, EPISODE_LEN), bool),
         "timeouts": np.zeros((n, EPISODE_LEN), bool),
         "success": np.zeros((n, EPISODE_LEN), bool),  # info["success"] after each step
-        "goal_index": np.zeros((n,), np.int64),  # which of the task's 50 goals
+        "goal_index": np.full((n,), -1, np.int64),  # which of the 50 fixed goals (--goals fixed), else -1
+        "rand_vec": np.zeros((n, rand_vec_dim), np.float64),  # each episode's reset position (object, goal)
         "collection_order": np.arange(n, dtype=np.int64),  # episode order of collection
     }
 
@@ -235,6 +285,7 @@ SCHEMA = {
     "success": (np.bool_, ("N", EPISODE_LEN)),
     "goal_index": (np.int64, ("N",)),
     "collection_order": (np.int64, ("N",)),
+    "rand_vec": (np.float64, ("N", "D")),  # D: 3-6 floats by task
 }
 OPTIONAL = {"noise_std": (np.float32, ("N",))}
 
@@ -278,7 +329,9 @@ def _open_npz(path: str):
     if not isinstance(meta, dict) or meta.get("format_version") != FORMAT_VERSION:
         found = meta.get("format_version") if isinstance(meta, dict) else type(meta).__name__
         data.close()
-        raise DatasetError(f"{path}: key 'metadata.format_version': expected {FORMAT_VERSION}, found {found}")
+        hint = " (an old-format file: re-collect it with collect_sac.py --overwrite)" if isinstance(found, int) and \
+            found < FORMAT_VERSION else ""
+        raise DatasetError(f"{path}: key 'metadata.format_version': expected {FORMAT_VERSION}, found {found}{hint}")
     return data, meta
 
 
@@ -319,7 +372,8 @@ def _validated_arrays(path: str, data) -> dict:
         if arr.dtype != dtype:
             raise DatasetError(f"{path}: key '{key}': expected dtype {np.dtype(dtype).name}, found {arr.dtype}")
         n = arr.shape[0] if (n is None and arr.ndim) else n
-        want = tuple(n if s == "N" else s for s in shape)
+        want = tuple(n if s == "N" else (arr.shape[1] if s == "D" and arr.ndim == 2 and arr.shape[1] else s)
+                     for s in shape)
         if arr.shape != want:
             raise DatasetError(f"{path}: key '{key}': expected shape {want}, found {arr.shape}")
         if arr.dtype.kind == "f" and not np.isfinite(arr).all():
@@ -330,8 +384,8 @@ def _validated_arrays(path: str, data) -> dict:
     if np.abs(out["actions"]).max() > 1.0:
         raise DatasetError(f"{path}: key 'actions': expected values in [-1, 1], found max |a| = "
                            f"{np.abs(out['actions']).max():.3f}")
-    if out["goal_index"].min() < 0 or out["goal_index"].max() >= N_GOALS:
-        raise DatasetError(f"{path}: key 'goal_index': expected values in [0, {N_GOALS}), found "
+    if out["goal_index"].min() < -1 or out["goal_index"].max() >= N_GOALS:
+        raise DatasetError(f"{path}: key 'goal_index': expected values in [-1, {N_GOALS}) (-1: random goal), found "
                            f"[{out['goal_index'].min()}, {out['goal_index'].max()}]")
     return out
 
@@ -370,7 +424,7 @@ def dataset_summary(d: dict) -> dict:
 
 def make_metadata(task: str, args: Args, **extra) -> dict:
     return {"format_version": FORMAT_VERSION, "task": task, "benchmark_seed": args.benchmark_seed,
-            "behavior": args.behavior, "args": asdict(args), "packages": package_versions(), **extra}
+            "behavior": args.behavior, "goals": args.goals, "env_seed": task_seed(args.seed, task), "args": asdict(args), "packages": package_versions(), **extra}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -389,15 +443,15 @@ def collect_scripted(task: str, args: Args, position: int = 0) -> tuple[dict, di
     from tqdm import tqdm
 
     env, goals = make_task_env(task, args.benchmark_seed)
+    sampler = GoalSampler(env, goals, args.goals, task_seed(args.seed, task))
     policy = ENV_POLICY_MAP[task]()
     rng = np.random.default_rng(task_seed(args.seed, task))
     n = args.episodes_per_task
-    d = empty_episodes(n)
+    d = empty_episodes(n, len(env._last_rand_vec))
     stds = noise_schedule(args)
-    d["goal_index"][:] = np.arange(n) % N_GOALS  # one episode per goal, in turn
     for ep in tqdm(range(n), desc=task, position=position, leave=False, disable=not sys.stderr.isatty()):
-        env.set_task(goals[d["goal_index"][ep]])
-        obs, _ = env.reset()
+        d["goal_index"][ep] = sampler.goal_index()
+        obs, d["rand_vec"][ep] = sampler.reset()
         d["observations"][ep, 0] = obs
         noise = stds[ep] * rng.standard_normal((EPISODE_LEN, ACT_DIM))
         random_actions = np.isinf(stds[ep])
@@ -484,9 +538,11 @@ def collect_sac(task: str, args: Args, position: int = 0) -> tuple[dict, dict]:
 
     n_ep = -(-args.total_timesteps // EPISODE_LEN)  # whole episodes
     total = n_ep * EPISODE_LEN
-    d = empty_episodes(n_ep)
-    # random goals: each block of 50 episodes visits the 50 goals in a random order
-    d["goal_index"][:] = np.concatenate([rng.permutation(N_GOALS) for _ in range(-(-n_ep // N_GOALS))])[:n_ep]
+    env, goals = make_task_env(task, args.benchmark_seed)
+    eval_env, _ = make_task_env(task, args.benchmark_seed)
+    goal_sampler = GoalSampler(env, goals, args.goals, seed)
+    eval_sampler = GoalSampler(eval_env, goals, args.goals, task_seed(args.seed, task, "sac-eval"))
+    d = empty_episodes(n_ep, len(env._last_rand_vec))
 
     actor = Actor().to(device)
     qf1, qf2, qf1_target, qf2_target = (SoftQNetwork().to(device) for _ in range(4))
@@ -525,21 +581,21 @@ def collect_sac(task: str, args: Args, position: int = 0) -> tuple[dict, dict]:
         for k in SCHEMA:
             d[k][:done_ep] = part[k][:done_ep]
         rng.bit_generator.state = json.loads(ck["numpy_rng"])
+        for smp, key in ((goal_sampler, "env_rng"), (eval_sampler, "eval_env_rng")):  # the envs' position streams
+            smp.env.np_random.bit_generator.state = json.loads(ck[key])
+            smp.episode = int(ck[key + "_episode"])
         torch.set_rng_state(ck["torch_rng"])
         print(f"[{task}] resumed at step {start}")
 
     run_name = f"{task}__{args.exp_name}__{args.seed}"
     writer = SummaryWriter(os.path.join("runs", run_name))
     writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))
-    env, goals = make_task_env(task, args.benchmark_seed)
-    eval_env, _ = make_task_env(task, args.benchmark_seed)
     flat_obs = d["observations"].reshape(-1, OBS_DIM)  # view: episode e, step t -> row e*501+t
 
     def evaluate_policy() -> tuple[float, float]:
         succ, rets = [], []
-        for i in range(args.eval_episodes):
-            eval_env.set_task(goals[i % N_GOALS])
-            o, _ = eval_env.reset()
+        for _ in range(args.eval_episodes):
+            o, _ = eval_sampler.reset()
             s, ret = False, 0.0
             for _ in range(EPISODE_LEN):
                 with torch.no_grad():
@@ -557,6 +613,9 @@ def collect_sac(task: str, args: Args, position: int = 0) -> tuple[dict, dict]:
         ck = {k: m.state_dict() for k, m in modules.items()}
         ck.update(log_alpha=log_alpha.detach().cpu(), global_step=step, torch_rng=torch.get_rng_state(),
                   numpy_rng=json.dumps(rng.bit_generator.state), format_version=FORMAT_VERSION, args=asdict(args))
+        for smp, key in ((goal_sampler, "env_rng"), (eval_sampler, "eval_env_rng")):
+            ck[key] = json.dumps(smp.env.np_random.bit_generator.state)
+            ck[key + "_episode"] = smp.episode
         tmp = f"{ckpt_path}.tmp"
         torch.save(ck, tmp)
         os.replace(tmp, ckpt_path)
@@ -567,8 +626,8 @@ def collect_sac(task: str, args: Args, position: int = 0) -> tuple[dict, dict]:
     for global_step in range(start, total):
         ep, t = divmod(global_step, EPISODE_LEN)
         if t == 0:
-            env.set_task(goals[d["goal_index"][ep]])
-            obs, _ = env.reset()
+            d["goal_index"][ep] = goal_sampler.goal_index()
+            obs, d["rand_vec"][ep] = goal_sampler.reset()
             d["observations"][ep, 0] = obs
         if global_step < args.learning_starts:
             action = rng.uniform(-1.0, 1.0, ACT_DIM).astype(np.float32)  # stored == executed
@@ -670,7 +729,7 @@ def is_complete(path: str, task: Optional[str] = None, args: Optional[Args] = No
         return True
     m = d["metadata"]
     n_ep = args.episodes_per_task if args.behavior == "scripted" else -(-args.total_timesteps // EPISODE_LEN)
-    want = {"task": task, "behavior": args.behavior, "benchmark_seed": args.benchmark_seed}
+    want = {"task": task, "behavior": args.behavior, "benchmark_seed": args.benchmark_seed, "goals": args.goals}
     bad = [f"{k} {m.get(k)} (this run: {v})" for k, v in want.items() if m.get(k) != v]
     if d["rewards"].shape[0] != n_ep:
         bad.append(f"{d['rewards'].shape[0]} episodes (this run: {n_ep})")

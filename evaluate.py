@@ -11,10 +11,14 @@ Paper: Sec. 3.3 and Figure 4 (deployment), Sec. 4 (protocol).
     every H steps (decision point T):  policy(prompt, (r, s, z) history) -> skill index -> codebook -> z_T
     in between:  decoder(z_T, (z_{T,h}, s_{T+h}, a_{T+h}) since T) -> a_t,  z_{T,h} = G(s_t - s_T)
 
-Protocol: for each task, --episodes-per-task full 500-step episodes, episode e on goal e mod 50
-(one episode per goal at 50, MetaWorld's convention); success = success at any step; return =
-sum of the 500 rewards (the paper's metric). All episodes of all tasks of a wave step together,
-with one batched forward per env step.
+Protocol (paper Sec. 4, appendix A): the random-goal setting. For each task, --episodes-per-task
+full 500-step episodes, each on a fresh object and goal position drawn by the env's own RNG from
+the "eval" seed stream (`collect_sac.task_seed(..., "eval")`), disjoint from the data's stream;
+results.json records every episode's `rand_vec`. `--goals fixed` is MetaWorld's convention instead
+(episode e on the e mod 50-th pre-sampled goal). Success = success at any step; return = sum of
+the 500 rewards (the paper's metric). Each episode gets its own prompt: the tail of one of the
+task's best episodes, drawn by --seed. All episodes of all tasks of a wave step together, with one
+batched forward per env step.
 
 Run:  python evaluate.py --skill-checkpoint checkpoints/skills.pt --policy-checkpoint checkpoints/policy.pt
       python evaluate.py --aggregate s1/results.json s2/results.json --output-dir agg   (mean +- std over seeds)
@@ -28,13 +32,14 @@ import os
 import sys
 import time
 from dataclasses import dataclass, field
-from typing import Optional
+from typing import Literal, Optional
 
 import numpy as np
 import torch
 
-from collect_sac import EPISODE_LEN, N_GOALS, GoSkillError, make_task_env, resolve_tasks
-from extract_skills import CheckpointError, load_skill_model, skill_distribution_outputs, write_json, write_text
+from collect_sac import EPISODE_LEN, GoalSampler, GoSkillError, make_task_env, resolve_tasks, task_seed
+from extract_skills import (CheckpointError, load_skill_model, pick_device, skill_distribution_outputs, write_json,
+                            write_text)
 from train_policy import load_policy
 
 
@@ -43,7 +48,8 @@ class Args:
     exp_name: str = "evaluate"
     """the name of this experiment"""
     seed: int = 1
-    """torch seed of the evaluation (the policies act deterministically: argmax skill, mean action)"""
+    """seed of the evaluation's positions (its own stream, disjoint from the data's) and prompt draws
+    (the policies act deterministically: argmax skill, mean action)"""
     torch_deterministic: bool = True
     """if toggled, `torch.backends.cudnn.deterministic=True`"""
     cuda: bool = True
@@ -59,7 +65,9 @@ class Args:
     tasks: Optional[str] = None
     """tasks to evaluate (default: every task of the policy checkpoint)"""
     episodes_per_task: int = 50
-    """full 500-step episodes per task, episode e on goal e mod 50"""
+    """full 500-step episodes per task, each on a fresh random position (paper: 50)"""
+    goals: Literal["random", "fixed"] = "random"
+    """random: the paper's random-goal setting; fixed: MetaWorld's 50 pre-sampled goals, episode e on goal e mod 50"""
     envs_per_task: int = 10
     """env instances per task stepped together; episodes run in waves of this many (memory: ~21 MB/env)"""
     target_return: Optional[float] = None
@@ -77,8 +85,10 @@ class SeqAgent:
     """Deployment of a SeqPolicy (Sec. 3.3). GO-Skill: one policy call every H steps, the skill
     decoder acts in between. DT baselines: H = 1 and the policy's output is the action."""
 
-    def __init__(self, policy, pck: dict, skill_model=None, target_return: Optional[float] = None, device="cpu"):
+    def __init__(self, policy, pck: dict, skill_model=None, target_return: Optional[float] = None, device="cpu",
+                 seed: int = 1):
         self.policy, self.skill, self.device = policy, skill_model, device
+        self.prompt_gen = torch.Generator().manual_seed(seed)  # which top episode prompts each evaluation episode
         self.H = pck["horizon"] if pck["policy"] == "go-skill" else 1
         self.K, self.scale = policy.K, pck["return_scale"]
         self.mean, self.std = pck["obs_mean"].to(device), pck["obs_std"].to(device)
@@ -92,7 +102,9 @@ class SeqAgent:
         if missing:
             raise CheckpointError(f"policy checkpoint: field 'prompts': no prompt for task(s) {', '.join(missing)}")
         ti = torch.tensor([self.task_index[t] for t in env_tasks])
-        self.prompt = tuple(self.prompts[k][ti].to(self.device) for k in ("rtg", "states", "tokens", "timesteps"))
+        pe = torch.randint(0, self.prompts["rtg"].shape[1], (len(ti),), generator=self.prompt_gen)  # a fresh prompt
+        self.prompt = tuple(self.prompts[k][ti, pe].to(self.device) for k in ("rtg", "states", "tokens", "timesteps"))
+        self.task = ti.to(self.device)  # for the MH baselines' per-task heads
         target = [self.target_return if self.target_return is not None else self.targets[t] for t in env_tasks]
         self.rtg = torch.tensor(target, dtype=torch.float32, device=self.device) / self.scale  # current r_T
         self.hist = {k: [] for k in ("rtg", "states", "tokens")}
@@ -104,13 +116,13 @@ class SeqAgent:
         N = s_n.shape[0]
         self.hist["rtg"].append(self.rtg.clone())
         self.hist["states"].append(s_n)
-        self.hist["tokens"].append(torch.zeros(N, self.policy.cfg["token_dim"], device=self.device))  # not yet chosen
+        self.hist["tokens"].append(torch.zeros(N, self.policy.token_dim, device=self.device))  # not yet chosen
         k0 = max(0, len(self.hist["rtg"]) - self.K)
         n_dec = len(self.hist["rtg"])
         hist = (torch.stack(self.hist["rtg"][k0:], 1), torch.stack(self.hist["states"][k0:], 1),
                 torch.stack(self.hist["tokens"][k0:], 1),
-                torch.arange(k0, n_dec, device=self.device).clamp_max(self.policy.cfg["max_timestep"] - 1).repeat(N, 1))
-        out = self.policy(hist, self.prompt)[:, -1]  # prediction at the newest state token
+                torch.arange(k0, n_dec, device=self.device).clamp_max(self.policy.max_timestep - 1).repeat(N, 1))
+        out = self.policy(hist, self.prompt, self.task)[:, -1]  # prediction at the newest state token
         self.policy_calls += 1
         if self.policy.output == "skill_index":
             idx = out.argmax(-1)
@@ -173,32 +185,35 @@ class ScriptedAgent:
 # The evaluation loop
 # ----------------------------------------------------------------------------------------------
 def run_episodes(agent, tasks: list[str], episodes_per_task: int, benchmark_seed: int, envs_per_task: int = 10,
-                 seed: int = 1, progress: bool = True) -> dict:
-    """Random-goal evaluation: episode e of a task runs on goal e mod 50; waves of envs_per_task per task.
+                 seed: int = 1, progress: bool = True, goals: str = "random") -> dict:
+    """Random-goal evaluation (or --goals fixed); waves of envs_per_task envs per task.
 
-    Returns per task: success [episodes] (any step), returns [episodes] (all 500 steps), skill usage, and
+    Env i of a task draws its positions from seed `task_seed(seed * 1000 + i, task, "eval")`, a stream
+    apart from the data's `task_seed(seed, task)`. Returns per task: success [episodes] (any step),
+    returns [episodes] (all 500 steps), rand_vec [episodes] (each episode's position), skill usage, and
     timing (env steps / s of the whole loop, and of the envs alone with random actions for comparison).
     """
     from tqdm import tqdm
 
     n_env = min(envs_per_task, episodes_per_task)
-    envs, goals, env_tasks = [], {}, []
+    samplers, env_tasks = [], []
     for t in tasks:
         for i in range(n_env):
-            env, goals[t] = make_task_env(t, benchmark_seed)
-            env.seed(seed + i)
-            envs.append(env)
+            env, task_goals = make_task_env(t, benchmark_seed)
+            samplers.append(GoalSampler(env, task_goals, goals, task_seed(seed * 1000 + i, t, "eval")))
             env_tasks.append(t)
-    out = {t: {"success": [], "returns": [], "usage": []} for t in tasks}
+    out = {t: {"success": [], "returns": [], "rand_vec": [], "usage": []} for t in tasks}
     steps, t_loop = 0, 0.0
     n_waves = -(-episodes_per_task // n_env)
     bar = tqdm(total=n_waves * EPISODE_LEN, desc="evaluate", disable=not (progress and sys.stderr.isatty()))
     for wave in range(n_waves):
         live = [k for k, t in enumerate(env_tasks) if wave * n_env + k % n_env < episodes_per_task]
-        obs = []
+        obs, rand_vecs = [], []
         for k in live:
-            envs[k].set_task(goals[env_tasks[k]][(wave * n_env + k % n_env) % N_GOALS])
-            obs.append(envs[k].reset()[0])
+            samplers[k].episode = wave * n_env + k % n_env  # --goals fixed: episode e on goal e mod 50
+            o, rv = samplers[k].reset()
+            obs.append(o)
+            rand_vecs.append(rv)
         obs = np.stack(obs)
         agent.reset([env_tasks[k] for k in live])
         success, ret = np.zeros(len(live), bool), np.zeros(len(live))
@@ -207,7 +222,7 @@ def run_episodes(agent, tasks: list[str], episodes_per_task: int, benchmark_seed
             actions = agent.act(obs)
             rew = np.zeros(len(live))
             for j, k in enumerate(live):
-                obs[j], rew[j], _, _, info = envs[k].step(actions[j])
+                obs[j], rew[j], _, _, info = samplers[k].env.step(actions[j])
                 success[j] |= info["success"] > 0
             ret += rew
             agent.observe(rew)
@@ -218,25 +233,26 @@ def run_episodes(agent, tasks: list[str], episodes_per_task: int, benchmark_seed
         for j, k in enumerate(live):
             out[env_tasks[k]]["success"].append(bool(success[j]))
             out[env_tasks[k]]["returns"].append(float(ret[j]))
+            out[env_tasks[k]]["rand_vec"].append(rand_vecs[j].tolist())
             if usage is not None:
                 out[env_tasks[k]]["usage"].append(usage[j])
     bar.close()
-    # reference: the same envs stepped with random actions, one episode
+    # reference: the same envs stepped with random actions, one episode (their own RNG, not the agent's)
     rng = np.random.default_rng(seed)
-    for env, t in zip(envs, env_tasks):
-        env.set_task(goals[t][0])
-        env.reset()
+    for smp in samplers:
+        smp.env.reset()
     t0 = time.time()
     for _ in range(EPISODE_LEN):
-        for env in envs:
-            env.step(rng.uniform(-1, 1, 4))
-    raw = len(envs) * EPISODE_LEN / (time.time() - t0)
+        for smp in samplers:
+            smp.env.step(rng.uniform(-1, 1, 4))
+    raw = len(samplers) * EPISODE_LEN / (time.time() - t0)
     return {"tasks": out, "env_steps_per_second": steps / t_loop, "raw_env_steps_per_second": raw}
 
 
 def summarize(per_task: dict) -> dict:
     tasks = {t: {"success_rate": float(np.mean(v["success"])), "mean_return": float(np.mean(v["returns"])),
-                 "episodes": len(v["success"])} for t, v in per_task.items()}
+                 "episodes": len(v["success"]), "success": v["success"], "returns": v["returns"],
+                 "rand_vec": v["rand_vec"]} for t, v in per_task.items()}
     return {"tasks": tasks, "mean_success_rate": float(np.mean([v["success_rate"] for v in tasks.values()])),
             "mean_return": float(np.mean([v["mean_return"] for v in tasks.values()]))}
 
@@ -354,7 +370,7 @@ def require_counts(*flags: tuple[str, int]) -> None:
             raise GoSkillError(f"{flag} {value}: expected a whole number >= 1")
 
 
-def load_agent(skill_path: str, policy_path: str, device, target_return=None) -> tuple[SeqAgent, dict]:
+def load_agent(skill_path: str, policy_path: str, device, target_return=None, seed: int = 1) -> tuple[SeqAgent, dict]:
     """Rebuild the deployable agent from the two checkpoints (used by finetune_ml45.py too)."""
     policy, pck = load_policy(policy_path, device)
     skill_model = None
@@ -365,13 +381,14 @@ def load_agent(skill_path: str, policy_path: str, device, target_return=None) ->
                                   f"of {skill_path}), found {pck['skill_set_id']}: trained on another skill checkpoint")
         if sck.get("stage") != "enhance":
             print(f"warning: {skill_path} is the skill model before enhancement (stage {sck.get('stage')!r})")
-    return SeqAgent(policy, pck, skill_model, target_return, device), pck
+    return SeqAgent(policy, pck, skill_model, target_return, device, seed), pck
 
 
 def evaluate_and_write(agent, pck: dict, tasks: list[str], args, extra: dict, out_dir: str) -> dict:
-    raw = run_episodes(agent, tasks, args.episodes_per_task, pck["benchmark_seed"], args.envs_per_task, args.seed)
+    raw = run_episodes(agent, tasks, args.episodes_per_task, pck["benchmark_seed"], args.envs_per_task, args.seed,
+                       goals=args.goals)
     res = summarize(raw["tasks"])
-    res.update(extra, seed=args.seed, benchmark_seed=pck["benchmark_seed"], policy=pck["policy"],
+    res.update(extra, seed=args.seed, benchmark_seed=pck["benchmark_seed"], policy=pck["policy"], goals=args.goals,
                env_steps_per_second=raw["env_steps_per_second"], raw_env_steps_per_second=raw["raw_env_steps_per_second"])
     write_json(res, os.path.join(out_dir, "results.json"))
     table = markdown_table(res)
@@ -400,8 +417,9 @@ def main(args: Args) -> None:
         return
     require_counts(("--episodes-per-task", args.episodes_per_task), ("--envs-per-task", args.envs_per_task))
     torch.manual_seed(args.seed)
-    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
-    agent, pck = load_agent(args.skill_checkpoint, args.policy_checkpoint, device, args.target_return)
+    device = pick_device(args.cuda)
+    print(f"device: {device.type}")
+    agent, pck = load_agent(args.skill_checkpoint, args.policy_checkpoint, device, args.target_return, args.seed)
     tasks = resolve_tasks(args.tasks) if args.tasks else pck["tasks"]
     agent.reset(tasks)  # fails early, with one line, on a task the policy has no prompt for
     evaluate_and_write(agent, pck, tasks, args, {"skill_checkpoint": args.skill_checkpoint if pck["policy"] == "go-skill"

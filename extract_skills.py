@@ -38,7 +38,7 @@ import torch.nn.functional as F
 
 from collect_sac import ACT_DIM, EPISODE_LEN, GoSkillError, load_datasets, resolve_tasks
 
-CKPT_VERSION = 1
+CKPT_VERSION = 2  # v2: official goal-encoder layout; policy prompts = tails of the top episodes
 
 
 @dataclass
@@ -50,7 +50,10 @@ class Args:
     torch_deterministic: bool = True
     """if toggled, `torch.backends.cudnn.deterministic=True`"""
     cuda: bool = True
-    """use CUDA (with bf16 autocast) when available"""
+    """use CUDA when available"""
+    bf16: bool = True
+    """bf16 autocast of the training forward passes on CUDA and on CPUs with native bf16 (AMX / avx512_bf16);
+    skill codes are always chosen in fp32. --no-bf16: fp32 throughout"""
     track: bool = False
     """log to Weights & Biases as well as TensorBoard"""
     output_dir: str = "checkpoints"
@@ -160,9 +163,10 @@ class CausalTransformer(nn.Module):
 
 
 def mlp(inp: int, hidden: int, out: int) -> nn.Sequential:
-    # official goal encoder: (Linear, LayerNorm, ReLU) x 2, Linear, Tanh
-    return nn.Sequential(nn.Linear(inp, hidden), nn.LayerNorm(hidden), nn.ReLU(),
-                         nn.Linear(hidden, hidden), nn.LayerNorm(hidden), nn.ReLU(), nn.Linear(hidden, out), nn.Tanh())
+    """The official goal encoder's layout: Linear, LayerNorm, [Linear, ReLU] x 2, Linear, Tanh."""
+    return nn.Sequential(nn.Linear(inp, hidden), nn.LayerNorm(hidden),
+                         nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
+                         nn.Linear(hidden, out), nn.Tanh())
 
 
 class VectorQuantizer(nn.Module):
@@ -225,10 +229,15 @@ class SkillModel(nn.Module):
         return self.goal_encoder(obs_n - obs_n[:, :1])
 
     def skill_input(self, obs_n: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
-        """The vector that is quantised: the goal z_{t,H} (Eq. 4), or the actions in the AE ablation."""
-        if self.ae:
-            return self.action_encoder((act / self.act_std).flatten(1))  # [B, H*A] -> [B, D]
-        return self.goal_encoder(obs_n[:, -1] - obs_n[:, 0])
+        """The vector that is quantised: the goal z_{t,H} (Eq. 4), or the actions in the AE ablation.
+
+        Always fp32, outside any autocast: training, enhancement, labelling and deployment then pick the
+        same code for the same window (under bf16 a window near a code boundary could flip).
+        """
+        with torch.autocast(obs_n.device.type, enabled=False):
+            if self.ae:
+                return self.action_encoder((act.float() / self.act_std).flatten(1))  # [B, H*A] -> [B, D]
+            return self.goal_encoder(obs_n[:, -1].float() - obs_n[:, 0].float())
 
     def quantize(self, z: torch.Tensor, alpha: float):
         """-> (skill embedding, skill index or -1, VQ loss)."""
@@ -313,18 +322,21 @@ class EpisodeData:
 
 @torch.no_grad()
 def label_skills(model: SkillModel, obs: torch.Tensor, actions: torch.Tensor, starts: torch.Tensor,
-                 normalized: bool = False, chunk: int = 8192):
+                 normalized: bool = False, chunk: int = 8192, embeddings: bool = False):
     """The skill of every window s_{t:t+H}, a_{t:t+H-1} with t in `starts` (Sec. 3.1 and 3.2).
 
     obs [E, 501, S] (raw unless normalized=True), actions [E, 500, A], starts [W] ->
-    (skill index [E, W] (-1 for continuous skills), skill embedding [E, W, D]). Frozen G and codebook.
+    (skill index [E, W] (-1 for continuous skills), skill embedding [E, W, D] if `embeddings` else None).
+    Frozen G and codebook; the code is chosen by `SkillModel.skill_input` + `quantize`, the same fp32
+    path as in training, so labels and training batches agree for the same window.
     """
     model.eval()
     dev = model.obs_mean.device
     H = model.H
     idx_out, emb_out = [], []
-    for e0 in range(0, obs.shape[0], max(1, chunk // len(starts))):
-        o = obs[e0: e0 + max(1, chunk // len(starts))].to(dev)
+    per_chunk = max(1, chunk // len(starts))
+    for e0 in range(0, obs.shape[0], per_chunk):
+        o = obs[e0: e0 + per_chunk].to(dev)
         o = o if normalized else model.normalize(o)
         a = actions[e0: e0 + o.shape[0]].to(dev)
         E, W = o.shape[0], len(starts)
@@ -334,8 +346,9 @@ def label_skills(model: SkillModel, obs: torch.Tensor, actions: torch.Tensor, st
         aw = a[:, t[:, :-1]].reshape(E * W, H, -1)  # [E*W, H, A]
         emb, idx, _ = model.quantize(model.skill_input(ow, aw), 0.0)
         idx_out.append(idx.view(E, W).cpu())
-        emb_out.append(emb.float().view(E, W, -1).cpu())
-    return torch.cat(idx_out), torch.cat(emb_out)
+        if embeddings:
+            emb_out.append(emb.float().view(E, W, -1).cpu())
+    return torch.cat(idx_out), (torch.cat(emb_out) if embeddings else None)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -371,12 +384,16 @@ def make_optimizer(model: nn.Module, args):
     return opt, sched
 
 
-def load_checkpoint(path: str, kind: str, device="cpu") -> dict:
-    """torch.load(weights_only=True) with one-line errors naming the file and the field."""
+def load_checkpoint(path: str, kind: str) -> dict:
+    """torch.load(weights_only=True) to the CPU, with one-line errors naming the file and the field.
+
+    Always to the CPU: generator states must stay CPU ByteTensors, and load_state_dict moves the
+    weights and optimiser state to wherever the model lives (a CPU checkpoint resumes on a GPU).
+    """
     if not os.path.exists(path):
         raise CheckpointError(f"{path}: checkpoint not found")
     try:
-        ck = torch.load(path, map_location=device, weights_only=True)
+        ck = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # truncated or not a torch file
         raise CheckpointError(f"{path}: unreadable checkpoint ({type(e).__name__}: {str(e).splitlines()[0][:120]})") from None
     if not isinstance(ck, dict) or ck.get("format_version") != CKPT_VERSION:
@@ -388,16 +405,19 @@ def load_checkpoint(path: str, kind: str, device="cpu") -> dict:
 
 
 def load_skill_model(path: str, device="cpu") -> tuple[SkillModel, dict]:
-    ck = load_checkpoint(path, "skill_model", device)
-    model = SkillModel(**ck["model_args"]).to(device)
+    ck = load_checkpoint(path, "skill_model")
+    model = SkillModel(**ck["model_args"])
     model.load_state_dict(ck["model"])
-    model.eval()
+    model.to(device).eval()
     return model, ck
 
 
-def skill_set_id(ck: dict) -> str:
-    """Identifies a frozen encoder + codebook, so later stages can tell skill sets apart."""
-    return ck["skill_set_id"]
+def restore_generator(gen: torch.Generator, state: torch.Tensor, path: str) -> None:
+    """Resume the batch-sampling generator; a CPU and a CUDA generator have states of different sizes."""
+    if state.numel() != gen.get_state().numel():
+        raise CheckpointError(f"{path}: field 'generator': saved by a run on another device type than this one "
+                              f"({gen.device.type}); resume on the device it was trained on")
+    gen.set_state(state.cpu())
 
 
 # ----------------------------------------------------------------------------------------------
@@ -541,7 +561,7 @@ def run_extraction(model: SkillModel, data: EpisodeData, args, opt, sched, gen, 
         opt.step()
         sched.step()
         if quantize and model.use_vq:
-            usage += torch.bincount(idx, minlength=args.n_skills)
+            usage.index_add_(0, idx, torch.ones_like(idx, dtype=usage.dtype))  # bincount would sync on CUDA
             if (step + 1 - args.kmeans_init_step) % args.reseed_every == 0:
                 dead = (usage == 0).nonzero().flatten()
                 if len(dead):  # re-seed dead codes with goal embeddings of the current batch
@@ -570,19 +590,38 @@ def run_extraction(model: SkillModel, data: EpisodeData, args, opt, sched, gen, 
               f"({el / max(1, args.extract_iters - start):.3f} s/iteration)")
 
 
-def setup(args, n_threads: Optional[int] = None):
-    """Seeds, device and autocast shared by the training stages."""
+def native_bf16(device: torch.device) -> bool:
+    """Does this device compute bf16 natively (CUDA compute capability >= 8, or a CPU with AMX / avx512_bf16)?"""
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported(including_emulation=False)
+    return bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
+
+
+def pick_device(want_cuda: bool) -> torch.device:
+    """CUDA if asked for and usable, else the CPU, with a warning when --cuda falls back."""
+    if want_cuda and not torch.cuda.is_available():
+        print("warning: --cuda is on but no usable CUDA device was found; running on the CPU")
+    return torch.device("cuda" if want_cuda and torch.cuda.is_available() else "cpu")
+
+
+def setup(args):
+    """Seeds, device and autocast shared by the training stages; prints a one-line device report."""
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
     torch.backends.cudnn.deterministic = args.torch_deterministic
-    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    device = pick_device(args.cuda)
     if device.type == "cpu":
         # all cores unless OMP_NUM_THREADS says otherwise (on a shared machine, spinning threads are slow)
-        torch.set_num_threads(n_threads or int(os.environ.get("OMP_NUM_THREADS", 0)) or os.cpu_count() or 1)
-    amp = torch.autocast("cuda", dtype=torch.bfloat16, enabled=device.type == "cuda")
+        torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", 0)) or os.cpu_count() or 1)
+    use_bf16 = args.bf16 and native_bf16(device)
+    if args.bf16 and not use_bf16:
+        print(f"note: {device.type} has no native bf16; training in fp32")
+    amp = torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_bf16)
     gen = torch.Generator(device=device)
     gen.manual_seed(args.seed)
+    name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"cpu, {torch.get_num_threads()} threads"
+    print(f"device: {name}, {'bf16 autocast' if use_bf16 else 'fp32'}")
     return device, amp, gen
 
 
@@ -627,7 +666,7 @@ def main(args: Args) -> None:
     opt, sched = make_optimizer(model, args)
     start, stats = 0, {}
     if args.resume and os.path.exists(paths["_last"]):
-        ck = load_checkpoint(paths["_last"], "skill_model", device)
+        ck = load_checkpoint(paths["_last"], "skill_model")
         if ck["model_args"] != model_args or ck["tasks"] != tasks:
             diff = sorted(k for k in model_args if ck["model_args"].get(k) != model_args[k]) or ["tasks"]
             raise CheckpointError(f"{paths['_last']}: field 'model_args' differs from this run's args in {', '.join(diff)}")
@@ -636,7 +675,7 @@ def main(args: Args) -> None:
         if ck["stage"] == "extract":  # an "enhance" checkpoint holds the decoder-only optimiser (below)
             opt.load_state_dict(ck["optimizer"])
             sched.load_state_dict(ck["scheduler"])
-        gen.set_state(ck["generator"].to(gen.device) if gen.device.type != "cpu" else ck["generator"])
+        restore_generator(gen, ck["generator"], paths["_last"])
         print(f"resumed from {paths['_last']} at iteration {start}")
 
     run_name = f"{args.exp_name}__{args.seed}__{int(time.time())}"

@@ -34,7 +34,7 @@ import sys
 import time
 import uuid
 from dataclasses import asdict, dataclass
-from typing import Optional
+from typing import Literal, Optional
 
 import numpy as np
 import torch
@@ -54,7 +54,9 @@ class Args:
     torch_deterministic: bool = True
     """if toggled, `torch.backends.cudnn.deterministic=True`"""
     cuda: bool = True
-    """use CUDA (with bf16 autocast) when available"""
+    """use CUDA when available"""
+    bf16: bool = True
+    """bf16 autocast of training on CUDA and on CPUs with native bf16; --no-bf16: fp32"""
     track: bool = False
     """log to Weights & Biases as well as TensorBoard"""
     output_dir: str = "checkpoints/finetune"
@@ -81,7 +83,9 @@ class Args:
     eval_every: int = 500
     """evaluate the held-out tasks every this many iterations (official code: 500)"""
     episodes_per_task: int = 50
-    """evaluation episodes per task (goal e mod 50)"""
+    """evaluation episodes per task, each on a fresh random position (evaluate.py's protocol)"""
+    goals: Literal["random", "fixed"] = "random"
+    """evaluation positions: random (the paper's setting) or MetaWorld's 50 fixed goals"""
     envs_per_task: int = 10
     """env instances per task stepped together during evaluation"""
     from_scratch: bool = False
@@ -168,14 +172,14 @@ def main(args: Args) -> None:
     dec_params = es.freeze_encoder_and_codebook(skill_model)
     opt_d = torch.optim.AdamW(dec_params, lr=args.lr, weight_decay=sargs.weight_decay)
     seqs = {t: tp.build_sequences(pck["policy"], data[t], skill_model, mean, std, pargs.return_scale, H) for t in tasks}
-    prompts = tp.make_prompts(seqs, pargs.prompt_len, pargs.prompt_top_episodes)
-    sampler = tp.SequenceSampler(seqs, prompts, pargs.context_len, pargs.prompt_len, device)
+    token_table = tp.token_table_of(skill_model)
+    prompts = tp.make_prompts(seqs, pargs.prompt_len, pargs.prompt_top_episodes, token_table)
+    sampler = tp.SequenceSampler(seqs, prompts, pargs.context_len, pargs.augment, device, token_table)
     opt_p, sched_p = es.make_optimizer(policy, pargs)
-    prompts_eval = tp.eval_prompt(prompts, pargs.prompt_len, seqs[tasks[0]]["timesteps"])
     dec_batch = len(tasks) * 2 * pargs.batch_per_task
 
     def policy_ck(step):
-        return tp.policy_checkpoint(policy, opt_p, sched_p, pargs, tasks, prompts_eval, prompts["target_return"], mean,
+        return tp.policy_checkpoint(policy, opt_p, sched_p, pargs, tasks, prompts, prompts["target_return"], mean,
                                     std, H, {"skill_set_id": skill_set_id}, benchmark_seed, step,
                                     {"finetune_args": asdict(args), "pretrained_policy": args.policy_checkpoint})
 
@@ -186,9 +190,9 @@ def main(args: Args) -> None:
                 "finetune_args": asdict(args), "pretrained_skills": args.skill_checkpoint}
 
     def evaluate_now(step):
-        agent = SeqAgent(policy.eval(), policy_ck(step), skill_model.eval(), None, device)
+        agent = SeqAgent(policy.eval(), policy_ck(step), skill_model.eval(), None, device, args.seed)
         res = summarize(run_episodes(agent, tasks, args.episodes_per_task, benchmark_seed, args.envs_per_task,
-                                     args.seed)["tasks"])
+                                     args.seed, goals=args.goals)["tasks"])
         policy.train(), skill_model.train()
         writer.add_scalar("eval/mean_success_rate", res["mean_success_rate"], step)
         writer.add_scalar("eval/mean_return", res["mean_return"], step)
@@ -213,7 +217,7 @@ def main(args: Args) -> None:
     os.makedirs(args.output_dir, exist_ok=True)
     es.save_atomic(skill_ck(args.iters), os.path.join(args.output_dir, "skills.pt"))
     es.save_atomic(policy_ck(args.iters), os.path.join(args.output_dir, "policy.pt"))
-    agent = SeqAgent(policy.eval(), policy_ck(args.iters), skill_model.eval(), None, device)
+    agent = SeqAgent(policy.eval(), policy_ck(args.iters), skill_model.eval(), None, device, args.seed)
     res = evaluate_and_write(agent, policy_ck(args.iters), tasks, args, {
         "skill_checkpoint": os.path.join(args.output_dir, "skills.pt"),
         "policy_checkpoint": os.path.join(args.output_dir, "policy.pt"), "from_scratch": args.from_scratch,

@@ -7,15 +7,19 @@ Writes: `<output-dir>/policy.pt` (and `policy_last.pt` for --resume), TensorBoar
 
 Paper: Sec. 3.2, Algorithm 2, Figure 3 (GO-Skill); Sec. 2, Eq. 1-2 (Prompt-DT baseline).
 
-    every trajectory cut at decision points T = 0, H, 2H, ...; each labelled with the skill of
-    s_{T:T+H} by the frozen encoder + codebook (extract_skills.label_skills)
+    every window s_{p:p+H} labelled with its skill by the frozen encoder + codebook
+    (extract_skills.label_skills); a decision sequence takes the points T = o, o+H, o+2H, ...
+    with the phase o drawn from 0..H-1 (official `augment: true`; --no-augment: o = 0)
     tokens  [prompt (r*, s*, z*) x K*,  (r_T, s_T, z_T) x K]          (Prompt-DT layout)
     at each state token s_T: logits over the M skills for z'_T       (Eq. 8)
     loss    focal loss  -(1 - p)^gamma log p                           (Eq. 9)
 
 `--policy prompt-dt` and `--policy mtdt` are the flat baselines of the paper on the same data and
 code path: the same transformer over (return-to-go, state, action) per env step, action MSE
-(Eq. 2); MTDT without the prompt.
+(Eq. 2); MTDT without the prompt; `mh-prompt-dt` / `mh-mtdt` with one action head per task (the
+paper's MH baselines). `--policy bc` is the floor: an MLP state -> action (CORL's BC), trained by the
+same loop on the same batches. Prompts (all prompted policies) are the last K* decisions of one of
+the task's best episodes, drawn anew for every sequence and every evaluation episode (Prompt-DT).
 
 Run:  python train_policy.py --tasks mt10                       (paper defaults, a GPU job)
 """
@@ -35,7 +39,7 @@ import torch.nn.functional as F
 
 from collect_sac import ACT_DIM, EPISODE_LEN, GoSkillError, load_datasets, resolve_tasks
 from extract_skills import (CKPT_VERSION, CausalTransformer, CheckpointError, label_skills, load_checkpoint,
-                            load_skill_model, make_optimizer, pooled_stats, save_atomic, setup)
+                            load_skill_model, make_optimizer, pooled_stats, restore_generator, save_atomic, setup)
 
 
 @dataclass
@@ -47,7 +51,9 @@ class Args:
     torch_deterministic: bool = True
     """if toggled, `torch.backends.cudnn.deterministic=True`"""
     cuda: bool = True
-    """use CUDA (with bf16 autocast) when available"""
+    """use CUDA when available"""
+    bf16: bool = True
+    """bf16 autocast of training on CUDA and on CPUs with native bf16 (AMX / avx512_bf16); --no-bf16: fp32"""
     track: bool = False
     """log to Weights & Biases as well as TensorBoard"""
     output_dir: str = "checkpoints"
@@ -61,8 +67,9 @@ class Args:
     data_quality: Literal["near-optimal", "sub-optimal"] = "near-optimal"
     """near-optimal: all data; sub-optimal: the first 50 % of each task's transitions"""
 
-    policy: Literal["go-skill", "prompt-dt", "mtdt"] = "go-skill"
-    """go-skill: skill-based policy; prompt-dt / mtdt: the flat baselines (action MSE per env step)"""
+    policy: Literal["go-skill", "prompt-dt", "mtdt", "mh-prompt-dt", "mh-mtdt", "bc"] = "go-skill"
+    """go-skill: skill-based policy; prompt-dt / mtdt: the flat baselines (action MSE per env step); mh-*: the
+    same with one action head per task (paper's MH baselines); bc: an MLP state -> action (the floor)"""
     n_layers: int = 6
     """transformer layers (Table 4)"""
     n_heads: int = 8
@@ -76,7 +83,15 @@ class Args:
     prompt_len: int = 10
     """K*: prompt length in the same units"""
     prompt_top_episodes: int = 5
-    """training prompts are drawn from the task's this many best-return episodes; evaluation uses the best"""
+    """prompts are the last K* decisions of one of the task's this many best-return episodes, drawn anew for
+    every training sequence and every evaluation episode (Prompt-DT's stochastic prompt)"""
+    augment: bool = True
+    """GO-Skill: phase augmentation, decision sequences at every offset 0..H-1 (official `augment: true`);
+    --no-augment: decision points at 0, H, 2H, ... only (the paper's text)"""
+    bc_hidden: int = 256
+    """--policy bc: hidden width of the MLP"""
+    bc_layers: int = 3
+    """--policy bc: hidden layers of the MLP"""
     return_scale: float = 1000.0
     """return-to-go is divided by this"""
     focal_gamma: float = 2.0
@@ -112,50 +127,56 @@ def returns_to_go(rewards: np.ndarray, starts: np.ndarray) -> np.ndarray:
 
 def build_sequences(kind: str, data: dict, skill_model, obs_mean: torch.Tensor, obs_std: torch.Tensor,
                     return_scale: float, horizon: int) -> dict:
-    """One task's episodes -> the policy's training sequences.
+    """One task's episodes -> per-position arrays that the sampler cuts decision sequences from.
 
-    GO-Skill (Sec. 3.2 "Dataset Preprocessing"): decision points T = 0, H, ..., every window
-    s_{T:T+H} labelled by the frozen encoder + codebook: token = skill embedding, target = index
-    (or the embedding itself for a continuous-skill checkpoint). DT baselines: every env step,
-    token = target = action. Returns rtg [E, L] (scaled), states [E, L, S] (normalised),
-    tokens [E, L, X], targets [E, L] or [E, L, X], timesteps [L], episode returns [E].
+    GO-Skill (Sec. 3.2 "Dataset Preprocessing"): every window s_{p:p+H} (stride 1, p = 0..500-H) is
+    labelled by the frozen encoder + codebook; a decision sequence takes every H-th position from an
+    offset (phase augmentation, `SequenceSampler`). target = skill index (token = its codebook
+    embedding, looked up at sampling), or the embedding itself for a continuous-skill checkpoint.
+    DT baselines and BC: every env step, token = target = action, stride 1.
+    Returns rtg [E, W] (scaled), states [E, W, S] (normalised), tokens [E, W, X] or None (looked up),
+    targets [E, W] or [E, W, X], stride, episode returns [E].
     """
     obs = torch.as_tensor(data["observations"])
     if kind == "go-skill":
-        starts = np.arange(0, EPISODE_LEN - horizon + 1, horizon)
-        idx, emb = label_skills(skill_model, obs, torch.as_tensor(data["actions"]), torch.as_tensor(starts))
-        tokens, targets = emb, (idx if skill_model.use_vq else emb)
-        timesteps = torch.as_tensor(starts // horizon)
+        starts = np.arange(0, EPISODE_LEN - horizon + 1)
+        idx, emb = label_skills(skill_model, obs, torch.as_tensor(data["actions"]), torch.as_tensor(starts),
+                                embeddings=not skill_model.use_vq)
+        tokens, targets, stride = (None, idx, horizon) if skill_model.use_vq else (emb, emb, horizon)
     else:
         starts = np.arange(EPISODE_LEN)
         tokens = targets = torch.as_tensor(data["actions"])
-        timesteps = torch.as_tensor(starts)
-    return {"rtg": torch.as_tensor(returns_to_go(data["rewards"], starts)) / return_scale,
-            "states": (obs[:, starts] - obs_mean) / obs_std, "tokens": tokens.float(), "targets": targets,
-            "timesteps": timesteps.long(), "returns": torch.as_tensor(data["rewards"].sum(1))}
+        stride = 1
+    states = obs[:, starts]
+    states.sub_(obs_mean).div_(obs_std)  # in place: one copy of the observations, not three
+    return {"rtg": torch.as_tensor(returns_to_go(data["rewards"], starts)) / return_scale, "states": states,
+            "tokens": None if tokens is None else tokens.float(), "targets": targets, "stride": stride,
+            "returns": torch.as_tensor(data["rewards"].sum(1))}
 
 
-def make_prompts(seqs: dict[str, dict], prompt_len: int, top: int) -> dict:
-    """Per task: its `top` best-return episodes as prompt sources (Prompt-DT); index 0 is the best.
+def make_prompts(seqs: dict[str, dict], prompt_len: int, top: int, token_table: Optional[torch.Tensor]) -> dict:
+    """Per task: the last K* decisions of each of its `top` best-return episodes (Prompt-DT's stochastic
+    prompt, official `stochastic_prompt: true`); a batch or an evaluation episode draws one of them.
 
-    Returns tensors stacked over tasks: rtg [N, top, L], states [N, top, L, S], tokens [N, top, L, X],
-    and target_return [N] (the best episode's return: the default target return at evaluation).
+    Decisions sit on the deployment grid 0, H, 2H, ... (stride 1 for the DT baselines). Returns tensors
+    stacked over tasks: rtg [N, top, K*], states [N, top, K*, S], tokens [N, top, K*, X],
+    timesteps [N, top, K*], and target_return [N] (the best episode's return: the evaluation's default).
     """
-    out = {k: [] for k in ("rtg", "states", "tokens", "target_return")}
-    for t, s in seqs.items():
+    out = {k: [] for k in ("rtg", "states", "tokens", "timesteps", "target_return")}
+    for s in seqs.values():
+        stride, W = s["stride"], s["rtg"].shape[1]
+        n_dec = (W - 1) // stride + 1
+        k = torch.arange(max(0, n_dec - prompt_len), n_dec)  # decision indices of the tail
+        pos = stride * k
         best = torch.argsort(s["returns"], descending=True)[:top]
         best = torch.cat([best, best[:1].repeat(top - len(best))])  # fewer episodes than `top`
-        for k in ("rtg", "states", "tokens"):
-            out[k].append(s[k][best])
+        tokens = s["tokens"][best][:, pos] if s["tokens"] is not None else token_table[s["targets"][best][:, pos]]
+        out["rtg"].append(s["rtg"][best][:, pos])
+        out["states"].append(s["states"][best][:, pos])
+        out["tokens"].append(tokens.float())
+        out["timesteps"].append(k.repeat(top, 1))
         out["target_return"].append(s["returns"][best[0]])
     return {k: torch.stack(v) for k, v in out.items()}
-
-
-def eval_prompt(prompts: dict, prompt_len: int, timesteps: torch.Tensor) -> dict:
-    """The evaluation prompt of every task: the first K* steps of its best episode (stored in the checkpoint)."""
-    return {"rtg": prompts["rtg"][:, 0, :prompt_len].clone(), "states": prompts["states"][:, 0, :prompt_len].clone(),
-            "tokens": prompts["tokens"][:, 0, :prompt_len].clone(),
-            "timesteps": timesteps[:prompt_len].repeat(prompts["rtg"].shape[0], 1).clone()}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -166,39 +187,68 @@ class SeqPolicy(nn.Module):
 
     x is the skill embedding (GO-Skill) or the action (DT). The output at each history state token
     is: skill logits [M] (GO-Skill), a skill embedding [D] (continuous-skill ablation) or an action [A].
+    The prompt has its own embeddings (as Prompt-DT's code). n_task_heads > 1: one output head per task
+    (the paper's MH-MTDT / MH-Prompt-DT baselines), chosen by the task index.
     """
 
     def __init__(self, obs_dim: int, token_dim: int, out_dim: int, max_timestep: int, n_layers: int, n_heads: int,
-                 d_model: int, dropout: float, context_len: int, prompt_len: int, use_prompt: bool, output: str):
+                 d_model: int, dropout: float, context_len: int, prompt_len: int, use_prompt: bool, output: str,
+                 n_task_heads: int = 1):
         super().__init__()
         self.cfg = dict(obs_dim=obs_dim, token_dim=token_dim, out_dim=out_dim, max_timestep=max_timestep,
                         n_layers=n_layers, n_heads=n_heads, d_model=d_model, dropout=dropout, context_len=context_len,
-                        prompt_len=prompt_len, use_prompt=use_prompt, output=output)
+                        prompt_len=prompt_len, use_prompt=use_prompt, output=output, n_task_heads=n_task_heads)
         self.use_prompt, self.output, self.K = use_prompt, output, context_len
+        self.token_dim, self.max_timestep, self.out_dim, self.n_task_heads = token_dim, max_timestep, out_dim, n_task_heads
         self.embed_rtg, self.embed_state = nn.Linear(1, d_model), nn.Linear(obs_dim, d_model)
         self.embed_token, self.embed_time = nn.Linear(token_dim, d_model), nn.Embedding(max_timestep, d_model)
+        if use_prompt:
+            self.prompt_rtg, self.prompt_state = nn.Linear(1, d_model), nn.Linear(obs_dim, d_model)
+            self.prompt_token, self.prompt_time = nn.Linear(token_dim, d_model), nn.Embedding(max_timestep, d_model)
         self.embed_ln = nn.LayerNorm(d_model)
         self.transformer = CausalTransformer(n_layers, n_heads, d_model, dropout, 3 * (context_len + prompt_len * use_prompt))
-        self.head = nn.Linear(d_model, out_dim)
+        self.head = nn.Linear(d_model, out_dim * n_task_heads)
 
-    def embed(self, rtg, states, tokens, timesteps):
+    @staticmethod
+    def embed(layers, rtg, states, tokens, timesteps):
         """[B, L], [B, L, S], [B, L, X], [B, L] -> interleaved [B, 3L, d] as (r_1, s_1, x_1, r_2, ...)."""
-        tt = self.embed_time(timesteps)
-        seq = torch.stack([self.embed_rtg(rtg[..., None]) + tt, self.embed_state(states) + tt,
-                           self.embed_token(tokens) + tt], 2)  # [B, L, 3, d]
+        e_rtg, e_state, e_token, e_time = layers
+        tt = e_time(timesteps)
+        seq = torch.stack([e_rtg(rtg[..., None]) + tt, e_state(states) + tt, e_token(tokens) + tt], 2)  # [B, L, 3, d]
         return seq.flatten(1, 2)
 
-    def forward(self, hist: tuple, prompt: Optional[tuple] = None) -> torch.Tensor:
-        """hist / prompt = (rtg, states, tokens, timesteps); -> prediction at every history state token [B, L, out]."""
-        x = self.embed(*hist)
+    def forward(self, hist: tuple, prompt: Optional[tuple] = None, task: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """hist / prompt = (rtg, states, tokens, timesteps), task [B]; -> prediction at every history state token
+        [B, L, out]."""
+        x = self.embed((self.embed_rtg, self.embed_state, self.embed_token, self.embed_time), *hist)
         n_prompt = 0
         if self.use_prompt:
-            p = self.embed(*prompt)
+            p = self.embed((self.prompt_rtg, self.prompt_state, self.prompt_token, self.prompt_time), *prompt)
             n_prompt = p.shape[1]
             x = torch.cat([p, x], 1)
         h = self.transformer(self.embed_ln(x))
-        out = self.head(h[:, n_prompt + 1:: 3])  # the state tokens of the history
+        out = self.head(h[:, n_prompt + 1:: 3])  # the state tokens of the history: [B, L, out * heads]
+        if self.n_task_heads > 1:  # MH baselines: the head of each sequence's task
+            B, L = out.shape[:2]
+            out = out.view(B, L, self.n_task_heads, self.out_dim)[torch.arange(B, device=out.device), :, task]
         return torch.tanh(out) if self.output == "action" else out
+
+
+class BCPolicy(nn.Module):
+    """The behaviour-cloning floor (CORL's BC): an MLP from the (normalised) state to the action, no task id,
+    no prompt. It takes the same batches as the sequence policies and predicts at every history position."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int, n_layers: int):
+        super().__init__()
+        self.cfg = dict(obs_dim=obs_dim, act_dim=act_dim, hidden=hidden, n_layers=n_layers)
+        self.output, self.K, self.use_prompt = "action", 1, False
+        self.token_dim, self.max_timestep = act_dim, EPISODE_LEN
+        dims = [obs_dim] + [hidden] * n_layers
+        layers = [m for i in range(n_layers) for m in (nn.Linear(dims[i], dims[i + 1]), nn.ReLU())]
+        self.net = nn.Sequential(*layers, nn.Linear(hidden, act_dim))
+
+    def forward(self, hist: tuple, prompt=None, task=None) -> torch.Tensor:
+        return torch.tanh(self.net(hist[1]))  # states [B, L, S] -> actions [B, L, A]
 
 
 def focal_loss(logits: torch.Tensor, target: torch.Tensor, gamma: float) -> torch.Tensor:
@@ -207,7 +257,7 @@ def focal_loss(logits: torch.Tensor, target: torch.Tensor, gamma: float) -> torc
     return -((1 - logp.exp()) ** gamma) * logp
 
 
-def policy_loss(model: SeqPolicy, pred: torch.Tensor, target: torch.Tensor, gamma: float) -> torch.Tensor:
+def policy_loss(model: nn.Module, pred: torch.Tensor, target: torch.Tensor, gamma: float) -> torch.Tensor:
     """Per-position loss [B, L]: focal loss on skill indices, or squared L2 on embeddings / actions (Eq. 2)."""
     if model.output == "skill_index":
         return focal_loss(pred, target, gamma)
@@ -215,45 +265,60 @@ def policy_loss(model: SeqPolicy, pred: torch.Tensor, target: torch.Tensor, gamm
 
 
 class SequenceSampler:
-    """All tasks' sequences on one device; windows of K with their prompts, by vectorised indexing."""
+    """All tasks' sequences on one device; windows of K decisions with their prompts, by vectorised indexing.
 
-    def __init__(self, seqs: dict[str, dict], prompts: dict, K: int, K_star: int, device):
+    A window is K consecutive decisions p = o + stride * k of one episode. Phase augmentation (official
+    `augment: true`): the offset o is drawn from 0..stride-1 at every sample, so GO-Skill's policy sees
+    decision sequences at every phase of the H-step grid; augment=False keeps o = 0 (the paper's text).
+    """
+
+    def __init__(self, seqs: dict[str, dict], prompts: dict, K: int, augment: bool, device,
+                 token_table: Optional[torch.Tensor] = None):
+        first = next(iter(seqs.values()))
         cat = lambda k: torch.cat([s[k] for s in seqs.values()]).to(device)
-        self.rtg, self.states, self.tokens, self.targets = cat("rtg"), cat("states"), cat("tokens"), cat("targets")
-        self.timesteps = next(iter(seqs.values()))["timesteps"].to(device)
+        self.rtg, self.states, self.targets = cat("rtg"), cat("states"), cat("targets")
+        self.tokens = cat("tokens") if first["tokens"] is not None else None
+        self.token_table = token_table.to(device).float() if token_table is not None else None
         counts = torch.tensor([len(s["rtg"]) for s in seqs.values()])
         self.ep_offset, self.ep_count = (torch.cumsum(counts, 0) - counts).to(device), counts.to(device)
-        self.prompts = {k: v.to(device) for k, v in prompts.items()}
-        self.n_tasks, self.K, self.K_star, self.L, self.device = len(seqs), K, K_star, self.rtg.shape[1], device
+        self.prompts = {k: v.to(device) for k, v in prompts.items() if k != "target_return"}
+        self.stride, self.W = first["stride"], self.rtg.shape[1]
+        self.n_offsets = self.stride if augment else 1
+        self.n_tasks, self.K, self.device = len(seqs), K, device
 
     def sample(self, per_task: int, gen: torch.Generator):
-        dev, K, L = self.device, self.K, self.L
+        """-> hist (rtg [B, K], states [B, K, S], tokens [B, K, X], timesteps [B, K]), prompt (the same, K*),
+        targets [B, K(, X)], mask [B, K] (False = padding), task [B]."""
+        dev, K = self.device, self.K
         task = torch.arange(self.n_tasks, device=dev).repeat_interleave(per_task)
         B = len(task)
         ep = self.ep_offset[task] + (torch.rand(B, generator=gen, device=dev) * self.ep_count[task]).long()
-        # window start in [-(K-1), L-1], clipped to the episode: covers short histories at the start
-        si = torch.randint(-(K - 1), L, (B,), generator=gen, device=dev)
-        start, length = si.clamp_min(0), (si + K).clamp_max(L) - si.clamp_min(0)
+        off = torch.randint(0, self.n_offsets, (B,), generator=gen, device=dev)
+        n_dec = (self.W - 1 - off) // self.stride + 1  # decisions on this offset's grid
+        # first decision of the window in [-(K-1), n_dec-1], clipped to the episode: short histories at the start
+        si = (torch.rand(B, generator=gen, device=dev) * (n_dec + K - 1)).long() - (K - 1)
+        start, length = si.clamp_min(0), torch.minimum(si + K, n_dec) - si.clamp_min(0)
         ar = torch.arange(K, device=dev)
-        j = (start[:, None] + ar).clamp_max(L - 1)  # [B, K]; positions >= length are padding (masked)
-        mask = ar[None] < length[:, None]
-        hist = (self.rtg[ep[:, None], j], self.states[ep[:, None], j], self.tokens[ep[:, None], j], self.timesteps[j])
-        # prompt: a random segment of K* steps of one of the task's best episodes
+        k = torch.minimum(start[:, None] + ar, n_dec[:, None] - 1)  # [B, K] decision index (= timestep)
+        pos = off[:, None] + self.stride * k  # [B, K] position in the per-window arrays
+        mask = ar[None] < length[:, None]  # positions >= length are padding (masked in the loss)
+        targets = self.targets[ep[:, None], pos]
+        tokens = self.tokens[ep[:, None], pos] if self.tokens is not None else self.token_table[targets]
+        hist = (self.rtg[ep[:, None], pos], self.states[ep[:, None], pos], tokens, k)
+        # prompt: the tail of one of the task's best episodes, drawn per sequence
         pe = torch.randint(0, self.prompts["rtg"].shape[1], (B,), generator=gen, device=dev)
-        ps = torch.randint(0, L - self.K_star + 1, (B,), generator=gen, device=dev)[:, None] + torch.arange(self.K_star, device=dev)
-        prompt = (self.prompts["rtg"][task[:, None], pe[:, None], ps], self.prompts["states"][task[:, None], pe[:, None], ps],
-                  self.prompts["tokens"][task[:, None], pe[:, None], ps], self.timesteps[ps])
-        return hist, prompt, self.targets[ep[:, None], j], mask
+        prompt = tuple(self.prompts[key][task, pe] for key in ("rtg", "states", "tokens", "timesteps"))
+        return hist, prompt, targets, mask, task
 
 
 # ----------------------------------------------------------------------------------------------
 # Checkpoint helpers used by evaluate.py and finetune_ml45.py
 # ----------------------------------------------------------------------------------------------
-def load_policy(path: str, device="cpu") -> tuple[SeqPolicy, dict]:
-    ck = load_checkpoint(path, "policy", device)
-    model = SeqPolicy(**ck["model_args"]).to(device)
+def load_policy(path: str, device="cpu") -> tuple[nn.Module, dict]:
+    ck = load_checkpoint(path, "policy")
+    model = (BCPolicy if ck["policy"] == "bc" else SeqPolicy)(**ck["model_args"])
     model.load_state_dict(ck["model"])
-    model.eval()
+    model.to(device).eval()
     return model, ck
 
 
@@ -275,22 +340,31 @@ def prepare(args, tasks: list[str], device, skill_ck_path: Optional[str]):
     return data, skill_model, skill_ck, seqs, mean, std, horizon
 
 
-def build_policy(args, skill_model, obs_dim: int, max_timestep: int) -> SeqPolicy:
+def token_table_of(skill_model) -> Optional[torch.Tensor]:
+    """Skill index -> token: the frozen codebook (discrete skills), else None (tokens stored)."""
+    return skill_model.vq.codebook.detach().float().cpu() if skill_model is not None and skill_model.use_vq else None
+
+
+def build_policy(args, skill_model, obs_dim: int, max_timestep: int, n_tasks: int) -> nn.Module:
+    if args.policy == "bc":
+        return BCPolicy(obs_dim, ACT_DIM, args.bc_hidden, args.bc_layers)
     if args.policy == "go-skill":
         token_dim = skill_model.cfg["skill_dim"]
         output = "skill_index" if skill_model.use_vq else "skill_embedding"
         out_dim = skill_model.M if skill_model.use_vq else token_dim
     else:
         token_dim, out_dim, output = ACT_DIM, ACT_DIM, "action"
+    use_prompt = args.policy in ("go-skill", "prompt-dt", "mh-prompt-dt")
+    n_task_heads = n_tasks if args.policy.startswith("mh-") else 1
     return SeqPolicy(obs_dim, token_dim, out_dim, max_timestep, args.n_layers, args.n_heads, args.d_model, args.dropout,
-                     args.context_len, args.prompt_len, args.policy != "mtdt", output)
+                     args.context_len, args.prompt_len, use_prompt, output, n_task_heads)
 
 
 def policy_step(model, opt, sched, sampler, args, gen, amp):
     """One step of Algorithm 2: a batch per task with its prompts; focal loss (or MSE) at the state tokens."""
-    hist, prompt, target, mask = sampler.sample(args.batch_per_task, gen)
+    hist, prompt, target, mask, task = sampler.sample(args.batch_per_task, gen)
     with amp:
-        pred = model(hist, prompt)  # [B, K, out]
+        pred = model(hist, prompt, task)  # [B, K, out]
         loss = (policy_loss(model, pred, target, args.focal_gamma) * mask).sum() / mask.sum()
     opt.zero_grad(set_to_none=True)
     loss.backward()
@@ -302,7 +376,8 @@ def policy_step(model, opt, sched, sampler, args, gen, amp):
 
 def train_steps(model, opt, sched, sampler, args, gen, amp, n_steps: int, start: int = 0, writer=None, desc="policy",
                 log_prefix: str = ""):
-    """The policy's training loop (Algorithm 2); also driven by finetune_ml45.py. Returns the last losses."""
+    """The policy's training loop (Algorithm 2); also driven by finetune_ml45.py. Returns the losses as one
+    tensor (kept on the device: no host sync per step; `.item()` only at log time)."""
     from tqdm import tqdm
 
     model.train()
@@ -310,7 +385,7 @@ def train_steps(model, opt, sched, sampler, args, gen, amp, n_steps: int, start:
     bar = tqdm(range(start, start + n_steps), desc=desc, disable=not sys.stderr.isatty())
     for step in bar:
         loss, pred, target, mask = policy_step(model, opt, sched, sampler, args, gen, amp)
-        losses.append(loss.item())
+        losses.append(loss)
         if writer is not None and (step % args.log_every == 0 or step == start + n_steps - 1):
             sps = (step + 1 - start) / (time.time() - t0)
             writer.add_scalar(f"{log_prefix}losses/policy_loss", loss.item(), step)
@@ -319,13 +394,16 @@ def train_steps(model, opt, sched, sampler, args, gen, amp, n_steps: int, start:
                 writer.add_scalar(f"{log_prefix}charts/skill_accuracy", acc.item(), step)
             writer.add_scalar(f"{log_prefix}charts/iters_per_second", sps, step)
             bar.set_postfix(loss=f"{loss.item():.4f}", it_s=f"{sps:.1f}")
-    return losses
+    return torch.stack(losses).float().cpu() if losses else torch.zeros(0)
 
 
-def policy_checkpoint(model, opt, sched, args, tasks, prompts_eval, target_returns, mean, std, horizon, skill_ck,
+def policy_checkpoint(model, opt, sched, args, tasks, prompts, target_returns, mean, std, horizon, skill_ck,
                       benchmark_seed, step, extra=None) -> dict:
+    """prompts: `make_prompts` without target_return (every top episode's tail; evaluation draws one per episode)."""
+    prompts_eval = {k: v.cpu() for k, v in prompts.items() if k != "target_return"}
     return {"format_version": CKPT_VERSION, "kind": "policy", "policy": args.policy, "model_args": model.cfg,
             "model": model.state_dict(), "tasks": tasks, "prompts": prompts_eval,
+            "prompt_kind": "tail-of-top-episodes",
             "target_returns": {t: float(r) for t, r in zip(tasks, target_returns)}, "return_scale": args.return_scale,
             "obs_mean": mean, "obs_std": std, "horizon": horizon, "benchmark_seed": benchmark_seed,
             "skill_set_id": skill_ck["skill_set_id"] if skill_ck else None, "data_quality": args.data_quality,
@@ -344,12 +422,14 @@ def main(args: Args) -> None:
         raise CheckpointError(f"{args.skill_checkpoint}: field 'benchmark_seed': expected {benchmark_seed} "
                               f"(the data), found {skill_ck['benchmark_seed']}")
     first = seqs[tasks[0]]
-    prompts = make_prompts(seqs, args.prompt_len, args.prompt_top_episodes)
-    sampler = SequenceSampler(seqs, prompts, args.context_len, args.prompt_len, device)
-    model = build_policy(args, skill_model, first["states"].shape[-1], int(first["timesteps"].max()) + 1).to(device)
+    token_table = token_table_of(skill_model)
+    prompts = make_prompts(seqs, args.prompt_len, args.prompt_top_episodes, token_table)
+    sampler = SequenceSampler(seqs, prompts, args.context_len, args.augment, device, token_table)
+    max_timestep = (first["rtg"].shape[1] - 1) // first["stride"] + 1  # decisions per episode
+    model = build_policy(args, skill_model, first["states"].shape[-1], max_timestep, len(tasks)).to(device)
     opt, sched = make_optimizer(model, args)
     print(f"policy {args.policy}: {sum(p.numel() for p in model.parameters()) / 1e6:.2f}M parameters, "
-          f"{len(tasks)} tasks, sequences of {sampler.L} steps, device {device}")
+          f"{len(tasks)} tasks, {max_timestep} decisions per episode, phase offsets {sampler.n_offsets}")
     if model.output == "skill_index":
         counts = torch.bincount(sampler.targets.flatten(), minlength=skill_model.M)
         print(f"skill labels at decision points: {counts.tolist()}")
@@ -357,20 +437,19 @@ def main(args: Args) -> None:
     last = os.path.join(args.output_dir, "policy_last.pt")
     start = 0
     if args.resume and os.path.exists(last):
-        ck = load_checkpoint(last, "policy", device)
+        ck = load_checkpoint(last, "policy")
         if ck["model_args"] != model.cfg or ck["tasks"] != tasks or ck["policy"] != args.policy:
             raise CheckpointError(f"{last}: field 'model_args': differs from this run's args (policy, sizes or tasks)")
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
         sched.load_state_dict(ck["scheduler"])
-        gen.set_state(ck["generator"])
+        restore_generator(gen, ck["generator"], last)
         start = int(ck["step"])
         print(f"resumed from {last} at iteration {start}")
 
     writer = SummaryWriter(os.path.join("runs", f"{args.exp_name}__{args.seed}__{int(time.time())}"))
     writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))
-    prompts_eval = eval_prompt(prompts, args.prompt_len, first["timesteps"])
-    ckpt = lambda step: policy_checkpoint(model, opt, sched, args, tasks, prompts_eval, prompts["target_return"], mean, std,
+    ckpt = lambda step: policy_checkpoint(model, opt, sched, args, tasks, prompts, prompts["target_return"], mean, std,
                                           horizon, skill_ck, benchmark_seed, step, {"generator": gen.get_state()})
     t0, step = time.time(), start
     while step < args.iters:
@@ -378,7 +457,7 @@ def main(args: Args) -> None:
         losses = train_steps(model, opt, sched, sampler, args, gen, amp, n, step, writer)
         step += n
         save_atomic(ckpt(step), last)
-        print(f"iteration {step}: loss {np.mean(losses[-100:]):.4f}")
+        print(f"iteration {step}: loss {losses[-100:].mean().item():.4f}")
     el = time.time() - t0
     print(f"policy: {args.iters - start} iterations in {el:.0f}s ({el / max(1, args.iters - start):.3f} s/iteration)")
     os.makedirs(args.output_dir, exist_ok=True)
