@@ -177,9 +177,10 @@ class VectorQuantizer(nn.Module):
         self.codebook = nn.Parameter(torch.randn(n_codes, dim) * 0.1)
 
     def nearest(self, z: torch.Tensor) -> torch.Tensor:
-        """Eq. 5: j = argmin_j ||z - e_j||_2, for z [..., D] -> [...]."""
-        d = (z.float().pow(2).sum(-1, keepdim=True) - 2 * z.float() @ self.codebook.float().t()
-             + self.codebook.float().pow(2).sum(-1))
+        """Eq. 5: j = argmin_j ||z - e_j||_2, for z [..., D] -> [...]. In fp32 even inside autocast."""
+        with torch.autocast(z.device.type, enabled=False):
+            d = (z.float().pow(2).sum(-1, keepdim=True) - 2 * z.float() @ self.codebook.float().t()
+                 + self.codebook.float().pow(2).sum(-1))
         return d.argmin(-1)
 
     def forward(self, z: torch.Tensor, alpha: float):

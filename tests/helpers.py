@@ -54,6 +54,9 @@ POLICY_ARGS = {
     "go-skill": [*POLICY_TINY, "--policy", "go-skill", "--iters", "150", "--batch-per-task", "8"],
     "prompt-dt": [*POLICY_TINY, "--policy", "prompt-dt", "--iters", "20", "--batch-per-task", "4"],
     "mtdt": [*POLICY_TINY, "--policy", "mtdt", "--iters", "20", "--batch-per-task", "4"],
+    "mh-prompt-dt": [*POLICY_TINY, "--policy", "mh-prompt-dt", "--iters", "20", "--batch-per-task", "4"],
+    "mh-mtdt": [*POLICY_TINY, "--policy", "mh-mtdt", "--iters", "20", "--batch-per-task", "4"],
+    "bc": [*POLICY_TINY, "--policy", "bc", "--iters", "20", "--batch-per-task", "4"],
 }
 
 

@@ -66,8 +66,7 @@ def replay(task: str, d: dict) -> None:
     env, goals = cs.make_task_env(task, d["metadata"]["benchmark_seed"])
     assert len(goals) == cs.N_GOALS
     for ep in range(d["actions"].shape[0]):
-        env.set_task(goals[d["goal_index"][ep]])
-        o, _ = env.reset()
+        o = cs.replay_reset(env, goals, d["rand_vec"][ep])  # the episode's stored position
         obs, rew, term, trunc, succ = [o], [], [], [], []
         for t in range(cs.EPISODE_LEN):
             o, r, te, tr, info = env.step(d["actions"][ep, t])
@@ -173,15 +172,20 @@ def test_scripted_files_valid(scripted):
     assert sorted(os.listdir(scripted.data)) == sorted(f"{t}.npz" for t in SCRIPTED_TASKS)  # no .tmp left
     for task, d in datasets.items():
         assert_episode_structure(d, 3)
-        np.testing.assert_array_equal(d["goal_index"], [0, 1, 2])  # one goal after another
+        np.testing.assert_array_equal(d["goal_index"], [-1, -1, -1])  # random-goal setting: no fixed goal
         np.testing.assert_array_equal(d["noise_std"], np.float32([-1.0, 1.0, 0.0]))  # -1 = uniform random
+        assert d["rand_vec"].dtype == np.float64 and d["rand_vec"].shape[0] == 3
+        assert len({tuple(v) for v in d["rand_vec"]}) == 3  # a fresh position every episode
         assert len({tuple(g) for g in d["observations"][:, 0, -3:]}) == 3  # three different goals
+        if task == "reach-v3":  # the goal the agent sees is the stored position's goal (its last 3 floats)
+            np.testing.assert_allclose(d["observations"][:, 0, -3:], d["rand_vec"][:, -3:], atol=1e-6)
         assert d["success"][-1].any(), f"{task}: the noise-free scripted expert failed"
 
         meta = d["metadata"]
         for key in ("format_version", "task", "benchmark_seed", "behavior", "args", "packages"):
             assert key in meta, key
-        assert meta["format_version"] == cs.FORMAT_VERSION == 1
+        assert meta["format_version"] == cs.FORMAT_VERSION == 2
+        assert meta["goals"] == "random" and meta["env_seed"] == cs.task_seed(1, task)
         assert meta["task"] == task
         assert meta["benchmark_seed"] == 0
         assert meta["behavior"] == "scripted"
@@ -319,10 +323,15 @@ CORRUPTIONS = {
                     ["'observations'", "expected shape (3, 501, 39)", "found (3, 501, 38)"]),
     "obs-float64": (lambda s, d: _rewrite(s, d, observations=lambda o: o.astype(np.float64)),
                     ["'observations'", "float32", "float64"]),
-    "format-version": (lambda s, d: _rewrite(s, d, meta_update={"format_version": 2}),
-                       ["'metadata.format_version'", "expected 1", "found 2"]),
+    "format-version": (lambda s, d: _rewrite(s, d, meta_update={"format_version": 3}),
+                       ["'metadata.format_version'", "expected 2", "found 3"]),
+    "old-format-version": (lambda s, d: _rewrite(s, d, meta_update={"format_version": 1}),
+                           ["'metadata.format_version'", "expected 2", "found 1", "re-collect"]),
     "no-format-version": (lambda s, d: _rewrite(s, d, meta_update={"format_version": None}),
-                          ["'metadata.format_version'", "expected 1", "found None"]),
+                          ["'metadata.format_version'", "expected 2", "found None"]),
+    "missing-rand-vec": (lambda s, d: _rewrite(s, d, rand_vec=None), ["'rand_vec'", "missing"]),
+    "rand-vec-float32": (lambda s, d: _rewrite(s, d, rand_vec=lambda v: v.astype(np.float32)),
+                         ["'rand_vec'", "float64", "float32"]),
     "actions-out-of-range": (lambda s, d: _rewrite(s, d, actions=lambda a: a * 1.5),
                              ["'actions'", "[-1, 1]"]),
     "nan-reward": (lambda s, d: _rewrite(s, d, rewards=_nan_reward), ["'rewards'", "finite"]),
@@ -392,7 +401,7 @@ def test_rerun_skips_complete_files_and_overwrite_recollects(scripted, tmp_path)
 # ----------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("n", [6, 5, 1])
 def test_sub_optimal_is_first_half_in_collection_order(tmp_path, n):
-    d = cs.empty_episodes(n)
+    d = cs.empty_episodes(n, 6)
     perm = np.random.default_rng(n).permutation(n)
     if n > 1:
         assert not np.array_equal(perm, np.arange(n))
@@ -404,6 +413,7 @@ def test_sub_optimal_is_first_half_in_collection_order(tmp_path, n):
     d["success"][:] = (ids % 2 == 1)[:, None]
     d["timeouts"][:, -1] = True
     d["goal_index"][:] = ids
+    d["rand_vec"][:] = ids[:, None]
     d["noise_std"] = ids.astype(np.float32)
     path = tmp_path / "reach-v3.npz"
     cs.save_npz_atomic(str(path), d, cs.make_metadata("reach-v3", cs.Args()))
@@ -426,7 +436,7 @@ def test_sub_optimal_is_first_half_in_collection_order(tmp_path, n):
 # ----------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("exc", [OSError("No space left on device"), KeyboardInterrupt()])
 def test_save_npz_atomic_keeps_previous_file(tmp_path, monkeypatch, exc):
-    arrays = cs.empty_episodes(1)
+    arrays = cs.empty_episodes(1, 6)
     meta = cs.make_metadata("reach-v3", cs.Args())
     path = tmp_path / "sub" / "reach-v3.npz"
     cs.save_npz_atomic(str(path), arrays, meta)  # creates the folder, writes exactly `path`
@@ -442,7 +452,7 @@ def test_save_npz_atomic_keeps_previous_file(tmp_path, monkeypatch, exc):
 
     monkeypatch.setattr(cs.np, "savez", savez_then_fail)
     with pytest.raises(type(exc)):
-        cs.save_npz_atomic(str(path), cs.empty_episodes(2), meta)
+        cs.save_npz_atomic(str(path), cs.empty_episodes(2, 6), meta)
     with pytest.raises(type(exc)):
         cs.save_npz_atomic(str(tmp_path / "sub" / "push-v3.npz"), arrays, meta)
     monkeypatch.undo()
@@ -482,3 +492,45 @@ def test_resolve_tasks_names():
     for bad in ("foo", "reach,foo", "", " , ", "reach-v2"):
         with pytest.raises(cs.GoSkillError, match="unknown task"):
             cs.resolve_tasks(bad)
+
+
+# ----------------------------------------------------------------------------------------------
+# 9. the random-goal setting (paper appendix A) and MetaWorld's fixed goals as an option
+# ----------------------------------------------------------------------------------------------
+def test_fixed_goals_option_uses_the_pre_sampled_goals(tmp_path):
+    run_collect(["--behavior", "scripted", "--tasks", "reach", "--episodes-per-task", "2", "--goals", "fixed",
+                 "--data-dir", tmp_path / "data"], cwd=tmp_path)
+    d = cs.load_task_dataset(str(tmp_path / "data" / "reach-v3.npz"))
+    np.testing.assert_array_equal(d["goal_index"], [0, 1])
+    _, goals = cs.make_task_env("reach-v3", 0)
+    import pickle
+
+    for ep in range(2):  # each episode on goal ep's stored position
+        np.testing.assert_array_equal(d["rand_vec"][ep], pickle.loads(goals[ep].data)["rand_vec"])
+    assert d["metadata"]["goals"] == "fixed"
+    replay("reach-v3", d)
+
+
+def test_goal_sampler_random_positions_are_fresh_and_seeded():
+    env, goals = cs.make_task_env("push-v3", 0)
+    stored = {tuple(__import__("pickle").loads(g.data)["rand_vec"]) for g in goals}
+    a = cs.GoalSampler(env, goals, "random", 123)
+    first = [a.reset()[1] for _ in range(5)]
+    assert len({tuple(v) for v in first}) == 5  # a new position at every reset
+    assert not {tuple(v) for v in first} & stored  # none of MetaWorld's 50 pre-sampled goals
+    env2, _ = cs.make_task_env("push-v3", 0)
+    b = cs.GoalSampler(env2, goals, "random", 123)
+    np.testing.assert_array_equal(np.stack(first), np.stack([b.reset()[1] for _ in range(5)]))  # seeded
+    assert cs.task_seed(1, "push-v3") != cs.task_seed(1, "push-v3", "eval")  # data and eval streams differ
+
+
+def test_old_format_file_stops_a_stage_with_one_line(scripted, tmp_path):
+    data = tmp_path / "data"
+    data.mkdir()
+    for task in SCRIPTED_TASKS:
+        _rewrite(scripted.paths[task], data / f"{task}.npz", meta_update={"format_version": 1})
+    proc = run_stage("extract_skills", ["--tasks", "reach,push", "--data-dir", data, "--output-dir", tmp_path / "out",
+                                        "--no-cuda"], tmp_path, check=False)
+    line = no_traceback_one_error_line(proc)
+    assert "reach-v3.npz" in line and "format_version" in line and "re-collect" in line
+    assert not (tmp_path / "out").exists() or not list((tmp_path / "out").iterdir())

@@ -157,9 +157,10 @@ def test_finetune_keeps_the_skill_set_and_trains_on_the_expert_end(finetuned, pr
     best = int(np.argmax(d["rewards"].sum(1)))
     assert pft["tasks"] == [HELDOUT] and pft["horizon"] == H_DEFAULT
     assert pft["target_returns"][HELDOUT] == pytest.approx(float(d["rewards"][best].sum()), rel=1e-5)
-    K_star = pft["prompts"]["states"].shape[1]
-    obs = torch.as_tensor(d["observations"][best, : K_star * H_DEFAULT : H_DEFAULT])
-    assert torch.allclose(pft["prompts"]["states"][0], (obs - pre["obs_mean"]) / pre["obs_std"], atol=1e-5)
+    K_star = pft["prompts"]["states"].shape[2]  # [tasks, top episodes, K*, S]: the tails of the best episodes
+    n_dec = (cs.EPISODE_LEN - H_DEFAULT) // H_DEFAULT + 1
+    obs = torch.as_tensor(d["observations"][best, [H_DEFAULT * k for k in range(n_dec - K_star, n_dec)]])
+    assert torch.allclose(pft["prompts"]["states"][0, 0], (obs - pre["obs_mean"]) / pre["obs_std"], atol=1e-5)
     # the pre-trained normalisation is kept: the frozen encoder sees states as in pre-training
     assert torch.equal(pft["obs_mean"], pre["obs_mean"]) and torch.equal(ft["obs_mean"], pre["obs_mean"])
 

@@ -64,16 +64,17 @@ class CountingPolicy:
     def __init__(self, inner):
         self.inner, self.calls = inner, []
         self.cfg, self.K, self.output = inner.cfg, inner.K, inner.output
+        self.token_dim, self.max_timestep = inner.token_dim, inner.max_timestep
 
-    def __call__(self, hist, prompt):
+    def __call__(self, hist, prompt, task=None):
         self.calls.append((tuple(x.clone() for x in hist), tuple(x.clone() for x in prompt)))
-        return self.inner(hist, prompt)
+        return self.inner(hist, prompt, task)
 
 
 def tiny_agent_parts(kind: str = "go-skill", horizon: int = 4, seed: int = 0, multi_head: bool = False):
     """(policy, policy-checkpoint dict, skill model or None) with random weights, eval mode."""
     torch.manual_seed(seed)
-    n_tasks, K, K_star, D = len(TASKS), 3, 2, 8
+    n_tasks, K, K_star, D, top = len(TASKS), 3, 2, 8, 3
     mean, std = torch.randn(OBS_DIM), torch.rand(OBS_DIM) + 0.5
     skill = None
     if kind == "go-skill":
@@ -87,9 +88,9 @@ def tiny_agent_parts(kind: str = "go-skill", horizon: int = 4, seed: int = 0, mu
     else:
         token_dim, out_dim, output, max_t = ACT_DIM, ACT_DIM, "action", cs.EPISODE_LEN
     policy = tp.SeqPolicy(OBS_DIM, token_dim, out_dim, max_t, 1, 2, 16, 0.1, K, K_star, kind != "mtdt", output).eval()
-    prompts = {"rtg": torch.rand(n_tasks, K_star) * 3, "states": torch.randn(n_tasks, K_star, OBS_DIM),
-               "tokens": torch.randn(n_tasks, K_star, token_dim),
-               "timesteps": torch.arange(K_star).repeat(n_tasks, 1)}
+    prompts = {"rtg": torch.rand(n_tasks, top, K_star) * 3, "states": torch.randn(n_tasks, top, K_star, OBS_DIM),
+               "tokens": torch.randn(n_tasks, top, K_star, token_dim),
+               "timesteps": torch.arange(K_star).repeat(n_tasks, top, 1)}
     pck = {"policy": kind, "horizon": horizon if kind == "go-skill" else 1, "return_scale": 100.0,
            "obs_mean": mean, "obs_std": std, "tasks": list(TASKS), "prompts": prompts,
            "target_returns": {t: 300.0 + 50 * i for i, t in enumerate(TASKS)}}
@@ -165,14 +166,16 @@ def test_build_sequences_go_skill(horizon):
         skill.obs_mean.copy_(mean), skill.obs_std.copy_(std)
     data = fake_task_data()
     seq = tp.build_sequences("go-skill", data, skill, mean, std, 1000.0, horizon)
-    starts = np.arange(0, cs.EPISODE_LEN - horizon + 1, horizon)
-    n_dec = len(starts)
-    assert seq["timesteps"].tolist() == list(range(n_dec))
+    starts = np.arange(0, cs.EPISODE_LEN - horizon + 1)  # every window (stride 1); decisions take every H-th
+    assert seq["stride"] == horizon and seq["tokens"] is None  # tokens: the codebook rows, looked up when sampled
     obs = torch.as_tensor(data["observations"])
     assert torch.allclose(seq["states"], (obs[:, starts] - mean) / std, atol=1e-6)
-    idx, emb = es.label_skills(skill, obs, torch.as_tensor(data["actions"]), torch.as_tensor(starts))
-    assert seq["targets"].shape == (3, n_dec) and torch.equal(seq["targets"], idx)
-    assert torch.allclose(seq["tokens"], skill.vq.codebook.detach()[idx], atol=1e-6)
+    # labels by hand: the nearest code of G(s_{p+H} - s_p) for every window start p (Eq. 4, 5)
+    obs_n = (obs - mean) / std
+    with torch.no_grad():
+        z = skill.goal_encoder(obs_n[:, starts + horizon] - obs_n[:, starts])  # [3, W, D]
+        want = torch.cdist(z, skill.vq.codebook.detach()[None].expand(3, -1, -1)).argmin(-1)
+    assert seq["targets"].shape == (3, len(starts)) and torch.equal(seq["targets"], want)
     assert torch.allclose(seq["rtg"], torch.as_tensor(tp.returns_to_go(data["rewards"], starts)) / 1000.0)
     assert torch.allclose(seq["returns"], torch.as_tensor(data["rewards"]).sum(1), rtol=1e-5)
 
@@ -181,7 +184,7 @@ def test_build_sequences_dt_baselines_every_step():
     data = fake_task_data()
     mean, std = torch.zeros(OBS_DIM), torch.ones(OBS_DIM) * 2
     seq = tp.build_sequences("prompt-dt", data, None, mean, std, 100.0, 1)
-    assert seq["timesteps"].tolist() == list(range(cs.EPISODE_LEN))
+    assert seq["stride"] == 1 and seq["states"].shape == (3, cs.EPISODE_LEN, OBS_DIM)
     assert torch.equal(seq["tokens"], torch.as_tensor(data["actions"])) and torch.equal(seq["targets"], seq["tokens"])
     assert torch.allclose(seq["states"], torch.as_tensor(data["observations"][:, :500]) / 2)
     assert torch.allclose(seq["rtg"][:, 0] * 100, torch.as_tensor(data["rewards"]).sum(1), rtol=1e-5)
@@ -231,7 +234,8 @@ def test_deployment_decides_every_H_steps_and_resets_the_reference():
         for j in range(n - 1):  # earlier decisions' tokens are the codebook rows of the chosen skills
             d = k + 1 - n + j
             assert torch.allclose(tokens[:, j], skill.vq.codebook[agent.decisions[d]], atol=1e-6)
-        assert torch.equal(prompt[1], pck["prompts"]["states"])  # each env gets its own task's prompt
+        for i in range(N):  # each env's prompt is one of its own task's top-episode tails
+            assert any(torch.equal(prompt[1][i], p) for p in pck["prompts"]["states"][i]), f"env {i}"
 
 
 @pytest.mark.parametrize("kind", ["go-skill", "go-skill-multi-head", "prompt-dt", "mtdt"])
@@ -276,15 +280,25 @@ def test_integration_four_stages(dataset, skills_a, policies, evaluation):
     d = cs.load_datasets(str(dataset), TASKS)
     for t in TASKS:  # the evaluation target return: the best episode's return
         assert pck["target_returns"][t] == pytest.approx(float(d[t]["rewards"].sum(1).max()), rel=1e-5)
-    assert pck["prompts"]["states"].shape == (len(TASKS), 2, OBS_DIM)
+    assert pck["prompts"]["states"].shape == (len(TASKS), 4, 2, OBS_DIM)  # 4 episodes per task: all are "top 5"
+    # the prompts are the last K* = 2 decisions (on the 0, H, 2H grid) of the best episodes, best first
+    for i, t in enumerate(TASKS):
+        order = np.argsort(-d[t]["rewards"].sum(1), kind="stable")
+        tail = d[t]["observations"][order[0], [cs.EPISODE_LEN - 2 * H, cs.EPISODE_LEN - H]]
+        want = (torch.as_tensor(tail) - pck["obs_mean"]) / pck["obs_std"]
+        assert torch.allclose(pck["prompts"]["states"][i, 0], want, atol=1e-5)
+        assert pck["prompts"]["timesteps"][i, 0].tolist() == [cs.EPISODE_LEN // H - 2, cs.EPISODE_LEN // H - 1]
 
     res = json.loads((evaluation.out / "results.json").read_text())
     for key in ("tasks", "mean_success_rate", "mean_return", "skill_checkpoint", "policy_checkpoint", "seed"):
         assert key in res, key
-    assert sorted(res["tasks"]) == sorted(TASKS)
+    assert sorted(res["tasks"]) == sorted(TASKS) and res["goals"] == "random"
     for t, v in res["tasks"].items():
-        assert {"success_rate", "mean_return", "episodes"} <= set(v)
+        assert {"success_rate", "mean_return", "episodes", "rand_vec"} <= set(v)
         assert v["episodes"] == 2 and 0 <= v["success_rate"] <= 1 and math.isfinite(v["mean_return"])
+        # fresh positions: distinct, and none of them a position the data holds for this task
+        eval_pos = {tuple(r) for r in v["rand_vec"]}
+        assert len(eval_pos) == 2 and not eval_pos & {tuple(r) for r in d[t]["rand_vec"]}
     assert res["mean_success_rate"] == pytest.approx(np.mean([v["success_rate"] for v in res["tasks"].values()]))
     assert res["mean_return"] == pytest.approx(np.mean([v["mean_return"] for v in res["tasks"].values()]))
     assert res["skill_checkpoint"] == str(evaluation.skill) and res["policy_checkpoint"] == str(evaluation.policy)
@@ -332,23 +346,43 @@ def test_scripted_expert_scores_in_the_evaluation_loop():
         assert min(raw["tasks"][t]["returns"]) > 0
     res = ev.summarize(raw["tasks"])
     assert res["mean_success_rate"] >= 0.8
-    # episode e of a task runs on the task's goal e (the goal is the last 3 observation entries)
-    env, goals = cs.make_task_env("reach-v3", 0)
-    for e in range(3):
-        env.set_task(goals[e])
-        assert np.allclose(Recorder.first[e, -3:], env.reset()[0][-3:]), f"episode {e} is not on goal {e}"
-    assert not np.allclose(Recorder.first[0, -3:], Recorder.first[1, -3:])
+    # every episode runs on its own fresh position, and the observed goal is that position's goal
+    for t in tasks:
+        rv = np.array(raw["tasks"][t]["rand_vec"])
+        assert rv.shape[0] == 3 and len({tuple(r) for r in rv}) == 3
+    # (the Recorder saw the last wave: button-press-topdown's 3 envs come last in the batch)
+    assert Recorder.first.shape[0] == 3 * len(tasks)
+    np.testing.assert_allclose(Recorder.first[:3, -3:], np.array(raw["tasks"]["reach-v3"]["rand_vec"])[:, -3:],
+                               atol=1e-6)  # reach: the observed goal is the position's goal
+    # the same seed gives the same positions; another seed other ones
+    again = ev.run_episodes(ev.ScriptedAgent(), tasks[:1], 3, 0, envs_per_task=3, seed=1, progress=False)
+    other = ev.run_episodes(ev.ScriptedAgent(), tasks[:1], 3, 0, envs_per_task=3, seed=2, progress=False)
+    assert again["tasks"][tasks[0]]["rand_vec"] == raw["tasks"][tasks[0]]["rand_vec"]
+    assert not {tuple(r) for r in other["tasks"][tasks[0]]["rand_vec"]} & {tuple(r) for r in again["tasks"][tasks[0]]["rand_vec"]}
+    # --goals fixed: episode e on MetaWorld's pre-sampled goal e
+    fixed = ev.run_episodes(ev.ScriptedAgent(), tasks[:1], 2, 0, envs_per_task=2, seed=1, progress=False, goals="fixed")
+    _, goals = cs.make_task_env(tasks[0], 0)
+    import pickle
+
+    for e in range(2):
+        np.testing.assert_array_equal(fixed["tasks"][tasks[0]]["rand_vec"][e], pickle.loads(goals[e].data)["rand_vec"])
 
 
 # ----------------------------------------------------------------------------------------------
 # 4. the policy variants
 # ----------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("kind", ["go-skill", "prompt-dt", "mtdt"])
+@pytest.mark.parametrize("kind", ["go-skill", "prompt-dt", "mtdt", "mh-prompt-dt", "mh-mtdt", "bc"])
 def test_policy_variant_trains_and_acts(kind, policies, skills_a):
     pol = policies(kind)
     pck = torch.load(pol.path, weights_only=True)
-    assert pck["policy"] == kind and pck["model_args"]["use_prompt"] == (kind != "mtdt")
-    assert pck["model_args"]["output"] == ("skill_index" if kind == "go-skill" else "action")
+    assert pck["policy"] == kind
+    if kind == "bc":  # an MLP state -> action: no prompt, no task id
+        assert set(pck["model_args"]) == {"obs_dim", "act_dim", "hidden", "n_layers"}
+    else:
+        assert pck["model_args"]["use_prompt"] == (kind in ("go-skill", "prompt-dt", "mh-prompt-dt"))
+        assert pck["model_args"]["output"] == ("skill_index" if kind == "go-skill" else "action")
+        assert pck["model_args"]["n_task_heads"] == (len(TASKS) if kind.startswith("mh-") else 1)
+        assert pck["model"]["head.weight"].shape[0] == pck["model_args"]["out_dim"] * pck["model_args"]["n_task_heads"]
     assert (pck["skill_set_id"] is None) == (kind != "go-skill")
     agent, pck2 = ev.load_agent(str(skills_a.out / "skills.pt"), str(pol.path), "cpu")
     assert (agent.skill is None) == (kind != "go-skill") and agent.H == (H if kind == "go-skill" else 1)
@@ -370,7 +404,7 @@ def test_mtdt_sees_no_prompt(policies):
         K = policy.K
         hist = (torch.rand(2, K, generator=g), torch.randn(2, K, OBS_DIM, generator=g),
                 torch.rand(2, K, ACT_DIM, generator=g) * 2 - 1, torch.arange(K).repeat(2, 1))
-        p = pck["prompts"]
+        p = {k: v[:, 0] for k, v in pck["prompts"].items()}  # each task's best episode's tail: [2, K*, ...]
         prompt = (p["rtg"], p["states"], p["tokens"], p["timesteps"])
         other = (p["rtg"] + 1.0, p["states"] + torch.randn(p["states"].shape, generator=g), -p["tokens"],
                  p["timesteps"] + 3)

@@ -327,7 +327,8 @@ def test_ablation_end_to_end(flags, dataset, tmp_path):
         assert ck["model_args"]["action_encoder"] and ck["model_args"]["no_reached_goal"] and model.ae
     d = cs.load_datasets(str(dataset), TASKS)
     obs = torch.as_tensor(d["reach-v3"]["observations"][:1])
-    idx, emb = es.label_skills(model, obs, torch.as_tensor(d["reach-v3"]["actions"][:1]), torch.arange(0, 491, 10))
+    idx, emb = es.label_skills(model, obs, torch.as_tensor(d["reach-v3"]["actions"][:1]), torch.arange(0, 491, 10),
+                               embeddings=True)
     assert torch.isfinite(emb).all() and emb.shape == (1, 50, ck["model_args"]["skill_dim"])
     if "--continuous-skills" in flags:
         assert (idx == -1).all()
@@ -436,7 +437,7 @@ def test_label_skills_indices_and_embeddings(skills_a, dataset):
     obs = torch.as_tensor(d["reach-v3"]["observations"])
     act = torch.as_tensor(d["reach-v3"]["actions"])
     starts = torch.arange(0, cs.EPISODE_LEN - model.H + 1)
-    idx, emb = es.label_skills(model, obs, act, starts)
+    idx, emb = es.label_skills(model, obs, act, starts, embeddings=True)
     assert idx.shape == (EPISODES, len(starts)) and emb.shape == (EPISODES, len(starts), model.cfg["skill_dim"])
     assert idx.dtype == torch.long and idx.min() >= 0 and idx.max() < model.M
     assert torch.allclose(emb, model.vq.codebook.detach()[idx], atol=1e-6)
@@ -447,7 +448,7 @@ def test_label_skills_indices_and_embeddings(skills_a, dataset):
         with torch.no_grad():
             assert model.vq.nearest(model.skill_input(w, act[e:e + 1, t:t + model.H])).item() == idx[e, t].item()
     # chunking does not change the result
-    idx2, emb2 = es.label_skills(model, obs, act, starts, chunk=700)
+    idx2, emb2 = es.label_skills(model, obs, act, starts, chunk=700, embeddings=True)
     assert torch.equal(idx, idx2) and torch.allclose(emb, emb2)
 
 

@@ -1,0 +1,205 @@
+"""The paper's protocol pieces that are easy to get subtly wrong (issue: random goals, faithful
+baselines, phase augmentation, bf16): the policy sampler's prompts and phase offsets on a hand-built
+episode, the MH baselines' per-task heads, and the bf16 training path that a GPU takes.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import collect_sac as cs
+import extract_skills as es
+import train_policy as tp
+from helpers import ACT_DIM, OBS_DIM
+
+H, K, K_STAR, TOP = 5, 3, 2, 2
+
+
+def hand_built_seqs(kind: str, n_tasks: int = 2, n_ep: int = 3) -> dict:
+    """Sequences whose entries name their own position: state[..., 0] = task, [..., 1] = episode,
+    [..., 2] = position p; episode e of task i has return 100 * i + e (the last episode is the best)."""
+    seqs = {}
+    for i in range(n_tasks):
+        W = cs.EPISODE_LEN - H + 1 if kind == "go-skill" else cs.EPISODE_LEN
+        states = torch.zeros(n_ep, W, OBS_DIM)
+        states[..., 0] = i
+        states[..., 1] = torch.arange(n_ep)[:, None].float()
+        states[..., 2] = torch.arange(W).float()
+        targets = (torch.arange(W) % 7).repeat(n_ep, 1) if kind == "go-skill" else torch.zeros(n_ep, W, ACT_DIM)
+        seqs[f"task{i}"] = {"rtg": torch.arange(W).float().repeat(n_ep, 1), "states": states,
+                            "tokens": None if kind == "go-skill" else targets.clone(), "targets": targets,
+                            "stride": H if kind == "go-skill" else 1,
+                            "returns": 100.0 * i + torch.arange(n_ep).float()}
+    return seqs
+
+
+def test_prompts_are_the_tails_of_the_top_episodes():
+    seqs = hand_built_seqs("go-skill")
+    table = torch.randn(7, 4)
+    p = tp.make_prompts(seqs, K_STAR, TOP, table)
+    n_dec = (cs.EPISODE_LEN - H) // H + 1  # decisions at 0, H, ..., 500 - H
+    for i in range(2):
+        # best episodes first: episode 2, then 1
+        assert p["states"][i, :, 0, 1].tolist() == [2.0, 1.0]
+        for j in range(TOP):
+            pos = p["states"][i, j, :, 2].tolist()
+            assert pos == [H * (n_dec - 2), H * (n_dec - 1)]  # the last K* decision points of the episode
+            assert p["timesteps"][i, j].tolist() == [n_dec - 2, n_dec - 1]
+            assert torch.equal(p["tokens"][i, j], table[torch.tensor(pos).long() % 7])  # codebook rows of the labels
+        assert p["target_return"][i] == 100.0 * i + 2
+
+
+def test_sampler_prompt_changes_between_batches_and_belongs_to_the_task():
+    seqs = hand_built_seqs("prompt-dt", n_ep=4)
+    p = tp.make_prompts(seqs, K_STAR, TOP, None)
+    sampler = tp.SequenceSampler(seqs, p, K, True, "cpu")
+    gen = torch.Generator().manual_seed(0)
+    seen = set()
+    for _ in range(20):
+        hist, prompt, target, mask, task = sampler.sample(4, gen)
+        assert torch.equal(prompt[1][:, 0, 0], task.float())  # a prompt of the sequence's own task
+        assert torch.equal(hist[1][:, 0, 0], task.float())
+        assert (prompt[1][:, :, 1] >= 2).all()  # one of the two best episodes (2 and 3)
+        assert (prompt[1][:, -1, 2] == cs.EPISODE_LEN - 1).all()  # ending at the episode's last step
+        seen |= set(prompt[1][:, 0, 1].tolist())
+    assert seen == {2.0, 3.0}  # drawn anew: both top episodes occur
+
+
+@pytest.mark.parametrize("augment", [True, False])
+def test_phase_augmented_sampler_produces_every_offset(augment):
+    seqs = hand_built_seqs("go-skill")
+    table = torch.randn(7, 4)
+    sampler = tp.SequenceSampler(seqs, tp.make_prompts(seqs, K_STAR, TOP, table), K, augment, "cpu", table)
+    gen = torch.Generator().manual_seed(1)
+    offsets = set()
+    for _ in range(50):
+        hist, prompt, target, mask, task = sampler.sample(8, gen)
+        pos = hist[1][..., 2]  # [B, K] window positions
+        offsets |= set((pos[:, 0] % H).long().tolist())
+        # decisions H steps apart while valid; the timestep is the decision index pos // H
+        valid = mask[:, 1:] & mask[:, :-1]
+        assert torch.equal((pos[:, 1:] - pos[:, :-1])[valid], torch.full_like(pos[:, 1:][valid], H))
+        assert torch.equal(hist[3][mask], (pos[mask] // H).long())
+        # the target is the label of the window at the same position; the token its codebook row
+        assert torch.equal(target, pos.long() % 7) and torch.equal(hist[2], table[target])
+        assert torch.equal(hist[0], pos)  # rtg aligned with the state (no shift)
+        # a short window is left-aligned at the episode start, padded (masked) at the end
+        assert mask[:, 0].all()
+        assert (pos[:, -1] <= cs.EPISODE_LEN - H).all()
+    assert offsets == (set(range(H)) if augment else {0})
+
+
+def test_mh_policy_has_one_head_per_task():
+    torch.manual_seed(0)
+    pol = tp.SeqPolicy(OBS_DIM, ACT_DIM, ACT_DIM, 50, 1, 2, 16, 0.0, K, K_STAR, False, "action", n_task_heads=3).eval()
+    assert pol.head.out_features == 3 * ACT_DIM
+    hist = (torch.rand(2, K), torch.randn(2, K, OBS_DIM), torch.rand(2, K, ACT_DIM), torch.arange(K).repeat(2, 1))
+    with torch.no_grad():
+        outs = [pol(hist, None, torch.tensor([t, t])) for t in range(3)]
+        mixed = pol(hist, None, torch.tensor([0, 2]))
+        # head t's output by hand: its slice of the head's weights
+        h = pol.transformer(pol.embed_ln(pol.embed((pol.embed_rtg, pol.embed_state, pol.embed_token, pol.embed_time),
+                                                   *hist)))[:, 1::3]
+        by_hand = torch.tanh(h @ pol.head.weight[ACT_DIM:2 * ACT_DIM].T + pol.head.bias[ACT_DIM:2 * ACT_DIM])
+    assert not torch.allclose(outs[0], outs[1]) and not torch.allclose(outs[1], outs[2])  # heads differ
+    assert torch.allclose(mixed[0], outs[0][0]) and torch.allclose(mixed[1], outs[2][1])  # chosen per sequence
+    assert torch.allclose(outs[1], by_hand, atol=1e-6)
+
+
+def test_bc_policy_ignores_everything_but_the_state():
+    torch.manual_seed(0)
+    bc = tp.BCPolicy(OBS_DIM, ACT_DIM, 32, 3).eval()
+    assert sum(isinstance(m, torch.nn.Linear) for m in bc.net) == 4  # 3 hidden layers + output
+    s = torch.randn(2, K, OBS_DIM)
+    a = bc((torch.rand(2, K), s, torch.rand(2, K, ACT_DIM), torch.arange(K).repeat(2, 1)), None, None)
+    b = bc((torch.rand(2, K) + 5, s, torch.rand(2, K, ACT_DIM), torch.arange(K).repeat(2, 1) + 7), "p", torch.ones(2))
+    assert torch.equal(a, b) and a.shape == (2, K, ACT_DIM)
+
+
+# ----------------------------------------------------------------------------------------------
+# bf16: the code path a GPU (and a CPU with AMX) takes, exercised here whatever the CPU
+# ----------------------------------------------------------------------------------------------
+def tiny_skill_model(seed: int = 0, **kw) -> es.SkillModel:
+    torch.manual_seed(seed)
+    args = dict(obs_dim=OBS_DIM, act_dim=ACT_DIM, horizon=H, n_skills=8, skill_dim=16, n_layers=1, n_heads=2,
+                d_model=32, dropout=0.0, encoder_hidden=32, no_reached_goal=False, continuous_skills=False,
+                action_encoder=False, multi_head=False)
+    model = es.SkillModel(**{**args, **kw})
+    with torch.no_grad():
+        model.vq.codebook.normal_(0, 0.5)
+    return model
+
+
+def test_code_choice_is_fp32_under_bf16_autocast_and_matches_label_skills():
+    model = tiny_skill_model()
+    g = torch.Generator().manual_seed(0)
+    obs = torch.randn(6, cs.EPISODE_LEN + 1, OBS_DIM, generator=g)
+    act = torch.rand(6, cs.EPISODE_LEN, ACT_DIM, generator=g) * 2 - 1
+    starts = torch.arange(0, cs.EPISODE_LEN - H + 1)
+    labels, _ = es.label_skills(model, obs, act, starts, normalized=True)  # fp32, no autocast
+    ar = torch.arange(H + 1)
+    ep = torch.arange(6).repeat_interleave(len(starts))
+    t = starts.repeat(6)
+    ow, aw = obs[ep[:, None], t[:, None] + ar], act[ep[:, None], t[:, None] + ar[:-1]]
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        z = model.skill_input(ow, aw)
+        _, idx, _, _ = model(ow, aw, 0.25)  # the training forward's code choice
+        z_bf16 = model.goal_encoder(ow[:, -1] - ow[:, 0])  # what the encoder gives inside autocast
+    assert z.dtype == torch.float32 and z_bf16.dtype == torch.bfloat16
+    assert torch.equal(idx, labels.flatten())  # the same code for every window, in training and in labelling
+    # control: codes picked from the bf16 encoder output differ from the labels for some windows,
+    # so the equality above is a real check of the fp32 path
+    assert (model.vq.nearest(z_bf16) != labels.flatten()).any()
+
+
+@pytest.mark.parametrize("kind", ["go-skill", "prompt-dt", "mh-mtdt", "bc"])
+def test_one_training_step_of_every_stage_under_bf16(kind):
+    """Extraction, enhancement and policy steps run under bf16 autocast with finite losses and move the weights."""
+    from types import SimpleNamespace
+
+    amp = torch.autocast("cpu", dtype=torch.bfloat16)
+    gen = torch.Generator().manual_seed(0)
+    rng = np.random.default_rng(0)
+    raw = {t: {"observations": rng.normal(size=(2, cs.EPISODE_LEN + 1, OBS_DIM)).astype(np.float32),
+               "actions": rng.uniform(-1, 1, (2, cs.EPISODE_LEN, ACT_DIM)).astype(np.float32),
+               "rewards": rng.uniform(0, 1, (2, cs.EPISODE_LEN)).astype(np.float32)} for t in ("a", "b")}
+    model = tiny_skill_model()
+    mean, std, act_std = es.pooled_stats(raw)
+    model.set_normalization(mean, std, act_std)
+    args = SimpleNamespace(lr=1e-3, weight_decay=0.0, warmup_steps=1, grad_clip=1.0, n_skills=8, vq_alpha=0.25,
+                           extract_iters=3, kmeans_init_step=1, reseed_every=1, log_every=1, save_every=100,
+                           batch_per_task=4, no_resampling=False, focal_gamma=2.0, return_scale=100.0)
+    if kind == "go-skill":
+        data = es.EpisodeData(raw, ["a", "b"], mean, std, "cpu")
+        opt, sched = es.make_optimizer(model, args)
+        before = {k: v.clone() for k, v in model.state_dict().items()}
+
+        class Writer:
+            def add_scalar(self, *a):
+                assert np.isfinite(a[1]), a
+
+        es.run_extraction(model, data, args, opt, sched, gen, amp, Writer())
+        assert any(not torch.equal(before[k], v) for k, v in model.state_dict().items() if k.startswith("decoder."))
+        labels, _ = es.label_skills(model, data.obs, data.act, torch.arange(0, cs.EPISODE_LEN - H + 1), normalized=True)
+        index = es.build_skill_index(labels, torch.arange(0, cs.EPISODE_LEN - H + 1))
+        params = es.freeze_encoder_and_codebook(model)
+        opt_e = torch.optim.AdamW(params, lr=1e-3)
+        mse = es.enhancement_step(model, opt_e, params, data, index, 8, args, gen, amp)
+        assert torch.isfinite(mse)
+    seqs = {t: tp.build_sequences(kind, raw[t], model if kind == "go-skill" else None, mean, std, 100.0, H)
+            for t in ("a", "b")}
+    table = tp.token_table_of(model if kind == "go-skill" else None)
+    prompts = tp.make_prompts(seqs, K_STAR, TOP, table)
+    sampler = tp.SequenceSampler(seqs, prompts, K, True, "cpu", table)
+    pargs = SimpleNamespace(policy=kind, n_layers=1, n_heads=2, d_model=16, dropout=0.0, context_len=K,
+                            prompt_len=K_STAR, bc_hidden=16, bc_layers=2, **vars(args))
+    first = seqs["a"]
+    policy = tp.build_policy(pargs, model if kind == "go-skill" else None, OBS_DIM,
+                             (first["rtg"].shape[1] - 1) // first["stride"] + 1, 2)
+    opt_p, sched_p = es.make_optimizer(policy, pargs)
+    before = [p.clone() for p in policy.parameters()]
+    loss, pred, target, mask = tp.policy_step(policy, opt_p, sched_p, sampler, pargs, gen, amp)
+    assert torch.isfinite(loss)
+    assert any(not torch.equal(a, b) for a, b in zip(before, policy.parameters()))
