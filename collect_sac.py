@@ -89,7 +89,9 @@ class Args:
     torch_deterministic: bool = True
     """if toggled, `torch.backends.cudnn.deterministic=True`"""
     cuda: bool = False
-    """use CUDA for the SAC networks (off by default: a 256x256 MLP at batch 256 is CPU-bound)"""
+    """use CUDA for the SAC networks (off by default: a 256x256 MLP at batch 256 with one env step per update is
+    bound by per-step launches and transfers, so one CPU thread is as fast; each worker would also open its own
+    CUDA context on GPU 0)"""
     track: bool = False
     """log to Weights & Biases as well as TensorBoard"""
     data_dir: str = "data"
@@ -250,6 +252,48 @@ def package_versions() -> dict:
 # ----------------------------------------------------------------------------------------------
 class GoSkillError(Exception):
     """Bad input to a stage (file, flag or checkpoint). The message is one line; stages exit with it."""
+
+
+def progress(iterable=None, total: Optional[int] = None, desc: str = "", enabled: bool = True, **tqdm_kwargs):
+    """A tqdm bar on a terminal; otherwise (nohup, cluster logs) a plain line every ~30 s with the
+    step, the last postfix (loss ...), iterations per second and the ETA. Same interface: iterate,
+    `update(n)`, `set_postfix(...)`, `close()`."""
+    if sys.stderr.isatty() or not enabled:
+        from tqdm import tqdm
+
+        return tqdm(iterable, total=total, desc=desc, disable=not enabled, **tqdm_kwargs)
+    return _LogProgress(iterable, total, desc, tqdm_kwargs.get("initial", 0))
+
+
+class _LogProgress:
+    EVERY = 30.0  # seconds between lines
+
+    def __init__(self, iterable, total, desc, initial):
+        self.iterable, self.desc, self.n, self.postfix = iterable, desc, initial, ""
+        self.total = total if total is not None else (len(iterable) if hasattr(iterable, "__len__") else None)
+        self.start_n, self.t0 = initial, time.time()
+        self.last = self.t0
+
+    def __iter__(self):
+        for x in self.iterable:
+            yield x
+            self.update(1)
+
+    def set_postfix(self, **kw):
+        self.postfix = " ".join(f"{k}={v}" for k, v in kw.items())
+
+    def update(self, n: int = 1):
+        self.n += n
+        now = time.time()
+        if now - self.last >= self.EVERY:
+            self.last = now
+            rate = (self.n - self.start_n) / max(now - self.t0, 1e-9)
+            eta = f", ETA {((self.total - self.n) / rate):.0f}s" if self.total and rate > 0 else ""
+            of = f"/{self.total}" if self.total else ""
+            print(f"{self.desc}: {self.n}{of} ({rate:.1f} it/s{eta}) {self.postfix}".rstrip(), flush=True)
+
+    def close(self):
+        pass
 
 
 class Interrupted(GoSkillError):
@@ -440,7 +484,6 @@ def noise_schedule(args: Args) -> np.ndarray:
 
 def collect_scripted(task: str, args: Args, position: int = 0) -> tuple[dict, dict]:
     from metaworld.policies import ENV_POLICY_MAP
-    from tqdm import tqdm
 
     env, goals = make_task_env(task, args.benchmark_seed)
     sampler = GoalSampler(env, goals, args.goals, task_seed(args.seed, task))
@@ -449,7 +492,7 @@ def collect_scripted(task: str, args: Args, position: int = 0) -> tuple[dict, di
     n = args.episodes_per_task
     d = empty_episodes(n, len(env._last_rand_vec))
     stds = noise_schedule(args)
-    for ep in tqdm(range(n), desc=task, position=position, leave=False, disable=not sys.stderr.isatty()):
+    for ep in progress(range(n), desc=task, position=position, leave=False):
         d["goal_index"][ep] = sampler.goal_index()
         obs, d["rand_vec"][ep] = sampler.reset()
         d["observations"][ep, 0] = obs
@@ -526,14 +569,16 @@ def collect_sac(task: str, args: Args, position: int = 0) -> tuple[dict, dict]:
     import torch
     import torch.nn.functional as F
     from torch.utils.tensorboard import SummaryWriter
-    from tqdm import tqdm
 
     SoftQNetwork, Actor = sac_networks()
     seed = task_seed(args.seed, task)
     random.seed(seed)
     torch.manual_seed(seed)
     torch.backends.cudnn.deterministic = args.torch_deterministic
+    if args.cuda and not torch.cuda.is_available():
+        print(f"[{task}] warning: --cuda is on but no usable CUDA device was found; running on the CPU")
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    print(f"[{task}] SAC device: {device.type}")
     rng = np.random.default_rng(seed)
 
     n_ep = -(-args.total_timesteps // EPISODE_LEN)  # whole episodes
@@ -553,7 +598,8 @@ def collect_sac(task: str, args: Args, position: int = 0) -> tuple[dict, dict]:
     target_entropy = -float(ACT_DIM)
     log_alpha = torch.zeros(1, requires_grad=True, device=device)
     a_optimizer = torch.optim.Adam([log_alpha], lr=args.q_lr)
-    alpha = log_alpha.exp().item() if args.autotune else args.alpha
+    # alpha stays a device tensor: no host sync per actor update (`.item()` only when logged)
+    alpha = log_alpha.exp().detach() if args.autotune else torch.tensor(args.alpha, device=device)
     modules = dict(actor=actor, qf1=qf1, qf2=qf2, qf1_target=qf1_target, qf2_target=qf2_target,
                    q_optimizer=q_optimizer, actor_optimizer=actor_optimizer, a_optimizer=a_optimizer)
 
@@ -561,12 +607,16 @@ def collect_sac(task: str, args: Args, position: int = 0) -> tuple[dict, dict]:
     part_path = os.path.join(args.data_dir, "sac_checkpoints", f"{task}.partial.npz")
     start = 0
     if args.resume and os.path.exists(ckpt_path):
-        ck = torch.load(ckpt_path, map_location=device, weights_only=True)
+        try:  # to the CPU: RNG states must stay CPU ByteTensors; load_state_dict moves the rest to `device`
+            ck = torch.load(ckpt_path, map_location="cpu", weights_only=True)
+        except Exception as e:  # truncated or not a torch file
+            raise DatasetError(f"{ckpt_path}: unreadable SAC checkpoint ({type(e).__name__}: "
+                               f"{str(e).splitlines()[0][:120]}); delete it to start the task afresh") from None
         for k, m in modules.items():
             m.load_state_dict(ck[k])
         with torch.no_grad():
             log_alpha.copy_(ck["log_alpha"])
-        alpha = log_alpha.exp().item() if args.autotune else args.alpha
+        alpha = log_alpha.exp().detach() if args.autotune else torch.tensor(args.alpha, device=device)
         start = int(ck["global_step"])
         for key in ("total_timesteps", "benchmark_seed", "seed"):
             if ck["args"][key] != getattr(args, key):
@@ -621,8 +671,7 @@ def collect_sac(task: str, args: Args, position: int = 0) -> tuple[dict, dict]:
         os.replace(tmp, ckpt_path)
 
     t0, obs, actor_loss = time.time(), None, torch.zeros(())
-    bar = tqdm(total=total, initial=start, desc=task, position=position, leave=False,
-               disable=not sys.stderr.isatty(), mininterval=1.0)
+    bar = progress(total=total, initial=start, desc=task, position=position, leave=False, mininterval=1.0)
     for global_step in range(start, total):
         ep, t = divmod(global_step, EPISODE_LEN)
         if t == 0:
@@ -673,7 +722,7 @@ def collect_sac(task: str, args: Args, position: int = 0) -> tuple[dict, dict]:
                         a_optimizer.zero_grad()
                         alpha_loss.backward()
                         a_optimizer.step()
-                        alpha = log_alpha.exp().item()
+                        alpha = log_alpha.exp().detach()
             if global_step % args.target_network_frequency == 0:
                 with torch.no_grad():
                     for net, tgt in ((qf1, qf1_target), (qf2, qf2_target)):
@@ -683,7 +732,7 @@ def collect_sac(task: str, args: Args, position: int = 0) -> tuple[dict, dict]:
                 writer.add_scalar("losses/qf_loss", qf_loss.item() / 2.0, global_step)
                 writer.add_scalar("losses/qf1_values", qf1_a.mean().item(), global_step)
                 writer.add_scalar("losses/actor_loss", actor_loss.item(), global_step)
-                writer.add_scalar("losses/alpha", alpha, global_step)
+                writer.add_scalar("losses/alpha", float(alpha), global_step)
 
         step = global_step + 1
         if t == EPISODE_LEN - 1:

@@ -38,6 +38,7 @@ import numpy as np
 import torch
 
 from collect_sac import EPISODE_LEN, GoalSampler, GoSkillError, make_task_env, resolve_tasks, task_seed
+from collect_sac import progress as show_progress
 from extract_skills import (CheckpointError, load_skill_model, pick_device, skill_distribution_outputs, write_json,
                             write_text)
 from train_policy import load_policy
@@ -193,8 +194,6 @@ def run_episodes(agent, tasks: list[str], episodes_per_task: int, benchmark_seed
     returns [episodes] (all 500 steps), rand_vec [episodes] (each episode's position), skill usage, and
     timing (env steps / s of the whole loop, and of the envs alone with random actions for comparison).
     """
-    from tqdm import tqdm
-
     n_env = min(envs_per_task, episodes_per_task)
     samplers, env_tasks = [], []
     for t in tasks:
@@ -205,7 +204,7 @@ def run_episodes(agent, tasks: list[str], episodes_per_task: int, benchmark_seed
     out = {t: {"success": [], "returns": [], "rand_vec": [], "usage": []} for t in tasks}
     steps, t_loop = 0, 0.0
     n_waves = -(-episodes_per_task // n_env)
-    bar = tqdm(total=n_waves * EPISODE_LEN, desc="evaluate", disable=not (progress and sys.stderr.isatty()))
+    bar = show_progress(total=n_waves * EPISODE_LEN, desc="evaluate", enabled=progress)
     for wave in range(n_waves):
         live = [k for k, t in enumerate(env_tasks) if wave * n_env + k % n_env < episodes_per_task]
         obs, rand_vecs = [], []

@@ -36,7 +36,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from collect_sac import ACT_DIM, EPISODE_LEN, GoSkillError, load_datasets, resolve_tasks
+from collect_sac import ACT_DIM, EPISODE_LEN, GoSkillError, load_datasets, progress, resolve_tasks
 
 CKPT_VERSION = 2  # v2: official goal-encoder layout; policy prompts = tails of the top episodes
 
@@ -298,7 +298,7 @@ class EpisodeData:
     def __init__(self, data: dict, tasks: list[str], mean: torch.Tensor, std: torch.Tensor, device):
         self.tasks = tasks
         self.obs = torch.cat([torch.as_tensor(data[t]["observations"]) for t in tasks]).to(device)
-        self.obs = (self.obs - mean.to(device)) / std.to(device)
+        self.obs.sub_(mean.to(device)).div_(std.to(device))  # in place: one copy of the observations on the device
         self.act = torch.cat([torch.as_tensor(data[t]["actions"]) for t in tasks]).to(device)
         counts = [data[t]["actions"].shape[0] for t in tasks]
         self.task_of_ep = torch.repeat_interleave(torch.arange(len(tasks)), torch.tensor(counts)).to(device)
@@ -536,12 +536,10 @@ def run_extraction(model: SkillModel, data: EpisodeData, args, opt, sched, gen, 
     --kmeans-init-step (continuous goals reach the decoder before that), and codes unused for
     --reseed-every steps are re-seeded with current goal embeddings (both: against skill collapse).
     """
-    from tqdm import tqdm
-
     H, device = model.H, data.device
     model.train()
     usage = torch.zeros(args.n_skills, device=device)  # code counts since the last re-seed
-    t0, bar = time.time(), tqdm(range(start, args.extract_iters), desc="extract", disable=not sys.stderr.isatty())
+    t0, bar = time.time(), progress(range(start, args.extract_iters), desc="extract")
     for step in bar:
         if step == args.kmeans_init_step and model.use_vq:
             with torch.no_grad():  # codebook <- k-means of early goal embeddings
@@ -605,6 +603,12 @@ def pick_device(want_cuda: bool) -> torch.device:
     return torch.device("cuda" if want_cuda and torch.cuda.is_available() else "cpu")
 
 
+def report_peak_memory(device: torch.device) -> None:
+    if device.type == "cuda":
+        print(f"peak GPU memory: {torch.cuda.max_memory_allocated(device) / 2**30:.2f} GiB allocated, "
+              f"{torch.cuda.max_memory_reserved(device) / 2**30:.2f} GiB reserved")
+
+
 def setup(args):
     """Seeds, device and autocast shared by the training stages; prints a one-line device report."""
     random.seed(args.seed)
@@ -648,8 +652,6 @@ def check_args(args: Args) -> None:
 
 def main(args: Args) -> None:
     from torch.utils.tensorboard import SummaryWriter
-    from tqdm import tqdm
-
     check_args(args)
     tasks = resolve_tasks(args.tasks)
     device, amp, gen = setup(args)
@@ -726,7 +728,7 @@ def main(args: Args) -> None:
     batch = len(tasks) * args.batch_per_task  # same batch size as extraction
     model.train()
     t0 = time.time()
-    bar = tqdm(range(max(start, args.extract_iters), total_iters), desc="enhance", disable=not sys.stderr.isatty())
+    bar = progress(range(max(start, args.extract_iters), total_iters), desc="enhance")
     for step in bar:
         mse = enhancement_step(model, opt_e, dec_params, data, index, batch, args, gen, amp)
         if step % args.log_every == 0 or step == total_iters - 1:
@@ -754,6 +756,7 @@ def main(args: Args) -> None:
         print(f"| {k} | {stats['windows_per_code'][str(k)]} | {stats['mse_per_skill_after_extraction'][str(k)]:.4f} | "
               f"{stats['mse_per_skill_after_enhancement'][str(k)]:.4f} |")
     print(f"wrote {paths['']}")
+    report_peak_memory(device)
     writer.close()
 
 

@@ -37,9 +37,10 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from collect_sac import ACT_DIM, EPISODE_LEN, GoSkillError, load_datasets, resolve_tasks
+from collect_sac import ACT_DIM, EPISODE_LEN, GoSkillError, load_datasets, progress, resolve_tasks
 from extract_skills import (CKPT_VERSION, CausalTransformer, CheckpointError, label_skills, load_checkpoint,
-                            load_skill_model, make_optimizer, pooled_stats, restore_generator, save_atomic, setup)
+                            load_skill_model, make_optimizer, pooled_stats, report_peak_memory, restore_generator,
+                            save_atomic, setup)
 
 
 @dataclass
@@ -378,11 +379,9 @@ def train_steps(model, opt, sched, sampler, args, gen, amp, n_steps: int, start:
                 log_prefix: str = ""):
     """The policy's training loop (Algorithm 2); also driven by finetune_ml45.py. Returns the losses as one
     tensor (kept on the device: no host sync per step; `.item()` only at log time)."""
-    from tqdm import tqdm
-
     model.train()
     losses, t0 = [], time.time()
-    bar = tqdm(range(start, start + n_steps), desc=desc, disable=not sys.stderr.isatty())
+    bar = progress(range(start, start + n_steps), desc=desc)
     for step in bar:
         loss, pred, target, mask = policy_step(model, opt, sched, sampler, args, gen, amp)
         losses.append(loss)
@@ -463,6 +462,7 @@ def main(args: Args) -> None:
     os.makedirs(args.output_dir, exist_ok=True)
     save_atomic(ckpt(step), os.path.join(args.output_dir, "policy.pt"))
     print(f"wrote {os.path.join(args.output_dir, 'policy.pt')}")
+    report_peak_memory(device)
     writer.close()
 
 

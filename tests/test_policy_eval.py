@@ -247,8 +247,9 @@ def test_batched_agent_equals_one_env_at_a_time(kind):
     batched = ev.SeqAgent(policy, pck, skill)
     batched.reset(env_tasks)
     singles = [ev.SeqAgent(policy, pck, skill) for _ in env_tasks]
-    for agent, t in zip(singles, env_tasks):
+    for i, (agent, t) in enumerate(zip(singles, env_tasks)):
         agent.reset([t])
+        agent.prompt = tuple(p[i:i + 1] for p in batched.prompt)  # the same prompt draw as the batched env i
     diff_rows = False
     for t in range(steps):
         a_b = batched.act(obs[t])
@@ -280,13 +281,16 @@ def test_integration_four_stages(dataset, skills_a, policies, evaluation):
     d = cs.load_datasets(str(dataset), TASKS)
     for t in TASKS:  # the evaluation target return: the best episode's return
         assert pck["target_returns"][t] == pytest.approx(float(d[t]["rewards"].sum(1).max()), rel=1e-5)
-    assert pck["prompts"]["states"].shape == (len(TASKS), 4, 2, OBS_DIM)  # 4 episodes per task: all are "top 5"
+    # top 5 of 4 episodes per task: all 4, best first, the best repeated to fill the 5th slot
+    assert pck["prompts"]["states"].shape == (len(TASKS), 5, 2, OBS_DIM)
     # the prompts are the last K* = 2 decisions (on the 0, H, 2H grid) of the best episodes, best first
     for i, t in enumerate(TASKS):
         order = np.argsort(-d[t]["rewards"].sum(1), kind="stable")
         tail = d[t]["observations"][order[0], [cs.EPISODE_LEN - 2 * H, cs.EPISODE_LEN - H]]
         want = (torch.as_tensor(tail) - pck["obs_mean"]) / pck["obs_std"]
         assert torch.allclose(pck["prompts"]["states"][i, 0], want, atol=1e-5)
+        assert torch.equal(pck["prompts"]["states"][i, 4], pck["prompts"]["states"][i, 0])
+        assert len({tuple(pck["prompts"]["states"][i, j, 0, :3].tolist()) for j in range(4)}) == 4  # 4 episodes
         assert pck["prompts"]["timesteps"][i, 0].tolist() == [cs.EPISODE_LEN // H - 2, cs.EPISODE_LEN // H - 1]
 
     res = json.loads((evaluation.out / "results.json").read_text())
@@ -407,7 +411,7 @@ def test_mtdt_sees_no_prompt(policies):
         p = {k: v[:, 0] for k, v in pck["prompts"].items()}  # each task's best episode's tail: [2, K*, ...]
         prompt = (p["rtg"], p["states"], p["tokens"], p["timesteps"])
         other = (p["rtg"] + 1.0, p["states"] + torch.randn(p["states"].shape, generator=g), -p["tokens"],
-                 p["timesteps"] + 3)
+                 p["timesteps"] - 3)
         with torch.no_grad():
             outs[kind] = (policy(hist, prompt), policy(hist, other))
     assert torch.equal(*outs["mtdt"]), "MTDT's output depends on the prompt"

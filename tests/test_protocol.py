@@ -203,3 +203,96 @@ def test_one_training_step_of_every_stage_under_bf16(kind):
     loss, pred, target, mask = tp.policy_step(policy, opt_p, sched_p, sampler, pargs, gen, amp)
     assert torch.isfinite(loss)
     assert any(not torch.equal(a, b) for a, b in zip(before, policy.parameters()))
+
+
+# ----------------------------------------------------------------------------------------------
+# the GPU path's host syncs and device round trips, checked on the CPU
+# ----------------------------------------------------------------------------------------------
+def test_training_steps_make_no_host_syncs(monkeypatch):
+    """`.item()`, `.tolist()` and bool() of a tensor force a CUDA host sync: none in the stages' hot loops (log time
+    only). Counted where the stage files call them (torch's own CPU-side step counters do not sync)."""
+    import sys
+    from pathlib import Path
+    from types import SimpleNamespace
+
+    stage_files = {str(Path(m.__file__).resolve()) for m in (cs, es, tp)}
+    calls = []
+    for name in ("item", "tolist", "__bool__", "__int__", "__float__"):
+        real = getattr(torch.Tensor, name)
+
+        def counting(self, *a, _real=real, _name=name, **k):
+            caller = sys._getframe(1).f_code
+            if str(Path(caller.co_filename).resolve()) in stage_files:
+                calls.append(f"{_name} in {caller.co_name}")
+            return _real(self, *a, **k)
+
+        monkeypatch.setattr(torch.Tensor, name, counting)
+    amp = torch.autocast("cpu", enabled=False)
+    gen = torch.Generator().manual_seed(0)
+    rng = np.random.default_rng(0)
+    raw = {t: {"observations": rng.normal(size=(2, cs.EPISODE_LEN + 1, OBS_DIM)).astype(np.float32),
+               "actions": rng.uniform(-1, 1, (2, cs.EPISODE_LEN, ACT_DIM)).astype(np.float32),
+               "rewards": rng.uniform(0, 1, (2, cs.EPISODE_LEN)).astype(np.float32)} for t in ("a", "b")}
+    model = tiny_skill_model()
+    mean, std, act_std = es.pooled_stats(raw)
+    model.set_normalization(mean, std, act_std)
+    data = es.EpisodeData(raw, ["a", "b"], mean, std, "cpu")
+    args = SimpleNamespace(lr=1e-3, weight_decay=0.0, warmup_steps=1, grad_clip=1.0, n_skills=8, vq_alpha=0.25,
+                           extract_iters=8, kmeans_init_step=0, reseed_every=10**6, log_every=10**6, save_every=10**6,
+                           batch_per_task=4, no_resampling=False, focal_gamma=2.0, policy="go-skill", n_layers=1,
+                           n_heads=2, d_model=16, dropout=0.0, context_len=K, prompt_len=K_STAR)
+    writer = SimpleNamespace(add_scalar=lambda *a: None)
+    opt, sched = es.make_optimizer(model, args)
+    per_run = []
+    for n in (4, 12):  # steps 1..n-1: no k-means, no re-seeding; the last step logs (its syncs are allowed)
+        calls.clear()
+        es.run_extraction(model, data, SimpleNamespace(**{**vars(args), "extract_iters": n}), opt, sched, gen, amp,
+                          writer, start=1)
+        per_run.append(list(calls))
+    assert per_run[0] == per_run[1], f"extraction: host syncs grow with the number of steps: {per_run}"
+    starts = torch.arange(0, cs.EPISODE_LEN - H + 1)
+    labels, _ = es.label_skills(model, data.obs, data.act, starts, normalized=True)
+    index = es.build_skill_index(labels, starts)
+    params = es.freeze_encoder_and_codebook(model)
+    opt_e = torch.optim.AdamW(params, lr=1e-3)
+    seqs = {t: tp.build_sequences("go-skill", raw[t], model, mean, std, 100.0, H) for t in ("a", "b")}
+    table = tp.token_table_of(model)
+    sampler = tp.SequenceSampler(seqs, tp.make_prompts(seqs, K_STAR, TOP, table), K, True, "cpu", table)
+    policy = tp.build_policy(args, model, OBS_DIM, 100, 2)
+    opt_p, sched_p = es.make_optimizer(policy, args)
+    calls.clear()
+    for _ in range(3):
+        es.enhancement_step(model, opt_e, params, data, index, 8, args, gen, amp)
+    assert calls == [], f"enhancement steps: {calls}"
+    losses = tp.train_steps(policy, opt_p, sched_p, sampler, args, gen, amp, 3, start=1)
+    assert calls == [], f"policy steps: {calls}"
+    assert losses.shape == (3,) and torch.isfinite(losses).all()
+
+
+def test_generator_state_of_another_device_type_is_refused():
+    gen = torch.Generator()
+    state = gen.get_state()
+    es.restore_generator(gen, state.clone(), "x.pt")  # same kind: restored
+    with pytest.raises(es.CheckpointError, match=r"x\.pt: field 'generator': saved by a run on another device"):
+        es.restore_generator(gen, torch.zeros(16, dtype=torch.uint8), "x.pt")  # a CUDA generator's state size
+
+
+def test_checkpoint_loads_to_cpu_and_moves_with_the_model(tmp_path):
+    """A checkpoint is loaded to the CPU whatever device saved it; optimiser state follows the parameters."""
+    model = torch.nn.Linear(3, 2)
+    opt = torch.optim.AdamW(model.parameters())
+    model(torch.randn(4, 3)).sum().backward()
+    opt.step()
+    ck = {"format_version": es.CKPT_VERSION, "kind": "skill_model", "model": model.state_dict(),
+          "optimizer": opt.state_dict(), "generator": torch.Generator().get_state()}
+    torch.save(ck, tmp_path / "ck.pt")
+    loaded = es.load_checkpoint(str(tmp_path / "ck.pt"), "skill_model")
+    assert all(v.device.type == "cpu" for v in loaded["model"].values())
+    assert loaded["generator"].dtype == torch.uint8 and loaded["generator"].device.type == "cpu"
+    model2 = torch.nn.Linear(3, 2)
+    opt2 = torch.optim.AdamW(model2.parameters())
+    model2.load_state_dict(loaded["model"])
+    opt2.load_state_dict(loaded["optimizer"])
+    st = opt2.state[next(iter(model2.parameters()))]
+    assert st["exp_avg"].device == next(iter(model2.parameters())).device
+    assert st["step"].device.type == "cpu"  # AdamW's step counter stays on the CPU (no per-parameter sync)

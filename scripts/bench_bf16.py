@@ -1,0 +1,107 @@
+"""fp32 vs bf16-autocast seconds per training iteration of each stage, measured side by side.
+
+Times the three training steps (skill extraction, skill enhancement, policy) on random data of
+the real shapes, at the quick start's size (2 x 128) and the paper's (6 x 256, MT10 batches), in
+one process, alternating fp32 and bf16 rounds so that a busy machine slows both alike.
+
+Run:  python scripts/bench_bf16.py [--rounds 3] [--steps 5] [--threads 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from types import SimpleNamespace
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+import collect_sac as cs  # noqa: E402
+import extract_skills as es  # noqa: E402
+import train_policy as tp  # noqa: E402
+
+SIZES = {  # name: (layers, width, heads, encoder hidden, policy context K, prompt K*)
+    "quick start (2 x 128)": (2, 128, 4, 128, 10, 5),
+    "paper (6 x 256)": (6, 256, 8, 256, 20, 10),
+}
+N_TASKS = 10  # MT10: extraction batch 10 x 16 windows, policy batch 10 x 8 sequences
+
+
+def build(size, gen):
+    layers, width, heads, hidden, K, K_star = size
+    rng = np.random.default_rng(0)
+    tasks = [f"t{i}" for i in range(N_TASKS)]
+    raw = {t: {"observations": rng.normal(size=(4, cs.EPISODE_LEN + 1, cs.OBS_DIM)).astype(np.float32),
+               "actions": rng.uniform(-1, 1, (4, cs.EPISODE_LEN, cs.ACT_DIM)).astype(np.float32),
+               "rewards": rng.uniform(0, 10, (4, cs.EPISODE_LEN)).astype(np.float32)} for t in tasks}
+    mean, std, act_std = es.pooled_stats(raw)
+    model = es.SkillModel(cs.OBS_DIM, cs.ACT_DIM, 10, 16, 64, layers, heads, width, 0.1, hidden,
+                          False, False, False, False)
+    model.set_normalization(mean, std, act_std)
+    data = es.EpisodeData(raw, tasks, mean, std, "cpu")
+    args = SimpleNamespace(lr=3e-4, weight_decay=1e-4, warmup_steps=10, grad_clip=1.0, vq_alpha=0.25,
+                           no_resampling=False, batch_per_task=8, focal_gamma=2.0, policy="go-skill",
+                           n_layers=layers, n_heads=heads, d_model=width, dropout=0.1, context_len=K, prompt_len=K_star)
+    starts = torch.arange(0, cs.EPISODE_LEN - 10 + 1)
+    labels, _ = es.label_skills(model, data.obs, data.act, starts, normalized=True)
+    index = es.build_skill_index(labels, starts)
+    seqs = {t: tp.build_sequences("go-skill", raw[t], model, mean, std, 1000.0, 10) for t in tasks}
+    table = tp.token_table_of(model)
+    sampler = tp.SequenceSampler(seqs, tp.make_prompts(seqs, K_star, 5, table), K, True, "cpu", table)
+    policy = tp.build_policy(args, model, cs.OBS_DIM, 50, N_TASKS)
+    opt_s, _ = es.make_optimizer(model, args)
+    opt_p, sched_p = es.make_optimizer(policy, args)
+    dec_params = [p for n, p in model.named_parameters() if not n.startswith(("goal_encoder.", "vq."))]
+    opt_d = torch.optim.AdamW(dec_params, lr=3e-4)
+
+    def extraction(amp):
+        o, a = data.windows(*data.sample_per_task(16, 10, gen), 10)
+        with amp:
+            pred, _, vq_loss, _ = model(o, a, 0.25)
+            loss = es.action_mse(pred, a).mean() + vq_loss
+        opt_s.zero_grad()
+        loss.backward()
+        opt_s.step()
+
+    steps = {
+        "extraction": extraction,
+        "enhancement": lambda amp: es.enhancement_step(model, opt_d, dec_params, data, index, N_TASKS * 16, args,
+                                                       gen, amp),
+        "policy": lambda amp: tp.policy_step(policy, opt_p, sched_p, sampler, args, gen, amp),
+    }
+    return model, policy, steps
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("--rounds", type=int, default=3)
+    p.add_argument("--steps", type=int, default=5)
+    p.add_argument("--threads", type=int, default=2)
+    a = p.parse_args()
+    torch.set_num_threads(a.threads)
+    print(f"native bf16 on this CPU: {es.native_bf16(torch.device('cpu'))}; {a.threads} threads")
+    print("| size | stage | fp32 s/iter | bf16 s/iter | speed-up |\n|---|---|---|---|---|")
+    for name, size in SIZES.items():
+        gen = torch.Generator().manual_seed(0)
+        model, policy, steps = build(size, gen)
+        for stage, fn in steps.items():
+            times = {"fp32": [], "bf16": []}
+            for mode in ("fp32", "bf16"):  # warm-up
+                fn(torch.autocast("cpu", dtype=torch.bfloat16, enabled=mode == "bf16"))
+            for _ in range(a.rounds):
+                for mode in ("fp32", "bf16"):
+                    amp = torch.autocast("cpu", dtype=torch.bfloat16, enabled=mode == "bf16")
+                    t0 = time.perf_counter()
+                    for _ in range(a.steps):
+                        fn(amp)
+                    times[mode].append((time.perf_counter() - t0) / a.steps)
+            f, b = np.median(times["fp32"]), np.median(times["bf16"])
+            print(f"| {name} | {stage} | {f:.3f} | {b:.3f} | {f / b:.2f}x |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
