@@ -517,7 +517,7 @@ def test_wrong_observation_size_is_one_error_line(dataset, tmp_path):
     bad = tmp_path / "data"
     bad.mkdir()
     shutil.copy(dataset / "push-v3.npz", bad / "push-v3.npz")
-    arrays = cs.empty_episodes(2)
+    arrays = cs.empty_episodes(2, 6)
     arrays["observations"] = np.zeros((2, cs.EPISODE_LEN + 1, OBS_DIM - 1), np.float32)
     cs.save_npz_atomic(str(bad / "reach-v3.npz"), arrays, cs.read_metadata(str(dataset / "reach-v3.npz")))
     out = tmp_path / "out"
