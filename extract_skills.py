@@ -22,6 +22,7 @@ Run:  python extract_skills.py --tasks mt10 --data-dir data          (paper defa
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import random
@@ -140,7 +141,11 @@ class Block(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         B, L, C = x.shape
         q, k, v = self.qkv(self.ln1(x)).view(B, L, 3, self.n_heads, C // self.n_heads).permute(2, 0, 3, 1, 4)  # 3 x [B, h, L, C/h]
-        y = F.scaled_dot_product_attention(q, k, v, is_causal=True, dropout_p=self.dropout if self.training else 0.0)
+        # CPU attention in fp32 even under autocast: its bf16 backward is ~9x slower than fp32 here (profiled)
+        with torch.autocast("cpu", enabled=False) if x.device.type == "cpu" else contextlib.nullcontext():
+            if x.device.type == "cpu":
+                q, k, v = q.float(), k.float(), v.float()
+            y = F.scaled_dot_product_attention(q, k, v, is_causal=True, dropout_p=self.dropout if self.training else 0.0)
         x = x + F.dropout(self.proj(y.transpose(1, 2).reshape(B, L, C)), self.dropout, self.training)
         return x + self.mlp(self.ln2(x))
 
