@@ -296,6 +296,33 @@ class _LogProgress:
         pass
 
 
+def require_counts(*flags: tuple[str, int], minimum: int = 1) -> None:
+    """Counts such as --episodes-per-task must be >= minimum: one error line naming the flag, before any work."""
+    for flag, value in flags:
+        if value < minimum:
+            raise GoSkillError(f"{flag} {value}: expected a whole number >= {minimum}")
+
+
+def require(ok: bool, flag: str, value, expected: str) -> None:
+    """One error line `--flag value: expected ...` unless `ok`."""
+    if not ok:
+        raise GoSkillError(f"{flag} {value}: expected {expected}")
+
+
+def ensure_writable(*folders: str) -> None:
+    """Create every output folder and test-write it before any work, so a run does not fail at its first
+    write after hours of training. One line naming the folder and the reason."""
+    for folder in folders:
+        probe = os.path.join(folder, f".write_test.{os.getpid()}")
+        try:
+            os.makedirs(folder, exist_ok=True)
+            with open(probe, "w") as f:
+                f.write("ok")
+            os.remove(probe)
+        except OSError as e:
+            raise GoSkillError(f"{folder}: output folder not writable ({e.strerror or type(e).__name__})") from None
+
+
 class Interrupted(GoSkillError):
     """A run stopped on purpose before it finished (SAC `--stop-after`)."""
 
@@ -422,6 +449,9 @@ def _validated_arrays(path: str, data) -> dict:
             raise DatasetError(f"{path}: key '{key}': expected shape {want}, found {arr.shape}")
         if arr.dtype.kind == "f" and not np.isfinite(arr).all():
             raise DatasetError(f"{path}: key '{key}': expected finite values, found NaN or inf")
+        if arr.dtype == np.float32 and arr.size and np.abs(arr).max() > 1e18:  # its square would overflow float32
+            raise DatasetError(f"{path}: key '{key}': expected |values| <= 1e18 (their squares overflow float32), "
+                               f"found {np.abs(arr).max():.3g}")
         out[key] = arr
     if n == 0:
         raise DatasetError(f"{path}: key 'observations': expected at least one episode, found 0")
@@ -454,6 +484,14 @@ def load_datasets(data_dir: str, tasks: list[str], quality: str = "near-optimal"
                                f"(as the other files), found {seed}")
         out[task] = d
     return out
+
+
+def data_fingerprint(data: dict[str, dict], quality: str) -> dict:
+    """What a checkpoint was trained on: per task the episode count and the reward sum (any change of the
+    data, the split or the task list changes it), so a resume on other data stops with one line."""
+    return {"data_quality": quality,
+            **{t: [int(d["rewards"].shape[0]), round(float(d["rewards"].sum(dtype=np.float64)), 3)]
+               for t, d in data.items()}}
 
 
 def dataset_summary(d: dict) -> dict:
@@ -817,9 +855,24 @@ def run_task(job: tuple[str, Args, int]) -> str:
     return f"{task}: {n} transitions in {time.time() - t0:.1f}s ({n / (time.time() - t0):.0f} steps/s)"
 
 
+def check_args(args: Args) -> None:
+    require_counts(("--num-workers", args.num_workers), ("--episodes-per-task", args.episodes_per_task),
+                   ("--total-timesteps", args.total_timesteps), ("--batch-size", args.batch_size),
+                   ("--policy-frequency", args.policy_frequency),
+                   ("--target-network-frequency", args.target_network_frequency), ("--eval-every", args.eval_every),
+                   ("--eval-episodes", args.eval_episodes), ("--checkpoint-every", args.checkpoint_every))
+    require_counts(("--random-episodes", args.random_episodes), ("--learning-starts", args.learning_starts), minimum=0)
+    require(args.noise_start >= 0 and args.noise_end >= 0, "--noise-start/--noise-end",
+            f"{args.noise_start}/{args.noise_end}", "action-noise stds >= 0")
+    require(0 < args.gamma <= 1, "--gamma", args.gamma, "a discount in (0, 1]")
+    require(0 < args.tau <= 1, "--tau", args.tau, "a smoothing coefficient in (0, 1]")
+    require(args.stop_after is None or args.stop_after >= 1, "--stop-after", args.stop_after, "a whole number >= 1")
+
+
 def main(args: Args) -> None:
+    check_args(args)
     tasks = resolve_tasks(args.tasks)
-    os.makedirs(args.data_dir, exist_ok=True)
+    ensure_writable(args.data_dir)
     todo = [t for t in tasks if args.overwrite or not is_complete(os.path.join(args.data_dir, f"{t}.npz"), t, args)]
     for t in tasks:
         if t not in todo:

@@ -37,7 +37,8 @@ from typing import Literal, Optional
 import numpy as np
 import torch
 
-from collect_sac import EPISODE_LEN, GoalSampler, GoSkillError, make_task_env, resolve_tasks, task_seed
+from collect_sac import (EPISODE_LEN, GoalSampler, GoSkillError, ensure_writable, make_task_env, require_counts,
+                         resolve_tasks, task_seed)
 from collect_sac import progress as show_progress
 from extract_skills import (CheckpointError, load_skill_model, pick_device, skill_distribution_outputs, write_json,
                             write_text)
@@ -362,13 +363,6 @@ def comparison_table(groups: dict) -> str:
     return "\n".join(lines)
 
 
-def require_counts(*flags: tuple[str, int]) -> None:
-    """Counts such as --episodes-per-task must be >= 1: one error line naming the flag, before any work."""
-    for flag, value in flags:
-        if value < 1:
-            raise GoSkillError(f"{flag} {value}: expected a whole number >= 1")
-
-
 def load_agent(skill_path: str, policy_path: str, device, target_return=None, seed: int = 1) -> tuple[SeqAgent, dict]:
     """Rebuild the deployable agent from the two checkpoints (used by finetune_ml45.py too)."""
     policy, pck = load_policy(policy_path, device)
@@ -404,7 +398,7 @@ def evaluate_and_write(agent, pck: dict, tasks: list[str], args, extra: dict, ou
 
 
 def main(args: Args) -> None:
-    os.makedirs(args.output_dir, exist_ok=True)
+    ensure_writable(args.output_dir)
     if args.plot:
         plot_comparison(args.plot, os.path.join(args.output_dir, "comparison.png"))
         return

@@ -37,7 +37,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from collect_sac import ACT_DIM, EPISODE_LEN, GoSkillError, load_datasets, progress, resolve_tasks
+from collect_sac import (ACT_DIM, EPISODE_LEN, GoSkillError, data_fingerprint, ensure_writable, load_datasets,
+                         progress, require, require_counts, resolve_tasks)
 
 CKPT_VERSION = 2  # v2: official goal-encoder layout; policy prompts = tails of the top episodes
 
@@ -534,6 +535,13 @@ def skill_distribution_outputs(labels: torch.Tensor, task_of_ep: torch.Tensor, t
     return table
 
 
+def check_finite(loss: torch.Tensor, what: str, step: int) -> None:
+    """Stop on a non-finite loss with one line (checked at log and save time only: no per-step host sync)."""
+    if not torch.isfinite(loss).all():
+        raise GoSkillError(f"{what}: non-finite loss at iteration {step}; stopped, the last good checkpoint is kept "
+                           f"(lower --lr, or check the data for extreme values)")
+
+
 def run_extraction(model: SkillModel, data: EpisodeData, args, opt, sched, gen, amp, writer, start: int = 0,
                    save=None) -> None:
     """Skill extraction (Algorithm 1, top): G, codebook and decoder on action MSE + L_VQ, an equal
@@ -575,6 +583,7 @@ def run_extraction(model: SkillModel, data: EpisodeData, args, opt, sched, gen, 
                     writer.add_scalar("charts/codes_reseeded", len(dead), step)
                 usage.zero_()
         if step % args.log_every == 0 or step == args.extract_iters - 1:
+            check_finite(loss, "extraction (action MSE + L_VQ)", step)
             p = torch.bincount(idx.clamp_min(0), minlength=args.n_skills).float() / len(idx)  # -1: continuous
             perplexity = torch.exp(-(p * (p + 1e-10).log()).sum()).item()
             sps = (step + 1 - start) / (time.time() - t0)
@@ -585,9 +594,9 @@ def run_extraction(model: SkillModel, data: EpisodeData, args, opt, sched, gen, 
             writer.add_scalar("charts/iters_per_second", sps, step)
             writer.add_scalar("charts/learning_rate", sched.get_last_lr()[0], step)
             bar.set_postfix(mse=f"{mse.item():.4f}", codes=int((p > 0).sum()), it_s=f"{sps:.1f}")
-        if (step + 1) % args.save_every == 0:
-            if save is not None:
-                save(step + 1)
+        if (step + 1) % args.save_every == 0 and save is not None:
+            check_finite(loss, "extraction (action MSE + L_VQ)", step)
+            save(step + 1)
     if start < args.extract_iters:
         el = time.time() - t0
         print(f"extraction: {args.extract_iters - start} iterations in {el:.0f}s "
@@ -644,6 +653,23 @@ def model_args_from(args: Args, obs_dim: int) -> dict:
 
 
 def check_args(args: Args) -> None:
+    """Every flag in range before any work: one line naming the flag, the value and what is allowed."""
+    require_counts(("--extract-iters", args.extract_iters), ("--n-layers", args.n_layers), ("--n-heads", args.n_heads),
+                   ("--d-model", args.d_model), ("--skill-dim", args.skill_dim),
+                   ("--encoder-hidden", args.encoder_hidden), ("--batch-per-task", args.batch_per_task),
+                   ("--reseed-every", args.reseed_every), ("--log-every", args.log_every),
+                   ("--save-every", args.save_every))
+    require_counts(("--enhance-iters", args.enhance_iters), ("--warmup-steps", args.warmup_steps), minimum=0)
+    require(args.continuous_skills or args.n_skills >= 2, "--n-skills", args.n_skills, "at least 2 skills")
+    require(args.continuous_skills or 0 <= args.kmeans_init_step < args.extract_iters, "--kmeans-init-step",
+            args.kmeans_init_step, f"a step inside extraction, 0..{args.extract_iters - 1} (--extract-iters "
+            f"{args.extract_iters}), or the codebook is never fitted")
+    require(args.warmup_steps < args.extract_iters, "--warmup-steps", args.warmup_steps,
+            f"fewer than --extract-iters {args.extract_iters}")
+    require(args.lr > 0, "--lr", args.lr, "a learning rate > 0")
+    require(0 <= args.dropout < 1, "--dropout", args.dropout, "a probability in [0, 1)")
+    require(args.vq_alpha >= 0, "--vq-alpha", args.vq_alpha, "a weight >= 0")
+    require(args.grad_clip > 0, "--grad-clip", args.grad_clip, "a norm > 0")
     if args.action_encoder and not args.no_reached_goal:
         raise GoSkillError("--action-encoder: the AE ablation has no goal encoder for reached-goal tokens "
                            "(Table 1 row 4); add --no-reached-goal")
@@ -659,26 +685,39 @@ def main(args: Args) -> None:
     from torch.utils.tensorboard import SummaryWriter
     check_args(args)
     tasks = resolve_tasks(args.tasks)
+    paths = {k: os.path.join(args.output_dir, f"skills{k}.pt") for k in ("_extract", "", "_last")}
+    if args.resume and not os.path.exists(paths["_last"]):
+        raise CheckpointError(f"{paths['_last']}: --resume: checkpoint not found (drop --resume to start afresh)")
+    ensure_writable(args.output_dir, "runs")
     device, amp, gen = setup(args)
     data_np = load_datasets(args.data_dir, tasks, args.data_quality)
     benchmark_seed = data_np[tasks[0]]["metadata"]["benchmark_seed"]
+    fingerprint = data_fingerprint(data_np, args.data_quality)
     mean, std, act_std = pooled_stats(data_np)
     data = EpisodeData(data_np, tasks, mean, std, device)
     model_args = model_args_from(args, data.obs.shape[-1])
     model = SkillModel(**model_args).to(device)
     model.set_normalization(mean, std, act_std)
     H, total_iters = args.horizon, args.extract_iters + args.enhance_iters
-    os.makedirs(args.output_dir, exist_ok=True)
-    paths = {k: os.path.join(args.output_dir, f"skills{k}.pt") for k in ("_extract", "", "_last")}
 
     opt, sched = make_optimizer(model, args)
     start, stats = 0, {}
-    if args.resume and os.path.exists(paths["_last"]):
+    if args.resume:
         ck = load_checkpoint(paths["_last"], "skill_model")
         if ck["model_args"] != model_args or ck["tasks"] != tasks:
             diff = sorted(k for k in model_args if ck["model_args"].get(k) != model_args[k]) or ["tasks"]
             raise CheckpointError(f"{paths['_last']}: field 'model_args' differs from this run's args in {', '.join(diff)}")
         model.load_state_dict(ck["model"])
+        if ck.get("data_fingerprint") != fingerprint:
+            raise CheckpointError(f"{paths['_last']}: field 'data_fingerprint': the checkpoint was trained on other data "
+                                  f"(files, --tasks or --data-quality differ); resume with the same data")
+        done_extract = ck["args"]["extract_iters"] if ck["stage"] == "enhance" else int(ck["step"])
+        if int(ck["step"]) > total_iters or (ck["stage"] == "enhance" and done_extract != args.extract_iters) or \
+                done_extract > args.extract_iters:
+            raise CheckpointError(f"{paths['_last']}: field 'step': {ck['step']} ({ck['stage']}, after "
+                                  f"{done_extract} extraction iterations) is past or off this run's schedule "
+                                  f"(--extract-iters {args.extract_iters}, --enhance-iters {args.enhance_iters}); "
+                                  f"a checkpoint is never rewound")
         start, stats = int(ck["step"]), ck.get("stats", {})
         if ck["stage"] == "extract":  # an "enhance" checkpoint holds the decoder-only optimiser (below)
             opt.load_state_dict(ck["optimizer"])
@@ -698,6 +737,7 @@ def main(args: Args) -> None:
                 "model": model.state_dict(), "obs_mean": mean, "obs_std": std, "tasks": tasks,
                 "benchmark_seed": benchmark_seed, "data_quality": args.data_quality, "args": asdict(args),
                 "skill_set_id": skill_set, "step": step, "optimizer": optimizer.state_dict(),
+                "data_fingerprint": fingerprint,
                 "scheduler": scheduler.state_dict() if scheduler else None, "generator": gen.get_state(), "stats": stats}
 
     # -------- skill extraction: G, codebook and decoder trained together (Algorithm 1, top) --------
@@ -737,6 +777,7 @@ def main(args: Args) -> None:
     for step in bar:
         mse = enhancement_step(model, opt_e, dec_params, data, index, batch, args, gen, amp)
         if step % args.log_every == 0 or step == total_iters - 1:
+            check_finite(mse, "enhancement (action MSE)", step)
             sps = (step + 1 - max(start, args.extract_iters)) / (time.time() - t0)
             writer.add_scalar("losses/enhance_action_mse", mse.item(), step)
             writer.add_scalar("charts/iters_per_second", sps, step)
@@ -745,6 +786,7 @@ def main(args: Args) -> None:
             for k, v in per_skill_mse(model, data, eval_sets, amp).items():
                 writer.add_scalar(f"skills/mse_skill_{k:02d}", v, step)
         if (step + 1) % args.save_every == 0:
+            check_finite(mse, "enhancement (action MSE)", step)
             save_atomic(checkpoint(step + 1, "enhance", opt_e), paths["_last"])
     if total_iters > max(start, args.extract_iters):
         el = time.time() - t0

@@ -41,8 +41,8 @@ import torch
 
 import extract_skills as es
 import train_policy as tp
-from collect_sac import EPISODE_LEN, GoSkillError, load_datasets, resolve_tasks
-from evaluate import SeqAgent, evaluate_and_write, require_counts, run_episodes, summarize
+from collect_sac import EPISODE_LEN, GoSkillError, ensure_writable, load_datasets, require_counts, resolve_tasks
+from evaluate import SeqAgent, evaluate_and_write, run_episodes, summarize
 
 
 @dataclass
@@ -113,6 +113,7 @@ def main(args: Args) -> None:
                    ("--episodes-per-task", args.episodes_per_task), ("--envs-per-task", args.envs_per_task))
     if args.scratch_extract_iters is not None and args.scratch_extract_iters < 0:
         raise GoSkillError(f"--scratch-extract-iters {args.scratch_extract_iters}: expected >= 0")
+    ensure_writable(args.output_dir, "runs")
     device, amp, gen = es.setup(args)
     skill_model, sck = es.load_skill_model(args.skill_checkpoint, device)
     policy, pck = tp.load_policy(args.policy_checkpoint, device)

@@ -37,8 +37,10 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from collect_sac import ACT_DIM, EPISODE_LEN, GoSkillError, load_datasets, progress, resolve_tasks
-from extract_skills import (CKPT_VERSION, CausalTransformer, CheckpointError, label_skills, load_checkpoint,
+from collect_sac import (ACT_DIM, EPISODE_LEN, GoSkillError, ensure_writable, load_datasets, progress, require,
+                         require_counts, resolve_tasks)
+from extract_skills import (CKPT_VERSION, CausalTransformer, CheckpointError, check_finite, label_skills,
+                            load_checkpoint,
                             load_skill_model, make_optimizer, pooled_stats, report_peak_memory, restore_generator,
                             save_atomic, setup)
 
@@ -386,6 +388,7 @@ def train_steps(model, opt, sched, sampler, args, gen, amp, n_steps: int, start:
         loss, pred, target, mask = policy_step(model, opt, sched, sampler, args, gen, amp)
         losses.append(loss)
         if writer is not None and (step % args.log_every == 0 or step == start + n_steps - 1):
+            check_finite(loss, f"{desc} ({'focal loss' if model.output == 'skill_index' else 'MSE'})", step)
             sps = (step + 1 - start) / (time.time() - t0)
             writer.add_scalar(f"{log_prefix}losses/policy_loss", loss.item(), step)
             if model.output == "skill_index":
@@ -393,7 +396,9 @@ def train_steps(model, opt, sched, sampler, args, gen, amp, n_steps: int, start:
                 writer.add_scalar(f"{log_prefix}charts/skill_accuracy", acc.item(), step)
             writer.add_scalar(f"{log_prefix}charts/iters_per_second", sps, step)
             bar.set_postfix(loss=f"{loss.item():.4f}", it_s=f"{sps:.1f}")
-    return torch.stack(losses).float().cpu() if losses else torch.zeros(0)
+    losses = torch.stack(losses).float().cpu() if losses else torch.zeros(0)
+    check_finite(losses, desc, start + n_steps - 1)  # before the caller saves a checkpoint
+    return losses
 
 
 def policy_checkpoint(model, opt, sched, args, tasks, prompts, target_returns, mean, std, horizon, skill_ck,
@@ -410,10 +415,32 @@ def policy_checkpoint(model, opt, sched, args, tasks, prompts, target_returns, m
             **(extra or {})}
 
 
+def check_args(args: Args) -> None:
+    """Every flag in range before any work: one line naming the flag, the value and what is allowed."""
+    require_counts(("--iters", args.iters), ("--batch-per-task", args.batch_per_task), ("--n-layers", args.n_layers),
+                   ("--n-heads", args.n_heads), ("--d-model", args.d_model), ("--context-len", args.context_len),
+                   ("--prompt-len", args.prompt_len), ("--prompt-top-episodes", args.prompt_top_episodes),
+                   ("--bc-hidden", args.bc_hidden), ("--bc-layers", args.bc_layers), ("--log-every", args.log_every),
+                   ("--save-every", args.save_every))
+    require_counts(("--warmup-steps", args.warmup_steps), minimum=0)
+    require(args.d_model % args.n_heads == 0, "--d-model", args.d_model, f"a multiple of --n-heads {args.n_heads}")
+    require(args.warmup_steps < args.iters, "--warmup-steps", args.warmup_steps, f"fewer than --iters {args.iters}")
+    require(args.lr > 0, "--lr", args.lr, "a learning rate > 0")
+    require(0 <= args.dropout < 1, "--dropout", args.dropout, "a probability in [0, 1)")
+    require(args.focal_gamma >= 0, "--focal-gamma", args.focal_gamma, "gamma >= 0 (Eq. 9)")
+    require(args.return_scale > 0, "--return-scale", args.return_scale, "a scale > 0")
+    require(args.grad_clip > 0, "--grad-clip", args.grad_clip, "a norm > 0")
+
+
 def main(args: Args) -> None:
     from torch.utils.tensorboard import SummaryWriter
 
+    check_args(args)
     tasks = resolve_tasks(args.tasks)
+    last = os.path.join(args.output_dir, "policy_last.pt")
+    if args.resume and not os.path.exists(last):
+        raise CheckpointError(f"{last}: --resume: checkpoint not found (drop --resume to start afresh)")
+    ensure_writable(args.output_dir, "runs")
     device, amp, gen = setup(args)
     data, skill_model, skill_ck, seqs, mean, std, horizon = prepare(args, tasks, device, args.skill_checkpoint)
     benchmark_seed = data[tasks[0]]["metadata"]["benchmark_seed"]
@@ -433,12 +460,17 @@ def main(args: Args) -> None:
         counts = torch.bincount(sampler.targets.flatten(), minlength=skill_model.M)
         print(f"skill labels at decision points: {counts.tolist()}")
 
-    last = os.path.join(args.output_dir, "policy_last.pt")
     start = 0
-    if args.resume and os.path.exists(last):
+    if args.resume:
         ck = load_checkpoint(last, "policy")
         if ck["model_args"] != model.cfg or ck["tasks"] != tasks or ck["policy"] != args.policy:
             raise CheckpointError(f"{last}: field 'model_args': differs from this run's args (policy, sizes or tasks)")
+        if ck["skill_set_id"] != (skill_ck["skill_set_id"] if skill_ck else None):
+            raise CheckpointError(f"{last}: field 'skill_set_id': expected {skill_ck['skill_set_id'] if skill_ck else None} "
+                                  f"(the skills of {args.skill_checkpoint}), found {ck['skill_set_id']}")
+        if int(ck["step"]) > args.iters:
+            raise CheckpointError(f"{last}: field 'step': {ck['step']} is past --iters {args.iters}; resume with "
+                                  f"--iters >= {ck['step']}")
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
         sched.load_state_dict(ck["scheduler"])
@@ -459,7 +491,6 @@ def main(args: Args) -> None:
         print(f"iteration {step}: loss {losses[-100:].mean().item():.4f}")
     el = time.time() - t0
     print(f"policy: {args.iters - start} iterations in {el:.0f}s ({el / max(1, args.iters - start):.3f} s/iteration)")
-    os.makedirs(args.output_dir, exist_ok=True)
     save_atomic(ckpt(step), os.path.join(args.output_dir, "policy.pt"))
     print(f"wrote {os.path.join(args.output_dir, 'policy.pt')}")
     report_peak_memory(device)

@@ -264,9 +264,13 @@ def test_training_steps_make_no_host_syncs(monkeypatch):
     for _ in range(3):
         es.enhancement_step(model, opt_e, params, data, index, 8, args, gen, amp)
     assert calls == [], f"enhancement steps: {calls}"
-    losses = tp.train_steps(policy, opt_p, sched_p, sampler, args, gen, amp, 3, start=1)
-    assert calls == [], f"policy steps: {calls}"
-    assert losses.shape == (3,) and torch.isfinite(losses).all()
+    per_run = []
+    for n in (3, 9):  # only the end-of-loop finiteness check syncs, whatever the number of steps
+        calls.clear()
+        losses = tp.train_steps(policy, opt_p, sched_p, sampler, args, gen, amp, n, start=1)
+        per_run.append(list(calls))
+        assert losses.shape == (n,) and torch.isfinite(losses).all()
+    assert per_run[0] == per_run[1] and len(per_run[0]) <= 1, f"policy steps: {per_run}"
 
 
 def test_generator_state_of_another_device_type_is_refused():

@@ -1,0 +1,107 @@
+"""Bad input, as a user gives it: every case ends in one `error:` line that names the flag or the file,
+a non-zero exit, no traceback, and nothing written or overwritten. Argument checks run before any data
+is loaded, so these cases are fast."""
+
+from __future__ import annotations
+
+import shutil
+
+import numpy as np
+import pytest
+
+from helpers import COLLECT_ARGS, POLICY_ARGS, TINY, assert_one_error_line, no_tmp_files, run_stage, with_flag
+
+SKILL = [*TINY, "--extract-iters", "60", "--enhance-iters", "40"]
+POLICY = POLICY_ARGS["go-skill"]
+
+ARG_CASES = {
+    # name: (stage, args, words the error line must contain)
+    "extract-iters-0": ("extract_skills", with_flag(SKILL, "--extract-iters", "0"), ["--extract-iters 0", ">= 1"]),
+    "enhance-iters-negative": ("extract_skills", with_flag(SKILL, "--enhance-iters", "-5"), ["--enhance-iters -5"]),
+    "n-skills-1": ("extract_skills", [*SKILL, "--n-skills", "1"], ["--n-skills 1", "at least 2"]),
+    "n-skills-0": ("extract_skills", [*SKILL, "--n-skills", "0"], ["--n-skills 0"]),
+    "n-heads-0": ("extract_skills", with_flag(SKILL, "--n-heads", "0"), ["--n-heads 0"]),
+    "save-every-0": ("extract_skills", [*SKILL, "--save-every", "0"], ["--save-every 0"]),
+    "skill-batch-0": ("extract_skills", with_flag(SKILL, "--batch-per-task", "0"), ["--batch-per-task 0"]),
+    "kmeans-past-extraction": ("extract_skills", with_flag(SKILL, "--kmeans-init-step", "60"),
+                               ["--kmeans-init-step 60", "never fitted"]),
+    "skill-d-model-heads": ("extract_skills", with_flag(SKILL, "--d-model", "31"), ["--d-model 31", "--n-heads 2"]),
+    "skill-resume-nothing": ("extract_skills", [*SKILL, "--resume"], ["skills_last.pt", "--resume", "not found"]),
+    "policy-iters-0": ("train_policy", with_flag(POLICY, "--iters", "0"), ["--iters 0"]),
+    "policy-iters-negative": ("train_policy", with_flag(POLICY, "--iters", "-3"), ["--iters -3"]),
+    "policy-batch-0": ("train_policy", with_flag(POLICY, "--batch-per-task", "0"), ["--batch-per-task 0"]),
+    "policy-save-every-negative": ("train_policy", [*POLICY, "--save-every", "-1"], ["--save-every -1"]),
+    "policy-warmup-past-iters": ("train_policy", with_flag(POLICY, "--warmup-steps", "150"),
+                                 ["--warmup-steps 150", "--iters 150"]),
+    "policy-resume-nothing": ("train_policy", [*POLICY, "--resume"], ["policy_last.pt", "not found"]),
+    "collect-episodes-negative": ("collect_sac", with_flag(COLLECT_ARGS, "--episodes-per-task", "-1"),
+                                  ["--episodes-per-task -1"]),
+    "collect-workers-0": ("collect_sac", [*COLLECT_ARGS, "--num-workers", "0"], ["--num-workers 0"]),
+    "evaluate-episodes-0": ("evaluate", ["--episodes-per-task", "0", "--no-cuda"], ["--episodes-per-task 0"]),
+}
+
+
+@pytest.mark.parametrize("name", list(ARG_CASES))
+def test_bad_argument_is_one_line_and_writes_nothing(name, tmp_path, dataset):
+    stage, args, words = ARG_CASES[name]
+    out = tmp_path / "out"
+    extra = {"collect_sac": ["--data-dir", out], "evaluate": ["--output-dir", out]}.get(
+        stage, ["--data-dir", dataset, "--output-dir", out])
+    proc = run_stage(stage, [*args, *extra], tmp_path / "cwd", check=False)
+    assert_one_error_line(proc, *words)
+    assert len([ln for ln in proc.stderr.splitlines() + proc.stdout.splitlines() if ln.strip()]) <= 3
+    assert not out.exists() or not any(out.iterdir()), f"{name}: wrote {list(out.iterdir())}"
+
+
+def test_output_dir_that_is_a_file_stops_before_training(tmp_path, dataset):
+    out = tmp_path / "taken"
+    out.write_text("not a folder")
+    proc = run_stage("extract_skills", [*SKILL, "--data-dir", dataset, "--output-dir", out], tmp_path, check=False)
+    assert_one_error_line(proc, str(out), "not writable")
+    assert "extraction:" not in proc.stdout  # stopped before any training
+    assert out.read_text() == "not a folder"
+
+
+def test_skill_resume_on_other_data_or_a_shorter_schedule_is_refused(tmp_path, dataset, skills_short):
+    out = tmp_path / "out"
+    shutil.copytree(skills_short.out, out)
+    before = (out / "skills_last.pt").read_bytes()
+    base = ["--tasks", "reach,push", *TINY[2:], "--save-every", "20", "--data-dir", dataset, "--output-dir", out,
+            "--resume"]
+    other = run_stage("extract_skills", [*base, "--extract-iters", "60", "--enhance-iters", "0",
+                                         "--data-quality", "sub-optimal"], tmp_path, check=False)
+    assert_one_error_line(other, "skills_last.pt", "data_fingerprint")
+    shorter = run_stage("extract_skills", [*base, "--extract-iters", "30", "--enhance-iters", "10",
+                                           "--kmeans-init-step", "10", "--reseed-every", "10"], tmp_path, check=False)
+    assert_one_error_line(shorter, "skills_last.pt", "never rewound")
+    assert (out / "skills_last.pt").read_bytes() == before
+    no_tmp_files(out)
+
+
+def test_policy_resume_against_another_skill_set_is_refused(tmp_path, dataset, policies, skills_short):
+    pol = policies("go-skill")
+    out = tmp_path / "out"
+    shutil.copytree(pol.out, out)
+    before = (out / "policy_last.pt").read_bytes()
+    proc = run_stage("train_policy", [*with_flag(POLICY, "--iters", "200"), "--resume", "--data-dir", dataset,
+                                      "--skill-checkpoint", skills_short.out / "skills_extract.pt", "--output-dir", out],
+                     tmp_path, check=False)
+    assert_one_error_line(proc, "policy_last.pt", "skill_set_id")
+    assert (out / "policy_last.pt").read_bytes() == before
+
+
+def test_observations_whose_square_overflows_are_refused(tmp_path, dataset):
+    import collect_sac as cs
+
+    data = tmp_path / "data"
+    data.mkdir()
+    for task in ("reach-v3", "push-v3"):
+        with np.load(dataset / f"{task}.npz", allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files if k != "metadata"}
+            meta = __import__("json").loads(str(z["metadata"]))
+        if task == "push-v3":
+            arrays["observations"][0, 3, 5] = 3e38  # finite, at the float32 limit
+        cs.save_npz_atomic(str(data / f"{task}.npz"), arrays, meta)
+    proc = run_stage("extract_skills", [*SKILL, "--data-dir", data, "--output-dir", tmp_path / "out"], tmp_path,
+                     check=False)
+    assert_one_error_line(proc, "push-v3.npz", "'observations'", "overflow")
