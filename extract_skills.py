@@ -723,6 +723,7 @@ def main(args: Args) -> None:
             opt.load_state_dict(ck["optimizer"])
             sched.load_state_dict(ck["scheduler"])
         restore_generator(gen, ck["generator"], paths["_last"])
+        torch.set_rng_state(ck["torch_rng"])  # dropout's stream (CPU; see docs: bit-exact resume is a CPU guarantee)
         print(f"resumed from {paths['_last']} at iteration {start}")
 
     run_name = f"{args.exp_name}__{args.seed}__{int(time.time())}"
@@ -738,7 +739,8 @@ def main(args: Args) -> None:
                 "benchmark_seed": benchmark_seed, "data_quality": args.data_quality, "args": asdict(args),
                 "skill_set_id": skill_set, "step": step, "optimizer": optimizer.state_dict(),
                 "data_fingerprint": fingerprint,
-                "scheduler": scheduler.state_dict() if scheduler else None, "generator": gen.get_state(), "stats": stats}
+                "scheduler": scheduler.state_dict() if scheduler else None, "generator": gen.get_state(),
+                "torch_rng": torch.get_rng_state(), "stats": stats}
 
     # -------- skill extraction: G, codebook and decoder trained together (Algorithm 1, top) --------
     run_extraction(model, data, args, opt, sched, gen, amp, writer, start,

@@ -475,13 +475,15 @@ def main(args: Args) -> None:
         opt.load_state_dict(ck["optimizer"])
         sched.load_state_dict(ck["scheduler"])
         restore_generator(gen, ck["generator"], last)
+        torch.set_rng_state(ck["torch_rng"])  # dropout's stream
         start = int(ck["step"])
         print(f"resumed from {last} at iteration {start}")
 
     writer = SummaryWriter(os.path.join("runs", f"{args.exp_name}__{args.seed}__{int(time.time())}"))
     writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))
     ckpt = lambda step: policy_checkpoint(model, opt, sched, args, tasks, prompts, prompts["target_return"], mean, std,
-                                          horizon, skill_ck, benchmark_seed, step, {"generator": gen.get_state()})
+                                          horizon, skill_ck, benchmark_seed, step, {"generator": gen.get_state(),
+                                                                             "torch_rng": torch.get_rng_state()})
     t0, step = time.time(), start
     while step < args.iters:
         n = min(args.save_every - step % args.save_every, args.iters - step)

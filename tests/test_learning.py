@@ -1,0 +1,77 @@
+"""Learning tests that a broken implementation fails: each compares against a control computed in the
+same test (shuffled skill codes, the majority label), with a margin from the paired differences'
+standard error, not a copied number."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+import collect_sac as cs
+import extract_skills as es
+import train_policy as tp
+from helpers import TASKS, run_stage, shared
+
+# long enough for the decoder to use its skill input (the shared tiny run is not: it learns the mean action)
+LEARN_SKILL_ARGS = ["--tasks", "reach,push", "--n-layers", "1", "--d-model", "64", "--n-heads", "2",
+                    "--encoder-hidden", "64", "--kmeans-init-step", "50", "--reseed-every", "50", "--warmup-steps", "20",
+                    "--batch-per-task", "16", "--extract-iters", "400", "--enhance-iters", "0", "--dropout", "0.0",
+                    "--no-cuda"]
+LEARN_POLICY_ARGS = ["--tasks", "reach,push", "--n-layers", "1", "--d-model", "64", "--n-heads", "2",
+                     "--context-len", "4", "--prompt-len", "2", "--warmup-steps", "20", "--iters", "300",
+                     "--batch-per-task", "16", "--dropout", "0.0", "--no-cuda"]
+
+
+@pytest.fixture(scope="module")
+def learned(tmp_path_factory, dataset):
+    def build(folder):
+        run_stage("extract_skills", [*LEARN_SKILL_ARGS, "--data-dir", dataset, "--output-dir", folder / "out"], folder)
+        run_stage("train_policy", [*LEARN_POLICY_ARGS, "--data-dir", dataset, "--output-dir", folder / "out",
+                                   "--skill-checkpoint", folder / "out" / "skills_extract.pt"], folder)
+    folder = shared(tmp_path_factory, "learned", [*LEARN_SKILL_ARGS, *LEARN_POLICY_ARGS], build)
+    return folder / "out"
+
+
+def significantly_below(a: torch.Tensor, b: torch.Tensor) -> tuple[float, float]:
+    """Paired per-sample values: (mean of b - a, 3 standard errors of it)."""
+    d = (b - a).double()
+    return float(d.mean()), float(3 * d.std() / len(d) ** 0.5)
+
+
+def test_decoder_uses_the_skill(learned, dataset):
+    """Action MSE with each window's own skill vs with the skills of other windows (shuffled codes)."""
+    model, _ = es.load_skill_model(str(learned / "skills_extract.pt"))
+    data = es.EpisodeData(cs.load_datasets(str(dataset), TASKS), TASKS, model.obs_mean, model.obs_std, "cpu")
+    g = torch.Generator().manual_seed(0)
+    o, a = data.windows(*data.sample_per_task(1024, model.H, g), model.H)
+    with torch.no_grad():
+        emb, idx, _ = model.quantize(model.skill_input(o, a), 0.0)
+        assert len(idx.unique()) >= 4  # several skills in use, so shuffling changes the skill of most windows
+        reached = model.goals(o[:, :-1])
+        mse_true = es.action_mse(model.decode(emb, reached, o[:, :-1], a, idx), a)
+        perm = torch.randperm(len(idx), generator=g)
+        mse_shuffled = es.action_mse(model.decode(emb[perm], reached, o[:, :-1], a, idx[perm]), a)
+    gain, margin = significantly_below(mse_true, mse_shuffled)
+    print(f"decoder MSE: true codes {mse_true.mean():.4f}, shuffled {mse_shuffled.mean():.4f}, 3 s.e. {margin:.4f}")
+    assert gain > margin, f"decoder ignores its skill: MSE {mse_true.mean():.4f} with the true codes vs " \
+                          f"{mse_shuffled.mean():.4f} shuffled (gain {gain:.4f}, 3 s.e. {margin:.4f})"
+
+
+def test_policy_beats_the_majority_label(learned, dataset):
+    """The skill policy's accuracy at the decision points beats always predicting the most frequent skill."""
+    policy, pck = tp.load_policy(str(learned / "policy.pt"))
+    skill, _ = es.load_skill_model(str(learned / "skills_extract.pt"))
+    data = cs.load_datasets(str(dataset), TASKS)
+    seqs = {t: tp.build_sequences("go-skill", data[t], skill, pck["obs_mean"], pck["obs_std"], pck["return_scale"],
+                                  skill.H) for t in TASKS}
+    table = tp.token_table_of(skill)
+    sampler = tp.SequenceSampler(seqs, tp.make_prompts(seqs, policy.cfg["prompt_len"], 5, table), policy.K, True,
+                                 "cpu", table)
+    hist, prompt, target, mask, task = sampler.sample(256, torch.Generator().manual_seed(3))
+    with torch.no_grad():
+        correct = (policy(hist, prompt, task).argmax(-1) == target)[mask].float()
+    labels = target[mask]
+    majority = (labels == labels.mode().values).float()
+    gain, margin = significantly_below(majority, correct)
+    print(f"skill accuracy {correct.mean():.3f}, majority share {majority.mean():.3f}, 3 s.e. {margin:.3f}")
+    assert gain > margin, f"skill accuracy {correct.mean():.3f} vs majority label share {majority.mean():.3f}"
