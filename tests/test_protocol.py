@@ -132,6 +132,18 @@ def tiny_skill_model(seed: int = 0, **kw) -> es.SkillModel:
     return model
 
 
+def random_tasks_and_model():
+    """Two tasks of 2 random episodes each, and a tiny skill model normalised on them."""
+    rng = np.random.default_rng(0)
+    raw = {t: {"observations": rng.normal(size=(2, cs.EPISODE_LEN + 1, OBS_DIM)).astype(np.float32),
+               "actions": rng.uniform(-1, 1, (2, cs.EPISODE_LEN, ACT_DIM)).astype(np.float32),
+               "rewards": rng.uniform(0, 1, (2, cs.EPISODE_LEN)).astype(np.float32)} for t in ("a", "b")}
+    model = tiny_skill_model()
+    mean, std, act_std = es.pooled_stats(raw)
+    model.set_normalization(mean, std, act_std)
+    return raw, model, mean, std
+
+
 def test_code_choice_is_fp32_under_bf16_autocast_and_matches_label_skills():
     model = tiny_skill_model()
     g = torch.Generator().manual_seed(0)
@@ -161,13 +173,7 @@ def test_one_training_step_of_every_stage_under_bf16(kind):
 
     amp = torch.autocast("cpu", dtype=torch.bfloat16)
     gen = torch.Generator().manual_seed(0)
-    rng = np.random.default_rng(0)
-    raw = {t: {"observations": rng.normal(size=(2, cs.EPISODE_LEN + 1, OBS_DIM)).astype(np.float32),
-               "actions": rng.uniform(-1, 1, (2, cs.EPISODE_LEN, ACT_DIM)).astype(np.float32),
-               "rewards": rng.uniform(0, 1, (2, cs.EPISODE_LEN)).astype(np.float32)} for t in ("a", "b")}
-    model = tiny_skill_model()
-    mean, std, act_std = es.pooled_stats(raw)
-    model.set_normalization(mean, std, act_std)
+    raw, model, mean, std = random_tasks_and_model()
     args = SimpleNamespace(lr=1e-3, weight_decay=0.0, warmup_steps=1, grad_clip=1.0, n_skills=8, vq_alpha=0.25,
                            extract_iters=3, kmeans_init_step=1, reseed_every=1, log_every=1, save_every=100,
                            batch_per_task=4, no_resampling=False, focal_gamma=2.0, return_scale=100.0)
@@ -229,13 +235,7 @@ def test_training_steps_make_no_host_syncs(monkeypatch):
         monkeypatch.setattr(torch.Tensor, name, counting)
     amp = torch.autocast("cpu", enabled=False)
     gen = torch.Generator().manual_seed(0)
-    rng = np.random.default_rng(0)
-    raw = {t: {"observations": rng.normal(size=(2, cs.EPISODE_LEN + 1, OBS_DIM)).astype(np.float32),
-               "actions": rng.uniform(-1, 1, (2, cs.EPISODE_LEN, ACT_DIM)).astype(np.float32),
-               "rewards": rng.uniform(0, 1, (2, cs.EPISODE_LEN)).astype(np.float32)} for t in ("a", "b")}
-    model = tiny_skill_model()
-    mean, std, act_std = es.pooled_stats(raw)
-    model.set_normalization(mean, std, act_std)
+    raw, model, mean, std = random_tasks_and_model()
     data = es.EpisodeData(raw, ["a", "b"], mean, std, "cpu")
     args = SimpleNamespace(lr=1e-3, weight_decay=0.0, warmup_steps=1, grad_clip=1.0, n_skills=8, vq_alpha=0.25,
                            extract_iters=8, kmeans_init_step=0, reseed_every=10**6, log_every=10**6, save_every=10**6,
