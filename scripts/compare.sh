@@ -4,7 +4,8 @@
 # The same number of gradient steps for every method (2000): GO-Skill 500 extraction + 500
 # enhancement + 1000 policy steps; the flat baselines and BC 2000 policy steps.
 # Usage: PY=.venv/bin/python bash scripts/compare.sh [seeds...]     (default seeds 1 2 3)
-# Two one-thread jobs at a time on a 2-core CPU; logs in bench/logs, raw results in bench/results.
+# JOBS (default 2) one-thread jobs at a time; logs in bench/logs, raw results in bench/results; a re-run skips
+# finished runs.
 set -euo pipefail
 export OMP_NUM_THREADS=1 PY=${PY:-python}
 seeds=("${@:-1 2 3}")
@@ -35,7 +36,7 @@ job() {  # job <quality> <method> <seed>: train and evaluate one run
 }
 export -f job
 { for s in ${seeds[@]}; do for m in go-skill bc prompt-dt mtdt mh-prompt-dt mh-mtdt; do echo near-optimal $m $s; done; done
-} | xargs -P 2 -L 1 bash -c 'job "$@"' _
+} | xargs -P "${JOBS:-2}" -L 1 bash -c 'job "$@"' _
 for d in bench/results/*/*/; do
   ls "$d"s*/results.json > /dev/null 2>&1 && $PY evaluate.py --aggregate "$d"s*/results.json --output-dir "$d"
 done
