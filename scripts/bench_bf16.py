@@ -4,7 +4,12 @@ Times the three training steps (skill extraction, skill enhancement, policy) on 
 the real shapes, at the quick start's size (2 x 128) and the paper's (6 x 256, MT10 batches), in
 one process, alternating fp32 and bf16 rounds so that a busy machine slows both alike.
 
+With --learn DATA_DIR it instead trains the quick start's skill model on that data for --learn-steps
+extraction steps twice from the same initialisation and batches, once in fp32 and once under bf16
+autocast, and prints the action MSE on a fixed set of windows as training goes (learning not worse).
+
 Run:  python scripts/bench_bf16.py [--rounds 3] [--steps 5] [--threads 2]
+      python scripts/bench_bf16.py --learn data --learn-steps 600 --threads 1
 """
 
 from __future__ import annotations
@@ -76,13 +81,58 @@ def build(size, gen):
     return model, policy, steps
 
 
+def learning_curves(data_dir: str, n_steps: int) -> None:
+    """Extraction in fp32 and in bf16 from the same init and batches: held-out action MSE every n_steps / 6."""
+    tasks = cs.resolve_tasks("mt10")
+    raw = cs.load_datasets(data_dir, tasks)
+    mean, std, act_std = es.pooled_stats(raw)
+    data = es.EpisodeData(raw, tasks, mean, std, "cpu")
+    eval_windows = data.windows(*data.sample_per_task(64, 10, torch.Generator().manual_seed(123)), 10)
+    args = SimpleNamespace(lr=3e-4, weight_decay=1e-4, warmup_steps=200, grad_clip=1.0)
+    curves = {}
+    for mode in ("fp32", "bf16"):
+        torch.manual_seed(1)
+        model = es.SkillModel(cs.OBS_DIM, cs.ACT_DIM, 10, 16, 64, 2, 4, 128, 0.1, 128, False, False, False, False)
+        model.set_normalization(mean, std, act_std)
+        opt, sched = es.make_optimizer(model, args)
+        gen = torch.Generator().manual_seed(1)
+        amp = torch.autocast("cpu", dtype=torch.bfloat16, enabled=mode == "bf16")
+        curves[mode], t0 = [], time.perf_counter()
+        for step in range(n_steps + 1):
+            if step % max(1, n_steps // 6) == 0 or step == n_steps:
+                model.eval()
+                with torch.no_grad():  # continuous goals (no codebook yet): the decoder's fit, in fp32
+                    o, a = eval_windows
+                    curves[mode].append((step, float(es.action_mse(model(o, a, 0.25, quantize=False)[0], a).mean())))
+                model.train()
+            if step == n_steps:
+                break
+            o, a = data.windows(*data.sample_per_task(16, 10, gen), 10)
+            with amp:
+                pred = model(o, a, 0.25, quantize=False)[0]
+                loss = es.action_mse(pred, a).mean()
+            opt.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+            opt.step()
+            sched.step()
+        print(f"{mode}: {n_steps} steps in {time.perf_counter() - t0:.0f}s", flush=True)
+    print("| step | fp32 held-out action MSE | bf16 held-out action MSE |\n|---|---|---|")
+    for (step, f), (_, b) in zip(curves["fp32"], curves["bf16"]):
+        print(f"| {step} | {f:.4f} | {b:.4f} |")
+
+
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--steps", type=int, default=5)
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--learn", default=None, help="data folder: compare fp32 and bf16 learning curves instead")
+    p.add_argument("--learn-steps", type=int, default=600)
     a = p.parse_args()
     torch.set_num_threads(a.threads)
+    if a.learn:
+        return learning_curves(a.learn, a.learn_steps)
     print(f"native bf16 on this CPU: {es.native_bf16(torch.device('cpu'))}; {a.threads} threads")
     print("| size | stage | fp32 s/iter | bf16 s/iter | speed-up |\n|---|---|---|---|---|")
     for name, size in SIZES.items():
