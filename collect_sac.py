@@ -361,19 +361,30 @@ SCHEMA = {
 OPTIONAL = {"noise_std": (np.float32, ("N",))}
 
 
-def save_npz_atomic(path: str, arrays: dict[str, np.ndarray], meta: dict) -> None:
-    """Write `path` so that a kill mid-write leaves the previous file or none, never half a file."""
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+def atomic_write(path: str, write) -> None:
+    """The one atomic writer of every stage: `write(f)` into a temporary file in the same folder, fsync,
+    rename over `path`. A kill or a full disk leaves the previous file (or none), never half a file and no
+    temporary file; an OS error ends in one line naming the path and the reason."""
     tmp = f"{path}.tmp.{os.getpid()}"
     try:
-        with open(tmp, "wb") as f:  # a file object: np.savez would append ".npz" to a str path
-            np.savez(f, metadata=np.array(json.dumps(meta)), **arrays)
+        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+        with open(tmp, "wb") as f:
+            write(f)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
+    except OSError as e:
+        raise GoSkillError(f"{path}: could not write ({e.strerror or type(e).__name__}); "
+                           f"the previous file, if any, is unchanged") from None
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)
+
+
+def save_npz_atomic(path: str, arrays: dict[str, np.ndarray], meta: dict) -> None:
+    """Write `path` so that a kill mid-write leaves the previous file or none, never half a file."""
+    # a file object: np.savez would append ".npz" to a str path
+    atomic_write(path, lambda f: np.savez(f, metadata=np.array(json.dumps(meta)), **arrays))
 
 
 def read_metadata(path: str) -> dict:
@@ -649,7 +660,8 @@ def collect_sac(task: str, args: Args, position: int = 0) -> tuple[dict, dict]:
             ck = torch.load(ckpt_path, map_location="cpu", weights_only=True)
         except Exception as e:  # truncated or not a torch file
             raise DatasetError(f"{ckpt_path}: unreadable SAC checkpoint ({type(e).__name__}: "
-                               f"{str(e).splitlines()[0][:120]}); delete it to start the task afresh") from None
+                               f"{(str(e).splitlines() or ['empty or truncated file'])[0][:120]}); delete it to start the task "
+                               f"afresh") from None
         for k, m in modules.items():
             m.load_state_dict(ck[k])
         with torch.no_grad():
@@ -704,9 +716,7 @@ def collect_sac(task: str, args: Args, position: int = 0) -> tuple[dict, dict]:
         for smp, key in ((goal_sampler, "env_rng"), (eval_sampler, "eval_env_rng")):
             ck[key] = json.dumps(smp.env.np_random.bit_generator.state)
             ck[key + "_episode"] = smp.episode
-        tmp = f"{ckpt_path}.tmp"
-        torch.save(ck, tmp)
-        os.replace(tmp, ckpt_path)
+        atomic_write(ckpt_path, lambda f: torch.save(ck, f))
 
     t0, obs, actor_loss = time.time(), None, torch.zeros(())
     bar = progress(total=total, initial=start, desc=task, position=position, leave=False, mininterval=1.0)

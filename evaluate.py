@@ -304,6 +304,10 @@ def read_results(p: str) -> dict:
     for key in ("tasks", "mean_success_rate", "mean_return"):
         if not isinstance(r, dict) or key not in r:
             raise GoSkillError(f"{p}: key '{key}': missing (not a results.json of evaluate.py)")
+    for t, v in r["tasks"].items() if isinstance(r["tasks"], dict) else [("", None)]:
+        for key in ("success_rate", "mean_return", "episodes"):
+            if not isinstance(v, dict) or not isinstance(v.get(key), (int, float)):
+                raise GoSkillError(f"{p}: key 'tasks.{t}.{key}': expected a number (not a results.json of evaluate.py)")
     return r
 
 

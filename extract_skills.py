@@ -37,8 +37,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from collect_sac import (ACT_DIM, EPISODE_LEN, GoSkillError, data_fingerprint, ensure_writable, load_datasets,
-                         progress, require, require_counts, resolve_tasks)
+from collect_sac import (ACT_DIM, EPISODE_LEN, GoSkillError, atomic_write, data_fingerprint, ensure_writable,
+                         load_datasets, progress, require, require_counts, resolve_tasks)
 
 CKPT_VERSION = 2  # v2: official goal-encoder layout; policy prompts = tails of the top episodes
 
@@ -366,18 +366,13 @@ class CheckpointError(GoSkillError):
 
 
 def save_atomic(obj: dict, path: str) -> None:
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    tmp = f"{path}.tmp.{os.getpid()}"
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    """A checkpoint, written atomically (collect_sac.atomic_write)."""
+    atomic_write(path, lambda f: torch.save(obj, f))
 
 
 def write_text(text: str, path: str) -> None:
-    """Atomic text write (temporary file, then rename): a good file is never left half-overwritten."""
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    with open(path + ".tmp", "w") as f:
-        f.write(text)
-    os.replace(path + ".tmp", path)
+    """Atomic text write: a good file is never left half-overwritten."""
+    atomic_write(path, lambda f: f.write(text.encode()))
 
 
 def write_json(obj: dict, path: str) -> None:
@@ -402,7 +397,8 @@ def load_checkpoint(path: str, kind: str) -> dict:
     try:
         ck = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # truncated or not a torch file
-        raise CheckpointError(f"{path}: unreadable checkpoint ({type(e).__name__}: {str(e).splitlines()[0][:120]})") from None
+        first = (str(e).splitlines() or ["empty or truncated file"])[0][:120]
+        raise CheckpointError(f"{path}: unreadable checkpoint ({type(e).__name__}: {first})") from None
     if not isinstance(ck, dict) or ck.get("format_version") != CKPT_VERSION:
         found = ck.get("format_version") if isinstance(ck, dict) else type(ck).__name__
         raise CheckpointError(f"{path}: field 'format_version': expected {CKPT_VERSION}, found {found}")
@@ -411,10 +407,26 @@ def load_checkpoint(path: str, kind: str) -> dict:
     return ck
 
 
+def build_from_checkpoint(cls, ck: dict, path: str) -> nn.Module:
+    """Rebuild a model from a checkpoint's `model_args` and load its `model` weights, with one-line errors."""
+    for key in ("model_args", "model"):
+        if not isinstance(ck.get(key), dict):
+            raise CheckpointError(f"{path}: field '{key}': missing or not a dict (not a checkpoint of this code?)")
+    try:
+        model = cls(**ck["model_args"])
+    except TypeError as e:
+        raise CheckpointError(f"{path}: field 'model_args': does not fit {cls.__name__} ({e})") from None
+    try:
+        model.load_state_dict(ck["model"])
+    except RuntimeError as e:
+        first = str(e).splitlines()[1].strip() if len(str(e).splitlines()) > 1 else str(e)
+        raise CheckpointError(f"{path}: field 'model': weights do not match 'model_args' ({first[:160]})") from None
+    return model
+
+
 def load_skill_model(path: str, device="cpu") -> tuple[SkillModel, dict]:
     ck = load_checkpoint(path, "skill_model")
-    model = SkillModel(**ck["model_args"])
-    model.load_state_dict(ck["model"])
+    model = build_from_checkpoint(SkillModel, ck, path)
     model.to(device).eval()
     return model, ck
 

@@ -39,8 +39,8 @@ import torch.nn.functional as F
 
 from collect_sac import (ACT_DIM, EPISODE_LEN, GoSkillError, ensure_writable, load_datasets, progress, require,
                          require_counts, resolve_tasks)
-from extract_skills import (CKPT_VERSION, CausalTransformer, CheckpointError, check_finite, label_skills,
-                            load_checkpoint,
+from extract_skills import (CKPT_VERSION, CausalTransformer, CheckpointError, build_from_checkpoint, check_finite,
+                            label_skills, load_checkpoint,
                             load_skill_model, make_optimizer, pooled_stats, report_peak_memory, restore_generator,
                             save_atomic, setup)
 
@@ -319,8 +319,7 @@ class SequenceSampler:
 # ----------------------------------------------------------------------------------------------
 def load_policy(path: str, device="cpu") -> tuple[nn.Module, dict]:
     ck = load_checkpoint(path, "policy")
-    model = (BCPolicy if ck["policy"] == "bc" else SeqPolicy)(**ck["model_args"])
-    model.load_state_dict(ck["model"])
+    model = build_from_checkpoint(BCPolicy if ck.get("policy") == "bc" else SeqPolicy, ck, path)
     model.to(device).eval()
     return model, ck
 

@@ -105,3 +105,51 @@ def test_observations_whose_square_overflows_are_refused(tmp_path, dataset):
     proc = run_stage("extract_skills", [*SKILL, "--data-dir", data, "--output-dir", tmp_path / "out"], tmp_path,
                      check=False)
     assert_one_error_line(proc, "push-v3.npz", "'observations'", "overflow")
+
+
+@pytest.mark.parametrize("fault", ["no-model-args", "weights-mismatch", "zero-byte"])
+def test_broken_policy_checkpoint_is_one_line(tmp_path, skills_a, policies, fault):
+    import torch
+
+    pol = policies("go-skill")
+    bad = tmp_path / "policy.pt"
+    if fault == "zero-byte":
+        bad.write_bytes(b"")
+    else:
+        ck = torch.load(pol.path, weights_only=True)
+        if fault == "no-model-args":
+            del ck["model_args"]
+        else:
+            ck["model_args"] = {**ck["model_args"], "d_model": 64}
+        torch.save(ck, bad)
+    out = tmp_path / "results"
+    proc = run_stage("evaluate", ["--skill-checkpoint", skills_a.out / "skills.pt", "--policy-checkpoint", bad,
+                                  "--episodes-per-task", "1", "--output-dir", out, "--no-cuda"], tmp_path, check=False)
+    words = {"no-model-args": ["'model_args'", "missing"], "weights-mismatch": ["'model'", "do not match"],
+             "zero-byte": ["unreadable checkpoint"]}[fault]
+    assert_one_error_line(proc, str(bad), *words)
+    assert not (out / "results.json").exists()
+
+
+def test_aggregate_with_a_malformed_task_entry_is_one_line(tmp_path):
+    import json
+
+    good = {"tasks": {"reach-v3": {"success_rate": 1.0, "mean_return": 10.0, "episodes": 5}},
+            "mean_success_rate": 1.0, "mean_return": 10.0}
+    bad = {**good, "tasks": {"reach-v3": {"success_rate": 1.0}}}
+    (tmp_path / "a.json").write_text(json.dumps(good))
+    (tmp_path / "b.json").write_text(json.dumps(bad))
+    proc = run_stage("evaluate", ["--aggregate", tmp_path / "a.json", tmp_path / "b.json", "--output-dir",
+                                  tmp_path / "agg"], tmp_path, check=False)
+    assert_one_error_line(proc, "b.json", "tasks.reach-v3.mean_return")
+    assert not (tmp_path / "agg" / "results.json").exists()
+
+
+def test_truncated_sac_resume_checkpoint_is_one_line(tmp_path):
+    ck_dir = tmp_path / "data" / "sac_checkpoints"
+    ck_dir.mkdir(parents=True)
+    (ck_dir / "reach-v3.pt").write_bytes(b"PK\x03\x04 truncated")
+    proc = run_stage("collect_sac", ["--tasks", "reach", "--total-timesteps", "1000", "--resume", "--data-dir",
+                                     tmp_path / "data"], tmp_path, check=False)
+    assert_one_error_line(proc, "reach-v3.pt", "unreadable SAC checkpoint")
+    assert not (tmp_path / "data" / "reach-v3.npz").exists()

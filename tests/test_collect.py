@@ -451,9 +451,12 @@ def test_save_npz_atomic_keeps_previous_file(tmp_path, monkeypatch, exc):
         raise exc  # ... and then the write fails (disk full, kill)
 
     monkeypatch.setattr(cs.np, "savez", savez_then_fail)
-    with pytest.raises(type(exc)):
+    expected = cs.GoSkillError if isinstance(exc, OSError) else type(exc)  # an OS error becomes one line
+    with pytest.raises(expected) as e:
         cs.save_npz_atomic(str(path), cs.empty_episodes(2, 6), meta)
-    with pytest.raises(type(exc)):
+    if expected is cs.GoSkillError:
+        assert str(e.value).startswith(f"{path}: could not write (") and "\n" not in str(e.value)
+    with pytest.raises(expected):
         cs.save_npz_atomic(str(tmp_path / "sub" / "push-v3.npz"), arrays, meta)
     monkeypatch.undo()
 
