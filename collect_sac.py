@@ -399,12 +399,16 @@ def _open_npz(path: str):
         raise DatasetError(f"{path}: file not found (run collect_sac.py for this task first)")
     try:
         data = np.load(path, allow_pickle=False)
+        if not isinstance(data, np.lib.npyio.NpzFile):  # a plain .npy saved under the .npz name
+            raise DatasetError(f"{path}: not an .npz archive (found a single {type(data).__name__}); "
+                               f"expected a GO-Skill dataset file from collect_sac.py")
         keys = set(data.files)
         if "metadata" not in keys:
             raise DatasetError(f"{path}: key 'metadata': missing (not a GO-Skill dataset file?)")
         meta = json.loads(str(data["metadata"]))
     except DatasetError:
-        data.close()
+        if hasattr(data, "close"):
+            data.close()
         raise
     except (zipfile.BadZipFile, OSError, ValueError, EOFError) as e:
         raise DatasetError(f"{path}: unreadable or truncated .npz ({type(e).__name__}: {e})") from None
@@ -655,6 +659,8 @@ def collect_sac(task: str, args: Args, position: int = 0) -> tuple[dict, dict]:
     ckpt_path = os.path.join(args.data_dir, "sac_checkpoints", f"{task}.pt")
     part_path = os.path.join(args.data_dir, "sac_checkpoints", f"{task}.partial.npz")
     start = 0
+    if args.resume and not os.path.exists(ckpt_path):  # a job array's first start passes --resume too
+        print(f"[{task}] --resume: no checkpoint at {ckpt_path}; starting fresh")
     if args.resume and os.path.exists(ckpt_path):
         try:  # to the CPU: RNG states must stay CPU ByteTensors; load_state_dict moves the rest to `device`
             ck = torch.load(ckpt_path, map_location="cpu", weights_only=True)

@@ -153,3 +153,13 @@ def test_truncated_sac_resume_checkpoint_is_one_line(tmp_path):
                                      tmp_path / "data"], tmp_path, check=False)
     assert_one_error_line(proc, "reach-v3.pt", "unreadable SAC checkpoint")
     assert not (tmp_path / "data" / "reach-v3.npz").exists()
+
+
+def test_plain_npy_under_a_dataset_name_is_one_line(tmp_path):
+    import collect_sac as cs
+
+    path = tmp_path / "reach-v3.npz"
+    with open(path, "wb") as f:
+        np.save(f, np.zeros(3))
+    with pytest.raises(cs.DatasetError, match=r"reach-v3\.npz: not an \.npz archive"):
+        cs.load_task_dataset(str(path))
