@@ -521,7 +521,7 @@ def test_wrong_observation_size_is_one_error_line(dataset, tmp_path):
     arrays["observations"] = np.zeros((2, cs.EPISODE_LEN + 1, OBS_DIM - 1), np.float32)
     cs.save_npz_atomic(str(bad / "reach-v3.npz"), arrays, cs.read_metadata(str(dataset / "reach-v3.npz")))
     out = tmp_path / "out"
-    proc = run_stage("extract_skills", [*TINY, "--extract-iters", "5", "--enhance-iters", "0", "--data-dir", bad,
+    proc = run_stage("extract_skills", [*TINY, "--extract-iters", "30", "--enhance-iters", "0", "--data-dir", bad,
                                         "--output-dir", out], tmp_path / "cwd", check=False)
     assert_one_error_line(proc, "reach-v3.npz", "observations", "39")
     assert not out.exists() or not any(out.iterdir())
@@ -529,7 +529,7 @@ def test_wrong_observation_size_is_one_error_line(dataset, tmp_path):
 
 def test_task_missing_from_data_dir_is_one_error_line(dataset, tmp_path):
     out = tmp_path / "out"
-    proc = run_stage("extract_skills", [*with_flag(TINY, "--tasks", "reach,drawer-close"), "--extract-iters", "5", "--enhance-iters", "0", "--data-dir", dataset,
+    proc = run_stage("extract_skills", [*with_flag(TINY, "--tasks", "reach,drawer-close"), "--extract-iters", "30", "--enhance-iters", "0", "--data-dir", dataset,
                                         "--output-dir", out], tmp_path / "cwd", check=False)
     assert_one_error_line(proc, "drawer-close-v3")
     assert not out.exists() or not any(out.iterdir())
