@@ -309,6 +309,15 @@ def require(ok: bool, flag: str, value, expected: str) -> None:
         raise GoSkillError(f"{flag} {value}: expected {expected}")
 
 
+def pick_device(want_cuda: bool, prefix: str = ""):
+    """CUDA if asked for and usable, else the CPU, with a warning when --cuda falls back (every stage)."""
+    import torch
+
+    if want_cuda and not torch.cuda.is_available():
+        print(f"{prefix}warning: --cuda is on but no usable CUDA device was found; running on the CPU")
+    return torch.device("cuda" if want_cuda and torch.cuda.is_available() else "cpu")
+
+
 def ensure_writable(*folders: str) -> None:
     """Create every output folder and test-write it before any work, so a run does not fail at its first
     write after hours of training. One line naming the folder and the reason."""
@@ -628,9 +637,7 @@ def collect_sac(task: str, args: Args, position: int = 0) -> tuple[dict, dict]:
     random.seed(seed)
     torch.manual_seed(seed)
     torch.backends.cudnn.deterministic = args.torch_deterministic
-    if args.cuda and not torch.cuda.is_available():
-        print(f"[{task}] warning: --cuda is on but no usable CUDA device was found; running on the CPU")
-    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    device = pick_device(args.cuda, f"[{task}] ")
     print(f"[{task}] SAC device: {device.type}")
     rng = np.random.default_rng(seed)
 

@@ -37,10 +37,11 @@ from typing import Literal, Optional
 import numpy as np
 import torch
 
-from collect_sac import (EPISODE_LEN, GoalSampler, GoSkillError, ensure_writable, make_task_env, require_counts,
+from collect_sac import (EPISODE_LEN, GoalSampler, GoSkillError, ensure_writable, make_task_env, pick_device,
+                         require_counts,
                          resolve_tasks, task_seed)
 from collect_sac import progress as show_progress
-from extract_skills import (CheckpointError, load_skill_model, pick_device, skill_distribution_outputs, write_json,
+from extract_skills import (CheckpointError, load_skill_model, skill_distribution_outputs, write_json,
                             write_text)
 from train_policy import load_policy
 

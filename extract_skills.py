@@ -38,7 +38,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from collect_sac import (ACT_DIM, EPISODE_LEN, GoSkillError, atomic_write, data_fingerprint, ensure_writable,
-                         load_datasets, progress, require, require_counts, resolve_tasks)
+                         load_datasets, pick_device, progress, require, require_counts, resolve_tasks)
 
 CKPT_VERSION = 2  # v2: official goal-encoder layout; policy prompts = tails of the top episodes
 
@@ -143,8 +143,9 @@ class Block(nn.Module):
         B, L, C = x.shape
         q, k, v = self.qkv(self.ln1(x)).view(B, L, 3, self.n_heads, C // self.n_heads).permute(2, 0, 3, 1, 4)  # 3 x [B, h, L, C/h]
         # CPU attention in fp32 even under autocast: its bf16 backward is ~9x slower than fp32 here (profiled)
-        with torch.autocast("cpu", enabled=False) if x.device.type == "cpu" else contextlib.nullcontext():
-            if x.device.type == "cpu":
+        on_cpu = x.device.type == "cpu"
+        with torch.autocast("cpu", enabled=False) if on_cpu else contextlib.nullcontext():
+            if on_cpu:
                 q, k, v = q.float(), k.float(), v.float()
             y = F.scaled_dot_product_attention(q, k, v, is_causal=True, dropout_p=self.dropout if self.training else 0.0)
         x = x + F.dropout(self.proj(y.transpose(1, 2).reshape(B, L, C)), self.dropout, self.training)
@@ -620,13 +621,6 @@ def native_bf16(device: torch.device) -> bool:
     if device.type == "cuda":
         return torch.cuda.is_bf16_supported(including_emulation=False)
     return bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
-
-
-def pick_device(want_cuda: bool) -> torch.device:
-    """CUDA if asked for and usable, else the CPU, with a warning when --cuda falls back."""
-    if want_cuda and not torch.cuda.is_available():
-        print("warning: --cuda is on but no usable CUDA device was found; running on the CPU")
-    return torch.device("cuda" if want_cuda and torch.cuda.is_available() else "cpu")
 
 
 def report_peak_memory(device: torch.device) -> None:
