@@ -26,6 +26,7 @@ Every later stage reads the data through `load_datasets` / `load_task_dataset` o
 from __future__ import annotations
 
 import json
+import math
 import multiprocessing as mp
 import os
 import platform
@@ -143,6 +144,9 @@ class Args:
     """sac: entropy temperature when --no-autotune"""
     autotune: bool = True
     """sac: automatic entropy tuning"""
+    matmul_precision: Literal["highest", "medium"] = "medium"
+    """sac: `medium` lets fp32 matrix products run in bf16 with fp32 accumulation (AMX / avx512_bf16 CPUs,
+    TF32-class GPUs; `torch.set_float32_matmul_precision`), faster, at bf16 rounding of the inputs"""
     eval_every: int = 50_000
     """sac: evaluate the deterministic policy every this many steps (logged to TensorBoard)"""
     eval_episodes: int = 10
@@ -443,15 +447,18 @@ def load_task_dataset(path: str, quality: str = "near-optimal") -> dict:
         out = _validated_arrays(path, data)
     finally:
         data.close()
-    n = out["rewards"].shape[0]
     order = np.argsort(out["collection_order"], kind="stable")
-    out = {k: v[order] for k, v in out.items()}
-    if quality == "sub-optimal":
-        out = {k: v[: max(1, n // 2)] for k, v in out.items()}
-    elif quality != "near-optimal":
-        raise GoSkillError(f"--data-quality: expected near-optimal or sub-optimal, found {quality!r}")
+    out = quality_split({k: v[order] for k, v in out.items()}, quality)
     out["metadata"] = meta
     return out
+
+
+def quality_split(d: dict, quality: str) -> dict:
+    """Near-Optimal: every episode; Sub-Optimal: the first floor(N/2) (at least one), in collection order."""
+    if quality not in ("near-optimal", "sub-optimal"):
+        raise GoSkillError(f"--data-quality: expected near-optimal or sub-optimal, found {quality!r}")
+    n = d["rewards"].shape[0] if quality == "near-optimal" else max(1, d["rewards"].shape[0] // 2)
+    return {k: v[:n] for k, v in d.items() if k != "metadata"}
 
 
 def _validated_arrays(path: str, data) -> dict:
@@ -580,35 +587,59 @@ def collect_scripted(task: str, args: Args, position: int = 0) -> tuple[dict, di
 
 
 # ----------------------------------------------------------------------------------------------
-# --behavior sac: CleanRL-style SAC whose replay is the dataset
+# --behavior sac: SAC whose replay buffer is the dataset
 # ----------------------------------------------------------------------------------------------
+# The algorithm is CleanRL's sac_continuous_action.py, unchanged: twin Q 256x256 and target nets,
+# a tanh-Gaussian actor 256x256, batch 256, one critic update per env step, `policy_frequency`
+# actor (and temperature) updates every `policy_frequency` steps, Polyak targets, automatic
+# entropy tuning with the temperature loss on a fresh actor sample. What differs is only how it is
+# computed, for speed on one CPU core (measured side by side in README, "SAC speed"):
+#   - the two critics are one batched MLP (`TwinQ`: one `baddbmm` per layer for both);
+#   - the replay buffer is the dataset's own arrays, seen as torch tensors (no copy, no numpy ->
+#     torch conversion per batch), sampled with torch's RNG;
+#   - the actor's backward stops at its own parameters (`backward(inputs=...)`), so no critic weight
+#     gradients are computed and thrown away; fused Adam; one `_foreach_lerp_` for the targets;
+#   - the tanh-Gaussian log-density is written out (no torch.distributions objects per call);
+#   - no host sync per step (the temperature stays a tensor; `.item()` only when logged).
+LOG_STD_MIN, LOG_STD_MAX = -5, 2
+SAC_CKPT_VERSION = 2  # 2: TwinQ, torch-sampled batches, data in append-only chunks
+
+
 def sac_networks():
+    """(TwinQ, Actor) classes; torch is imported here so that scripted collection never needs it."""
     import torch
     import torch.nn as nn
     import torch.nn.functional as F
 
-    LOG_STD_MAX, LOG_STD_MIN = 2, -5
+    class TwinQ(nn.Module):
+        """SAC's two critics Q_1, Q_2 (obs, action) -> value as one MLP with a leading member axis:
+        layer weights [2, in, out]. Same maths and same initialisation as two nn.Linear stacks."""
 
-    class SoftQNetwork(nn.Module):
-        def __init__(self):
+        def __init__(self, hidden: int = 256, n: int = 2):
             super().__init__()
-            self.fc1 = nn.Linear(OBS_DIM + ACT_DIM, 256)
-            self.fc2 = nn.Linear(256, 256)
-            self.fc3 = nn.Linear(256, 1)
+            sizes = [OBS_DIM + ACT_DIM, hidden, hidden, 1]
+            self.weights, self.biases = nn.ParameterList(), nn.ParameterList()
+            for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
+                bound = fan_in ** -0.5  # nn.Linear's default: U(-1/sqrt(fan_in), 1/sqrt(fan_in))
+                self.weights.append(nn.Parameter(torch.empty(n, fan_in, fan_out).uniform_(-bound, bound)))
+                self.biases.append(nn.Parameter(torch.empty(n, 1, fan_out).uniform_(-bound, bound)))
 
-        def forward(self, x, a):
-            x = F.relu(self.fc1(torch.cat([x, a], 1)))
-            return self.fc3(F.relu(self.fc2(x)))
+        def forward(self, obs, act):  # [B, 39], [B, 4] -> [2, B]
+            h = torch.cat([obs, act], -1).expand(len(self.weights[0]), -1, -1)
+            for i, (w, b) in enumerate(zip(self.weights, self.biases)):
+                h = torch.baddbmm(b, h, w)
+                h = F.relu(h) if i < len(self.weights) - 1 else h
+            return h.squeeze(-1)
 
     class Actor(nn.Module):
         """Tanh-squashed Gaussian; MetaWorld's action space is [-1, 1], so no rescaling."""
 
-        def __init__(self):
+        def __init__(self, hidden: int = 256):
             super().__init__()
-            self.fc1 = nn.Linear(OBS_DIM, 256)
-            self.fc2 = nn.Linear(256, 256)
-            self.fc_mean = nn.Linear(256, ACT_DIM)
-            self.fc_logstd = nn.Linear(256, ACT_DIM)
+            self.fc1 = nn.Linear(OBS_DIM, hidden)
+            self.fc2 = nn.Linear(hidden, hidden)
+            self.fc_mean = nn.Linear(hidden, ACT_DIM)
+            self.fc_logstd = nn.Linear(hidden, ACT_DIM)
 
         def forward(self, x):
             x = F.relu(self.fc2(F.relu(self.fc1(x))))
@@ -616,184 +647,322 @@ def sac_networks():
             log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (log_std + 1)
             return self.fc_mean(x), log_std
 
-        def get_action(self, x):
+        def sample(self, x):
+            """a = tanh(mean + std * eps) and log pi(a|x) with the tanh correction ([B, 4], [B])."""
             mean, log_std = self(x)
-            normal = torch.distributions.Normal(mean, log_std.exp())
-            x_t = normal.rsample()
-            y_t = torch.tanh(x_t)
-            log_prob = normal.log_prob(x_t) - torch.log(1 - y_t.pow(2) + 1e-6)
-            return y_t, log_prob.sum(1, keepdim=True), torch.tanh(mean)
+            eps = torch.randn_like(mean)
+            y = torch.tanh(mean + log_std.exp() * eps)
+            log_normal = -0.5 * eps.pow(2) - log_std - 0.5 * math.log(2 * math.pi)
+            return y, (log_normal - torch.log(1 - y.pow(2) + 1e-6)).sum(-1)
 
-    return SoftQNetwork, Actor
+        def mode(self, x):
+            return torch.tanh(self(x)[0])
+
+    return TwinQ, Actor
+
+
+class SAC:
+    """The agent and its update (CleanRL's training step, see the section comment)."""
+
+    def __init__(self, args: Args, device):
+        import torch
+
+        TwinQ, Actor = sac_networks()
+        self.args, self.device = args, device
+        self.actor = Actor().to(device)
+        self.qf = TwinQ().to(device)
+        self.qf_target = TwinQ().to(device)
+        self.qf_target.load_state_dict(self.qf.state_dict())
+        fused = dict(fused=True)  # one kernel per optimizer step (CPU and CUDA)
+        self.q_optimizer = torch.optim.Adam(self.qf.parameters(), lr=args.q_lr, **fused)
+        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=args.policy_lr, **fused)
+        self.target_entropy = -float(ACT_DIM)
+        self.log_alpha = torch.zeros(1, requires_grad=True, device=device)
+        self.a_optimizer = torch.optim.Adam([self.log_alpha], lr=args.q_lr, **fused)
+        self.alpha = self.log_alpha.exp().detach() if args.autotune else torch.tensor(args.alpha, device=device)
+        self.actor_params = list(self.actor.parameters())
+        self.actor_loss = torch.zeros((), device=device)
+
+    def td_target(self, rew, done, next_obs):
+        """y = r + gamma (1 - done) (min_i Q'_i(s', a') - alpha log pi(a'|s')), a' ~ pi(.|s')."""
+        import torch
+
+        with torch.no_grad():
+            next_a, next_logp = self.actor.sample(next_obs)
+            min_q_next = self.qf_target(next_obs, next_a).min(0).values - self.alpha * next_logp
+            return rew + (1 - done) * self.args.gamma * min_q_next
+
+    def update(self, obs, act, rew, done, next_obs, global_step: int) -> dict:
+        import torch
+
+        args = self.args
+        target_q = self.td_target(rew, done, next_obs)
+        q = self.qf(obs, act)  # [2, B]
+        qf_loss = (q - target_q).pow(2).mean(1).sum()  # = MSE(Q_1) + MSE(Q_2)
+        self.q_optimizer.zero_grad()
+        qf_loss.backward()
+        self.q_optimizer.step()
+
+        if global_step % args.policy_frequency == 0:  # delayed, then `policy_frequency` updates at once
+            for _ in range(args.policy_frequency):
+                pi, log_pi = self.actor.sample(obs)
+                self.actor_loss = (self.alpha * log_pi - self.qf(obs, pi).min(0).values).mean()
+                self.actor_optimizer.zero_grad()
+                self.actor_loss.backward(inputs=self.actor_params)  # critic weights get no gradient
+                self.actor_optimizer.step()
+                if args.autotune:
+                    with torch.no_grad():
+                        _, log_pi = self.actor.sample(obs)
+                    alpha_loss = (-self.log_alpha.exp() * (log_pi + self.target_entropy)).mean()
+                    self.a_optimizer.zero_grad()
+                    alpha_loss.backward()
+                    self.a_optimizer.step()
+                    self.alpha = self.log_alpha.exp().detach()
+        if global_step % args.target_network_frequency == 0:  # theta' <- tau theta + (1 - tau) theta'
+            with torch.no_grad():
+                torch._foreach_lerp_(list(self.qf_target.parameters()), list(self.qf.parameters()), args.tau)
+        return {"qf_loss": qf_loss, "qf_values": q[0], "actor_loss": self.actor_loss}
+
+    def act(self, obs):
+        import torch
+
+        with torch.no_grad():
+            return self.actor.sample(obs[None])[0][0].cpu().numpy()
+
+    def act_deterministic(self, obs):
+        import torch
+
+        with torch.no_grad():
+            return self.actor.mode(torch.as_tensor(obs, dtype=torch.float32, device=self.device)[None])[0].cpu().numpy()
+
+    def modules(self) -> dict:
+        return dict(actor=self.actor, qf=self.qf, qf_target=self.qf_target, q_optimizer=self.q_optimizer,
+                    actor_optimizer=self.actor_optimizer, a_optimizer=self.a_optimizer)
+
+    def state_dict(self) -> dict:
+        out = {k: m.state_dict() for k, m in self.modules().items()}
+        out["log_alpha"] = self.log_alpha.detach().cpu()
+        return out
+
+    def load_state_dict(self, state: dict) -> None:
+        import torch
+
+        for k, m in self.modules().items():
+            m.load_state_dict(state[k])
+        with torch.no_grad():
+            self.log_alpha.copy_(state["log_alpha"])
+        if self.args.autotune:
+            self.alpha = self.log_alpha.exp().detach()
+
+
+class Replay:
+    """The dataset's arrays as SAC's replay buffer: torch views of the same memory, no copy.
+
+    Transition k (episode e = k // 500, step s = k % 500) is observation row e*501 + s, action,
+    reward and terminal k, next observation row e*501 + s + 1 (each episode stores s_0..s_500).
+    Terminals only stop the bootstrap: a timeout at step 500 bootstraps, as in CleanRL.
+    """
+
+    def __init__(self, d: dict, device):
+        import torch
+
+        self.device = device
+        self.obs = torch.from_numpy(d["observations"]).view(-1, OBS_DIM)
+        self.act = torch.from_numpy(d["actions"]).view(-1, ACT_DIM)
+        self.rew = torch.from_numpy(d["rewards"]).view(-1)
+        self.term = torch.from_numpy(d["terminals"]).view(-1)
+
+    def observation(self, row: int):
+        return self.obs[row].to(self.device)
+
+    def batch(self, k):
+        """(obs, action, reward, done, next obs) of transitions `k` (a LongTensor), on the device."""
+        row = k + k // EPISODE_LEN
+        out = self.obs[row], self.act[k], self.rew[k], self.term[k].float(), self.obs[row + 1]
+        return tuple(x.to(self.device, non_blocking=True) for x in out)
+
+    def sample(self, n_seen: int, batch_size: int):
+        """A uniform batch of the first `n_seen` transitions (torch's RNG, checkpointed)."""
+        import torch
+
+        return self.batch(torch.randint(0, n_seen, (batch_size,)))
+
+
+class SACCheckpoint:
+    """Resume state of one task's SAC run under `<data-dir>/sac_checkpoints/`.
+
+    The data is written incrementally: every checkpoint appends one chunk file with the episodes
+    finished since the previous one (`<task>.chunk-<first>-<end>.npz`, a dataset file of its own),
+    then rewrites only the small agent file `<task>.pt` (networks, optimizers, RNG states, step).
+    So a 2M-step run writes its data once in all, not once per checkpoint. A kill between the two
+    writes leaves a chunk ahead of the agent; `restore` drops it and the run redoes those episodes
+    bit-exactly.
+    """
+
+    def __init__(self, data_dir: str, task: str):
+        self.dir, self.task = os.path.join(data_dir, "sac_checkpoints"), task
+        self.agent_path = os.path.join(self.dir, f"{task}.pt")
+
+    def chunks(self) -> list[tuple[int, int, str]]:
+        """(first episode, end episode, path) of every chunk, in order."""
+        if not os.path.isdir(self.dir):
+            return []
+        out = []
+        for name in os.listdir(self.dir):
+            if name.startswith(f"{self.task}.chunk-") and name.endswith(".npz"):
+                first, end = name[len(self.task) + 7: -4].split("-")
+                out.append((int(first), int(end), os.path.join(self.dir, name)))
+        return sorted(out)
+
+    def save(self, agent: SAC, d: dict, step: int, saved_episodes: int, rngs: dict, args: Args) -> int:
+        import torch
+
+        ep = step // EPISODE_LEN
+        if ep > saved_episodes:
+            path = os.path.join(self.dir, f"{self.task}.chunk-{saved_episodes:07d}-{ep:07d}.npz")
+            save_npz_atomic(path, {k: d[k][saved_episodes:ep] for k in SCHEMA},
+                            make_metadata(self.task, args, partial=True, first_episode=saved_episodes))
+        state = agent.state_dict()
+        state.update(global_step=step, sac_ckpt_version=SAC_CKPT_VERSION, format_version=FORMAT_VERSION,
+                     args=asdict(args), torch_rng=torch.get_rng_state(), **rngs)
+        atomic_write(self.agent_path, lambda f: torch.save(state, f))
+        return ep
+
+    def restore(self, agent: SAC, d: dict, args: Args) -> tuple[int, dict]:
+        """Load the agent and the data up to its step into `agent` and `d`; return (step, RNG states)."""
+        import torch
+
+        try:  # to the CPU: RNG states must stay CPU ByteTensors; load_state_dict moves the rest to the device
+            ck = torch.load(self.agent_path, map_location="cpu", weights_only=True)
+        except Exception as e:  # truncated or not a torch file
+            raise DatasetError(f"{self.agent_path}: unreadable SAC checkpoint ({type(e).__name__}: "
+                               f"{(str(e).splitlines() or ['empty or truncated file'])[0][:120]}); delete it to "
+                               f"start the task afresh") from None
+        if not isinstance(ck, dict) or ck.get("sac_ckpt_version") != SAC_CKPT_VERSION:
+            found = ck.get("sac_ckpt_version") if isinstance(ck, dict) else type(ck).__name__
+            raise DatasetError(f"{self.agent_path}: field 'sac_ckpt_version': expected {SAC_CKPT_VERSION}, found "
+                               f"{found} (made by another version of collect_sac.py); delete it to start afresh")
+        for key in ("total_timesteps", "benchmark_seed", "seed", "goals", "batch_size", "learning_starts"):
+            if ck["args"][key] != getattr(args, key):
+                raise DatasetError(f"{self.agent_path}: field 'args.{key}': expected {getattr(args, key)} (this "
+                                   f"run), found {ck['args'][key]}; resume with the same settings")
+        agent.load_state_dict(ck)
+        step = int(ck["global_step"])
+        done_ep, filled = step // EPISODE_LEN, 0
+        for first, end, path in self.chunks():
+            if first >= done_ep:  # written after the agent file: redone from the agent's step
+                os.remove(path)
+                continue
+            if first != filled or end > done_ep:
+                raise DatasetError(f"{path}: expected a chunk starting at episode {filled} and ending by "
+                                   f"{done_ep} (checkpoint step {step}); the checkpoint folder is inconsistent")
+            part = load_task_dataset(path)
+            for k in SCHEMA:
+                d[k][first:end] = part[k]
+            filled = end
+        if filled != done_ep:
+            raise DatasetError(f"{self.dir}: chunks hold {filled} episodes, expected {done_ep} for checkpoint "
+                               f"step {step}")
+        torch.set_rng_state(ck["torch_rng"])
+        return step, ck
+
+    def remove(self) -> None:
+        """The complete file supersedes the checkpoint."""
+        for *_, path in self.chunks():
+            os.remove(path)
+        if os.path.exists(self.agent_path):
+            os.remove(self.agent_path)
+        if os.path.isdir(self.dir) and not os.listdir(self.dir):
+            os.rmdir(self.dir)
 
 
 def collect_sac(task: str, args: Args, position: int = 0) -> tuple[dict, dict]:
     import torch
-    import torch.nn.functional as F
     from torch.utils.tensorboard import SummaryWriter
 
-    SoftQNetwork, Actor = sac_networks()
     seed = task_seed(args.seed, task)
     random.seed(seed)
     torch.manual_seed(seed)
     torch.backends.cudnn.deterministic = args.torch_deterministic
+    # Denormal floats (Adam's second moments of tiny gradients) are ~100x slower on x86 CPUs; flushing
+    # them to zero changes nothing measurable and gives ~1.13x here (README, "SAC speed").
+    torch.set_flush_denormal(True)
+    torch.set_float32_matmul_precision(args.matmul_precision)
     device = pick_device(args.cuda, f"[{task}] ")
     print(f"[{task}] SAC device: {device.type}")
-    rng = np.random.default_rng(seed)
+    rng = np.random.default_rng(seed)  # the warm-up's uniform actions
 
     n_ep = -(-args.total_timesteps // EPISODE_LEN)  # whole episodes
     total = n_ep * EPISODE_LEN
     env, goals = make_task_env(task, args.benchmark_seed)
     eval_env, _ = make_task_env(task, args.benchmark_seed)
-    goal_sampler = GoalSampler(env, goals, args.goals, seed)
-    eval_sampler = GoalSampler(eval_env, goals, args.goals, task_seed(args.seed, task, "sac-eval"))
+    samplers = {"env": GoalSampler(env, goals, args.goals, seed),
+                "eval_env": GoalSampler(eval_env, goals, args.goals, task_seed(args.seed, task, "sac-eval"))}
     d = empty_episodes(n_ep, len(env._last_rand_vec))
+    agent = SAC(args, device)
+    ckpt = SACCheckpoint(args.data_dir, task)
 
-    actor = Actor().to(device)
-    qf1, qf2, qf1_target, qf2_target = (SoftQNetwork().to(device) for _ in range(4))
-    qf1_target.load_state_dict(qf1.state_dict())
-    qf2_target.load_state_dict(qf2.state_dict())
-    q_optimizer = torch.optim.Adam(list(qf1.parameters()) + list(qf2.parameters()), lr=args.q_lr)
-    actor_optimizer = torch.optim.Adam(actor.parameters(), lr=args.policy_lr)
-    target_entropy = -float(ACT_DIM)
-    log_alpha = torch.zeros(1, requires_grad=True, device=device)
-    a_optimizer = torch.optim.Adam([log_alpha], lr=args.q_lr)
-    # alpha stays a device tensor: no host sync per actor update (`.item()` only when logged)
-    alpha = log_alpha.exp().detach() if args.autotune else torch.tensor(args.alpha, device=device)
-    modules = dict(actor=actor, qf1=qf1, qf2=qf2, qf1_target=qf1_target, qf2_target=qf2_target,
-                   q_optimizer=q_optimizer, actor_optimizer=actor_optimizer, a_optimizer=a_optimizer)
+    def rng_states() -> dict:
+        out = {"numpy_rng": json.dumps(rng.bit_generator.state)}
+        for key, smp in samplers.items():  # the envs' position streams
+            out[f"{key}_rng"], out[f"{key}_episode"] = json.dumps(smp.env.np_random.bit_generator.state), smp.episode
+        return out
 
-    ckpt_path = os.path.join(args.data_dir, "sac_checkpoints", f"{task}.pt")
-    part_path = os.path.join(args.data_dir, "sac_checkpoints", f"{task}.partial.npz")
     start = 0
-    if args.resume and not os.path.exists(ckpt_path):  # a job array's first start passes --resume too
-        print(f"[{task}] --resume: no checkpoint at {ckpt_path}; starting fresh")
-    if args.resume and os.path.exists(ckpt_path):
-        try:  # to the CPU: RNG states must stay CPU ByteTensors; load_state_dict moves the rest to `device`
-            ck = torch.load(ckpt_path, map_location="cpu", weights_only=True)
-        except Exception as e:  # truncated or not a torch file
-            raise DatasetError(f"{ckpt_path}: unreadable SAC checkpoint ({type(e).__name__}: "
-                               f"{(str(e).splitlines() or ['empty or truncated file'])[0][:120]}); delete it to start the task "
-                               f"afresh") from None
-        for k, m in modules.items():
-            m.load_state_dict(ck[k])
-        with torch.no_grad():
-            log_alpha.copy_(ck["log_alpha"])
-        alpha = log_alpha.exp().detach() if args.autotune else torch.tensor(args.alpha, device=device)
-        start = int(ck["global_step"])
-        for key in ("total_timesteps", "benchmark_seed", "seed"):
-            if ck["args"][key] != getattr(args, key):
-                raise DatasetError(f"{ckpt_path}: field 'args.{key}': expected {getattr(args, key)} (this run), "
-                                   f"found {ck['args'][key]}; resume with the same settings")
-        part = load_task_dataset(part_path)
-        done_ep = start // EPISODE_LEN
-        # the partial file is written before the agent: a kill in between leaves it ahead, never behind
-        if part["rewards"].shape[0] < done_ep:
-            raise DatasetError(f"{part_path}: key 'rewards': expected at least {done_ep} episodes for checkpoint "
-                               f"step {start}, found {part['rewards'].shape[0]}")
-        for k in SCHEMA:
-            d[k][:done_ep] = part[k][:done_ep]
-        rng.bit_generator.state = json.loads(ck["numpy_rng"])
-        for smp, key in ((goal_sampler, "env_rng"), (eval_sampler, "eval_env_rng")):  # the envs' position streams
-            smp.env.np_random.bit_generator.state = json.loads(ck[key])
-            smp.episode = int(ck[key + "_episode"])
-        torch.set_rng_state(ck["torch_rng"])
+    if args.resume and not os.path.exists(ckpt.agent_path):  # a job array's first start passes --resume too
+        print(f"[{task}] --resume: no checkpoint at {ckpt.agent_path}; starting fresh")
+    elif args.resume:
+        start, states = ckpt.restore(agent, d, args)
+        rng.bit_generator.state = json.loads(states["numpy_rng"])
+        for key, smp in samplers.items():
+            smp.env.np_random.bit_generator.state = json.loads(states[f"{key}_rng"])
+            smp.episode = int(states[f"{key}_episode"])
         print(f"[{task}] resumed at step {start}")
+    saved_episodes = start // EPISODE_LEN
 
-    run_name = f"{task}__{args.exp_name}__{args.seed}"
-    writer = SummaryWriter(os.path.join("runs", run_name))
-    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))
-    flat_obs = d["observations"].reshape(-1, OBS_DIM)  # view: episode e, step t -> row e*501+t
+    replay = Replay(d, device)
 
     def evaluate_policy() -> tuple[float, float]:
-        succ, rets = [], []
+        smp, succ, rets = samplers["eval_env"], [], []
         for _ in range(args.eval_episodes):
-            o, _ = eval_sampler.reset()
+            o, _ = smp.reset()
             s, ret = False, 0.0
             for _ in range(EPISODE_LEN):
-                with torch.no_grad():
-                    a = actor.get_action(torch.as_tensor(o, dtype=torch.float32, device=device)[None])[2]
-                o, r, _, _, info = eval_env.step(a[0].cpu().numpy())
+                o, r, _, _, info = eval_env.step(agent.act_deterministic(o))
                 s, ret = s or info["success"] > 0, ret + r
             succ.append(s)
             rets.append(ret)
         return float(np.mean(succ)), float(np.mean(rets))
 
-    def save_checkpoint(step: int) -> None:
-        ep = step // EPISODE_LEN
-        save_npz_atomic(part_path, {k: d[k][:ep] for k in SCHEMA},
-                        make_metadata(task, args, partial=True, global_step=step))
-        ck = {k: m.state_dict() for k, m in modules.items()}
-        ck.update(log_alpha=log_alpha.detach().cpu(), global_step=step, torch_rng=torch.get_rng_state(),
-                  numpy_rng=json.dumps(rng.bit_generator.state), format_version=FORMAT_VERSION, args=asdict(args))
-        for smp, key in ((goal_sampler, "env_rng"), (eval_sampler, "eval_env_rng")):
-            ck[key] = json.dumps(smp.env.np_random.bit_generator.state)
-            ck[key + "_episode"] = smp.episode
-        atomic_write(ckpt_path, lambda f: torch.save(ck, f))
-
-    t0, obs, actor_loss = time.time(), None, torch.zeros(())
+    writer = SummaryWriter(os.path.join("runs", f"{task}__{args.exp_name}__{args.seed}"))
+    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))
+    t0 = time.time()
     bar = progress(total=total, initial=start, desc=task, position=position, leave=False, mininterval=1.0)
+    t_learn = t0  # when the gradient updates start (for the steps/s with updates)
     for global_step in range(start, total):
         ep, t = divmod(global_step, EPISODE_LEN)
+        row = ep * (EPISODE_LEN + 1) + t
+        if global_step == args.learning_starts:
+            t_learn = time.time()
         if t == 0:
-            d["goal_index"][ep] = goal_sampler.goal_index()
-            obs, d["rand_vec"][ep] = goal_sampler.reset()
-            d["observations"][ep, 0] = obs
+            d["goal_index"][ep] = samplers["env"].goal_index()
+            d["observations"][ep, 0], d["rand_vec"][ep] = samplers["env"].reset()
         if global_step < args.learning_starts:
             action = rng.uniform(-1.0, 1.0, ACT_DIM).astype(np.float32)  # stored == executed
         else:
-            with torch.no_grad():
-                action = actor.get_action(torch.as_tensor(obs, dtype=torch.float32, device=device)[None])[0][0].cpu().numpy()
+            action = agent.act(replay.observation(row))
         obs, rew, term, trunc, info = env.step(action)
         d["observations"][ep, t + 1] = obs
         d["actions"][ep, t], d["rewards"][ep, t] = action, rew
         d["terminals"][ep, t], d["timeouts"][ep, t], d["success"][ep, t] = term, trunc, info["success"] > 0
 
         if global_step >= args.learning_starts:
-            # sample transitions seen so far; episode e step s -> obs row e*501+s, next row +1
-            k = rng.integers(0, global_step + 1, args.batch_size)
-            e, s = np.divmod(k, EPISODE_LEN)
-            row = e * (EPISODE_LEN + 1) + s
-            b_obs = torch.as_tensor(flat_obs[row], device=device)
-            b_next = torch.as_tensor(flat_obs[row + 1], device=device)
-            b_act = torch.as_tensor(d["actions"][e, s], device=device)
-            b_rew = torch.as_tensor(d["rewards"][e, s], device=device)
-            b_done = torch.as_tensor(d["terminals"][e, s], dtype=torch.float32, device=device)  # timeouts bootstrap
-            with torch.no_grad():
-                next_a, next_logp, _ = actor.get_action(b_next)
-                min_q_next = torch.min(qf1_target(b_next, next_a), qf2_target(b_next, next_a)) - alpha * next_logp
-                target_q = b_rew + (1 - b_done) * args.gamma * min_q_next.view(-1)
-            qf1_a, qf2_a = qf1(b_obs, b_act).view(-1), qf2(b_obs, b_act).view(-1)
-            qf_loss = F.mse_loss(qf1_a, target_q) + F.mse_loss(qf2_a, target_q)
-            q_optimizer.zero_grad()
-            qf_loss.backward()
-            q_optimizer.step()
-
-            if global_step % args.policy_frequency == 0:
-                for _ in range(args.policy_frequency):
-                    pi, log_pi, _ = actor.get_action(b_obs)
-                    actor_loss = (alpha * log_pi - torch.min(qf1(b_obs, pi), qf2(b_obs, pi))).mean()
-                    actor_optimizer.zero_grad()
-                    actor_loss.backward()
-                    actor_optimizer.step()
-                    if args.autotune:
-                        with torch.no_grad():
-                            _, log_pi, _ = actor.get_action(b_obs)
-                        alpha_loss = (-log_alpha.exp() * (log_pi + target_entropy)).mean()
-                        a_optimizer.zero_grad()
-                        alpha_loss.backward()
-                        a_optimizer.step()
-                        alpha = log_alpha.exp().detach()
-            if global_step % args.target_network_frequency == 0:
-                with torch.no_grad():
-                    for net, tgt in ((qf1, qf1_target), (qf2, qf2_target)):
-                        for p, tp in zip(net.parameters(), tgt.parameters()):
-                            tp.mul_(1 - args.tau).add_(args.tau * p)
+            losses = agent.update(*replay.sample(global_step + 1, args.batch_size), global_step)
             if global_step % 100 == 0:
-                writer.add_scalar("losses/qf_loss", qf_loss.item() / 2.0, global_step)
-                writer.add_scalar("losses/qf1_values", qf1_a.mean().item(), global_step)
-                writer.add_scalar("losses/actor_loss", actor_loss.item(), global_step)
-                writer.add_scalar("losses/alpha", float(alpha), global_step)
+                writer.add_scalar("losses/qf_loss", losses["qf_loss"].item() / 2.0, global_step)
+                writer.add_scalar("losses/qf1_values", losses["qf_values"].mean().item(), global_step)
+                writer.add_scalar("losses/actor_loss", losses["actor_loss"].item(), global_step)
+                writer.add_scalar("losses/alpha", agent.alpha.item(), global_step)
 
         step = global_step + 1
         if t == EPISODE_LEN - 1:
@@ -806,9 +975,10 @@ def collect_sac(task: str, args: Args, position: int = 0) -> tuple[dict, dict]:
             sr, ret = evaluate_policy()
             writer.add_scalar("charts/eval_success_rate", sr, step)
             writer.add_scalar("charts/eval_return", ret, step)
-            print(f"[{task}] step {step}: eval success {sr:.2f} return {ret:.0f} ({(step - start) / (time.time() - t0):.1f} steps/s)")
-        if step % EPISODE_LEN == 0 and (step % args.checkpoint_every == 0) and step < total:
-            save_checkpoint(step)
+            print(f"[{task}] step {step}: eval success {sr:.2f} return {ret:.0f} "
+                  f"({(step - start) / (time.time() - t0):.1f} steps/s)", flush=True)
+        if step % EPISODE_LEN == 0 and step % args.checkpoint_every == 0 and step < total:
+            saved_episodes = ckpt.save(agent, d, step, saved_episodes, rng_states(), args)
         if step % 100 == 0:
             bar.update(100)
         if args.stop_after is not None and step - start >= args.stop_after:
@@ -816,10 +986,13 @@ def collect_sac(task: str, args: Args, position: int = 0) -> tuple[dict, dict]:
             raise Interrupted(f"{task}: stopped after {step - start} steps (--stop-after); "
                               f"--resume continues from the last checkpoint")
     bar.close()
-    sps = (total - start) / max(time.time() - t0, 1e-9)
-    print(f"[{task}] SAC: {total - start} steps in {time.time() - t0:.0f}s = {sps:.1f} steps/s")
+    now = time.time()
+    sps = (total - start) / max(now - t0, 1e-9)
+    learn_sps = (total - max(start, args.learning_starts)) / max(now - t_learn, 1e-9)
+    print(f"[{task}] SAC: {total - start} steps in {now - t0:.0f}s = {sps:.1f} steps/s "
+          f"({learn_sps:.1f} steps/s with gradient updates)")
     writer.close()
-    return d, make_metadata(task, args, sac_steps_per_second=sps)
+    return d, make_metadata(task, args, sac_steps_per_second=sps, sac_update_steps_per_second=learn_sps)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -867,13 +1040,7 @@ def run_task(job: tuple[str, Args, int]) -> str:
     meta["collection_seconds"] = time.time() - t0
     save_npz_atomic(path, arrays, meta)
     if args.behavior == "sac":  # the complete file supersedes the resume checkpoint
-        ck_dir = os.path.join(args.data_dir, "sac_checkpoints")
-        for suffix in (".pt", ".partial.npz"):
-            p = os.path.join(ck_dir, task + suffix)
-            if os.path.exists(p):
-                os.remove(p)
-        if os.path.isdir(ck_dir) and not os.listdir(ck_dir):
-            os.rmdir(ck_dir)
+        SACCheckpoint(args.data_dir, task).remove()
     n = arrays["rewards"].size
     return f"{task}: {n} transitions in {time.time() - t0:.1f}s ({n / (time.time() - t0):.0f} steps/s)"
 
@@ -890,6 +1057,40 @@ def check_args(args: Args) -> None:
     require(0 < args.gamma <= 1, "--gamma", args.gamma, "a discount in (0, 1]")
     require(0 < args.tau <= 1, "--tau", args.tau, "a smoothing coefficient in (0, 1]")
     require(args.stop_after is None or args.stop_after >= 1, "--stop-after", args.stop_after, "a whole number >= 1")
+
+
+def plot_datasets(data: dict[str, dict], path: str) -> None:
+    """One panel per task: episode return (left axis) and success (right axis, a running mean over 10
+    episodes) against collection order, with the Sub-Optimal | Near-Optimal boundary (the first half
+    of the episodes is Sub-Optimal). Written atomically as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cols = min(5, len(data))
+    rows = -(-len(data) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 2.4 * rows), squeeze=False, sharey=True)
+    for ax, (task, d) in zip(axes.flat, data.items()):
+        ret, succ = d["rewards"].sum(1), d["success"].any(1).astype(float)
+        n = len(ret)
+        ax.plot(np.arange(n), ret, lw=0.8, color="tab:blue")
+        ax.set_ylim(0, EPISODE_LEN * 10)
+        ax.axvline(max(1, n // 2) - 0.5, color="k", ls="--", lw=0.8)
+        ax.set_title(f"{task} (success {succ[-max(1, n // 10):].mean():.2f} at the end)", fontsize=8)
+        ax2 = ax.twinx()
+        w = min(10, n)
+        ax2.plot(np.arange(w - 1, n), np.convolve(succ, np.ones(w) / w, mode="valid"), color="tab:orange", lw=1)
+        ax2.set_ylim(-0.02, 1.02)
+        ax2.tick_params(labelsize=6)
+        ax.tick_params(labelsize=6)
+    for ax in list(axes.flat)[len(data):]:
+        ax.axis("off")
+    fig.supxlabel("episode (collection order); dashed: end of Sub-Optimal", fontsize=8)
+    fig.supylabel("return (blue); success, running mean of 10 (orange)", fontsize=8)
+    fig.tight_layout()
+    atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=110))
+    plt.close(fig)
 
 
 def main(args: Args) -> None:
@@ -913,18 +1114,31 @@ def main(args: Args) -> None:
     if todo:
         print(f"collected {len(todo)} task(s) in {time.time() - t0:.1f}s")
 
-    # Summary of the data under each quality split (loaded back through the validating loader)
+    summarize(load_datasets(args.data_dir, tasks), args.data_dir)
+
+
+def summarize(data: dict[str, dict], data_dir: str) -> None:
+    """The data picture (`<data-dir>/data_overview.png`) and two Markdown tables: each quality split,
+    and the first vs the last 20 episodes of collection (how far the behaviour policy got)."""
+    plot_path = os.path.join(data_dir, "data_overview.png")
+    plot_datasets(data, plot_path)
+    print(f"wrote {plot_path}")
     print("\n| task | split | episodes | transitions | mean return | success rate |\n|---|---|---|---|---|---|")
     for quality in ("near-optimal", "sub-optimal"):
-        data = load_datasets(args.data_dir, tasks, quality)
-        rows = {t: dataset_summary(d) for t, d in data.items()}
+        rows = {t: dataset_summary(quality_split(d, quality)) for t, d in data.items()}
         for t, r in rows.items():
-            print(f"| {t} | {quality} | {r['episodes']} | {r['transitions']} | {r['mean_return']:.1f} | {r['success_rate']:.3f} |")
+            print(f"| {t} | {quality} | {r['episodes']} | {r['transitions']} | {r['mean_return']:.1f} "
+                  f"| {r['success_rate']:.3f} |")
         print(f"| **mean** | {quality} | {sum(r['episodes'] for r in rows.values())} | "
               f"{sum(r['transitions'] for r in rows.values())} | "
               f"{np.mean([r['mean_return'] for r in rows.values()]):.1f} | "
               f"{np.mean([r['success_rate'] for r in rows.values()]):.3f} |")
-
+    print("\n| task | return, first 20 episodes | success, first 20 | return, last 20 | success, last 20 |"
+          "\n|---|---|---|---|---|")
+    for t, d in data.items():
+        ret, succ = d["rewards"].sum(1), d["success"].any(1)
+        print(f"| {t} | {ret[:20].mean():.0f} | {succ[:20].mean():.2f} | {ret[-20:].mean():.0f} "
+              f"| {succ[-20:].mean():.2f} |")
 
 if __name__ == "__main__":
     import tyro

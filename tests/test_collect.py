@@ -26,12 +26,13 @@ SCRIPTED_TASKS = ["reach-v3", "push-v3"]
 SCRIPTED_ARGS = ["--behavior", "scripted", "--tasks", "reach-v3,push", "--episodes-per-task", "3",
                  "--random-episodes", "1"]  # noise std per episode: uniform random, 1.0, 0.0
 
-# SAC settings under which gradient updates happen (steps 300..999), an evaluation and a
-# checkpoint happen at step 500, and a run stopped after 700 steps resumes from that checkpoint.
+# SAC settings under which gradient updates happen (steps 300..1499), evaluations happen at steps
+# 750 and 1500, checkpoints at 500 and 1000 (two data chunks), and a run stopped after 1200 steps
+# resumes from the second checkpoint.
 SAC_LEARNING_STARTS = 300
-SAC_ARGS = ["--tasks", "reach", "--total-timesteps", "1000", "--learning-starts", str(SAC_LEARNING_STARTS),
-            "--eval-every", "500", "--eval-episodes", "1", "--checkpoint-every", "500"]
-SAC_STOP_AFTER = 700
+SAC_ARGS = ["--tasks", "reach", "--total-timesteps", "1500", "--learning-starts", str(SAC_LEARNING_STARTS),
+            "--eval-every", "750", "--eval-episodes", "1", "--checkpoint-every", "500"]
+SAC_STOP_AFTER = 1200
 
 
 # ----------------------------------------------------------------------------------------------
@@ -169,7 +170,7 @@ def sac(tmp_path_factory) -> SimpleNamespace:
 # ----------------------------------------------------------------------------------------------
 def test_scripted_files_valid(scripted):
     datasets = cs.load_datasets(str(scripted.data), SCRIPTED_TASKS)
-    assert sorted(os.listdir(scripted.data)) == sorted(f"{t}.npz" for t in SCRIPTED_TASKS)  # no .tmp left
+    assert sorted(os.listdir(scripted.data)) == sorted([*(f"{t}.npz" for t in SCRIPTED_TASKS), "data_overview.png"])
     for task, d in datasets.items():
         assert_episode_structure(d, 3)
         np.testing.assert_array_equal(d["goal_index"], [-1, -1, -1])  # random-goal setting: no fixed goal
@@ -200,6 +201,19 @@ def test_scripted_files_valid(scripted):
     for task in SCRIPTED_TASKS:
         assert f"| {task} | near-optimal | 3 | 1500 |" in out
         assert f"| {task} | sub-optimal | 1 | 500 |" in out
+        d = datasets[task]  # first vs last 20 episodes (here all 3): return and success
+        ret, succ = d["rewards"].sum(1).mean(), d["success"].any(1).mean()
+        assert f"| {task} | {ret:.0f} | {succ:.2f} | {ret:.0f} | {succ:.2f} |" in out
+
+
+def test_scripted_writes_the_data_picture(scripted):
+    import matplotlib.image
+
+    png = scripted.data / "data_overview.png"
+    assert f"wrote {png}" in scripted.proc.stdout
+    img = matplotlib.image.imread(png)
+    assert img.shape[0] > 150 and img.shape[1] > 300  # two panels side by side
+    assert img[..., :3].std() > 0.05  # not a blank canvas
 
 
 @pytest.mark.parametrize("task", SCRIPTED_TASKS)
@@ -215,15 +229,14 @@ def test_sac_run_trains_and_logs(sac):
     full = sac.full
     assert full.proc.returncode == 0, describe(full.proc)
     d = cs.load_task_dataset(str(full.path))
-    assert_episode_structure(d, 2)
+    assert_episode_structure(d, 3)
     meta = d["metadata"]
     assert meta["behavior"] == "sac" and meta["task"] == "reach-v3"
-    assert meta["args"]["total_timesteps"] == 1000 and meta["args"]["learning_starts"] == SAC_LEARNING_STARTS
+    assert meta["args"]["total_timesteps"] == 1500 and meta["args"]["learning_starts"] == SAC_LEARNING_STARTS
     # the complete file supersedes the resume checkpoint
-    ck = full.data / "sac_checkpoints"
-    assert not (ck / "reach-v3.pt").exists() and not (ck / "reach-v3.partial.npz").exists()
-    assert "step 1000: eval success" in full.proc.stdout
-    assert "| reach-v3 | near-optimal | 2 | 1000 |" in full.proc.stdout
+    assert not (full.data / "sac_checkpoints").exists()
+    assert "step 1500: eval success" in full.proc.stdout
+    assert "| reach-v3 | near-optimal | 3 | 1500 |" in full.proc.stdout
 
     run_dirs = sorted((full.cwd / "runs").iterdir())
     assert [p.name for p in run_dirs] == ["reach-v3__collect_sac__1"]
@@ -234,7 +247,7 @@ def test_sac_run_trains_and_logs(sac):
     assert all(np.isfinite(e.value) for e in scalars(run_dirs[0], "losses/actor_loss"))
     alpha = [e.value for e in scalars(run_dirs[0], "losses/alpha")]
     assert alpha and all(a != 1.0 for a in alpha), f"entropy temperature never tuned: {alpha}"  # exp(0) = 1
-    assert sorted(e.step for e in scalars(run_dirs[0], "charts/eval_success_rate")) == [500, 1000]
+    assert sorted(e.step for e in scalars(run_dirs[0], "charts/eval_success_rate")) == [750, 1500]
 
 
 def test_sac_actions_replay(sac):
@@ -253,15 +266,22 @@ def test_sac_stop_and_resume_is_bit_exact(sac):
     assert f"stopped after {SAC_STOP_AFTER} steps" in line and "--resume" in line
     assert not part.path.exists()  # no complete file from a stopped run
     ck = part.data / "sac_checkpoints"
-    assert (ck / "reach-v3.pt").exists()
-    partial = cs.load_task_dataset(str(ck / "reach-v3.partial.npz"))
-    assert partial["rewards"].shape[0] == 1 and partial["metadata"]["global_step"] == 500
+    # incremental checkpoints: each chunk holds only the episodes finished since the previous one
+    assert sorted(p.name for p in ck.iterdir()) == ["reach-v3.chunk-0000000-0000001.npz",
+                                                   "reach-v3.chunk-0000001-0000002.npz", "reach-v3.pt"]
+    whole = cs.load_task_dataset(str(full.path))
+    for i, name in enumerate(["reach-v3.chunk-0000000-0000001.npz", "reach-v3.chunk-0000001-0000002.npz"]):
+        chunk = cs.load_task_dataset(str(ck / name))
+        assert chunk["rewards"].shape[0] == 1 and chunk["metadata"]["first_episode"] == i
+        np.testing.assert_array_equal(chunk["observations"][0], whole["observations"][i])
+    # a kill between the chunk and the agent file leaves a chunk ahead of the agent: it is redone
+    shutil.copy(ck / "reach-v3.chunk-0000001-0000002.npz", ck / "reach-v3.chunk-0000002-0000003.npz")
 
     resumed = run_collect([*SAC_ARGS, "--resume", "--data-dir", part.data], cwd=part.cwd)
-    assert "resumed at step 500" in resumed.stdout
+    assert "resumed at step 1000" in resumed.stdout
     cs.load_task_dataset(str(part.path))
     assert_same_arrays(full.path, part.path)
-    assert not (ck / "reach-v3.pt").exists() and not (ck / "reach-v3.partial.npz").exists()
+    assert not ck.exists()
 
 
 # ----------------------------------------------------------------------------------------------
@@ -393,7 +413,7 @@ def test_rerun_skips_complete_files_and_overwrite_recollects(scripted, tmp_path)
     assert reach.stat().st_mtime_ns != reach_mtime
     assert cs.read_metadata(str(reach))["args"]["overwrite"] is True
     assert_same_arrays(scripted.paths["reach-v3"], reach)
-    assert sorted(os.listdir(data)) == ["push-v3.npz", "reach-v3.npz"]
+    assert sorted(os.listdir(data)) == ["data_overview.png", "push-v3.npz", "reach-v3.npz"]
 
 
 # ----------------------------------------------------------------------------------------------
