@@ -4,6 +4,9 @@ standard error, not a copied number."""
 
 from __future__ import annotations
 
+import json
+
+import numpy as np
 import pytest
 import torch
 
@@ -75,3 +78,36 @@ def test_policy_beats_the_majority_label(learned, dataset):
     gain, margin = significantly_below(majority, correct)
     print(f"skill accuracy {correct.mean():.3f}, majority share {majority.mean():.3f}, 3 s.e. {margin:.3f}")
     assert gain > margin, f"skill accuracy {correct.mean():.3f} vs majority label share {majority.mean():.3f}"
+
+
+def random_agent_returns(task: str, rand_vecs: list, seed: int = 0) -> torch.Tensor:
+    """Returns of uniform random actions, one full episode on each of the given positions."""
+    env, goals = cs.make_task_env(task, 0)
+    rng = np.random.default_rng(seed)
+    out = []
+    for rv in rand_vecs:
+        cs.replay_reset(env, goals, np.array(rv))
+        out.append(sum(env.step(rng.uniform(-1, 1, cs.ACT_DIM).astype(np.float32))[1] for _ in range(cs.EPISODE_LEN)))
+    return torch.tensor(out)
+
+
+@pytest.mark.parametrize("kind", ["go-skill", "prompt-dt", "bc"])
+def test_trained_agent_beats_a_random_agent_on_reach(kind, learned, dataset, tmp_path):
+    """The deployed agent's reach-v3 return vs uniform random actions on the same 10 evaluation positions
+    (read back from results.json): a policy that ignores its input, or a deployment that scrambles it,
+    scores like the random agent."""
+    if kind == "go-skill":
+        ckpts = ["--skill-checkpoint", learned / "skills.pt", "--policy-checkpoint", learned / "policy.pt"]
+    else:  # a flat baseline trained as long as GO-Skill's policy, on the same data
+        run_stage("train_policy", [*LEARN_POLICY_ARGS, "--policy", kind, "--data-dir", dataset, "--output-dir", tmp_path / "ck"],
+                  tmp_path)
+        ckpts = ["--policy-checkpoint", tmp_path / "ck" / "policy.pt"]
+    run_stage("evaluate", [*ckpts, "--tasks", "reach-v3", "--episodes-per-task", "10", "--no-cuda",
+                           "--output-dir", tmp_path / "ev"], tmp_path)
+    res = json.loads((tmp_path / "ev" / "results.json").read_text())["tasks"]["reach-v3"]
+    trained = torch.tensor(res["returns"])
+    random = random_agent_returns("reach-v3", res["rand_vec"])
+    gain, margin = significantly_below(random, trained)
+    print(f"{kind}: reach-v3 return {trained.mean():.0f} vs random {random.mean():.0f}, 3 s.e. {margin:.0f}")
+    assert gain > margin, f"{kind}: return {trained.mean():.0f} vs random agent {random.mean():.0f} on the same " \
+                          f"positions (gain {gain:.0f}, 3 s.e. {margin:.0f})"

@@ -318,15 +318,7 @@ def test_integration_four_stages(dataset, skills_a, policies, evaluation):
     no_tmp_files(evaluation.out)
 
 
-def test_policy_loss_goes_down(policies):
-    pol = policies("go-skill")
-    vals = [v for _, v in tb_scalars(pol.cwd, "losses/policy_loss")]
-    assert len(vals) >= 15
-    first, last = np.mean(vals[:4]), np.mean(vals[-4:])
-    assert last < 0.85 * first, f"policy loss did not go down: first {vals[:4]}, last {vals[-4:]}"
-    assert "iteration 150: loss" in pol.stdout
-
-
+# (whether the policy learns, against the majority label and a random agent: tests/test_learning.py)
 def test_scripted_expert_scores_in_the_evaluation_loop():
     tasks = ["reach-v3", "drawer-close-v3", "button-press-topdown-v3"]
 

@@ -369,21 +369,15 @@ def test_uniform_resampling_balances_imbalanced_classes():
 # ----------------------------------------------------------------------------------------------
 # 5. the end-to-end run: training curves, checkpoints, labels and the skill distribution
 # ----------------------------------------------------------------------------------------------
-def test_extraction_action_loss_goes_down(skills_a):
-    vals = [v for _, v in tb_scalars(skills_a.cwd, "losses/action_mse")]
-    assert len(vals) >= 10
-    first, last = np.mean(vals[:3]), np.mean(vals[-3:])
-    assert last < 0.75 * first, f"action MSE did not go down: first {vals[:3]}, last {vals[-3:]}"
-
-
-def test_extraction_uses_more_than_one_code(skills_a):
-    codes = tb_scalars(skills_a.cwd, "charts/codes_in_use")
-    after_kmeans = [v for s, v in codes if s >= 20]
-    assert after_kmeans and min(after_kmeans) > 1, codes
+# (whether the decoder learns to use its skill, against shuffled codes: tests/test_learning.py)
+def test_skill_stats_count_the_codes_in_use(skills_a):
+    """skill_stats.json: codes_in_use is the number of codes that label at least one window, and the
+    per-skill MSE tables cover exactly those codes."""
     stats = json.loads((skills_a.out / "skill_stats.json").read_text())
-    assert stats["codes_in_use"] > 1
-    assert set(stats["mse_per_skill_after_extraction"]) == set(stats["windows_per_code"])
-    assert set(stats["mse_per_skill_after_enhancement"]) == set(stats["windows_per_code"])
+    used = {k for k, n in stats["windows_per_code"].items() if n > 0}
+    assert stats["codes_in_use"] == len(used) > 1
+    assert set(stats["mse_per_skill_after_extraction"]) == used
+    assert set(stats["mse_per_skill_after_enhancement"]) == used
 
 
 @pytest.mark.parametrize("name,step,stage", [("skills_extract.pt", 60, "extract"), ("skills.pt", 100, "enhance")])
