@@ -38,7 +38,7 @@ import zipfile
 import zlib
 from dataclasses import asdict, dataclass
 from importlib import metadata as importlib_metadata
-from typing import Literal, Optional
+from typing import Literal
 
 import numpy as np
 
@@ -52,25 +52,103 @@ ACT_DIM = 4
 N_GOALS = 50  # every MetaWorld task has 50 pre-sampled goals
 
 # Paper appendix A, Table "Detailed task set" (v2 names -> v3 names); MT10 is MetaWorld's own.
-MT10 = ["reach", "push", "pick-place", "door-open", "drawer-open", "drawer-close",
-        "button-press-topdown", "peg-insert-side", "window-open", "window-close"]
-MT30 = ["basketball", "bin-picking", "button-press-topdown", "button-press", "button-press-wall",
-        "coffee-button", "coffee-pull", "coffee-push", "dial-turn", "disassemble", "door-close",
-        "door-lock", "door-open", "door-unlock", "drawer-close", "drawer-open", "faucet-close",
-        "faucet-open", "hand-insert", "handle-press-side", "handle-press", "handle-pull-side",
-        "handle-pull", "lever-pull", "peg-insert-side", "pick-out-of-hole", "pick-place-wall",
-        "push-back", "push", "reach"]
+MT10 = [
+    "reach",
+    "push",
+    "pick-place",
+    "door-open",
+    "drawer-open",
+    "drawer-close",
+    "button-press-topdown",
+    "peg-insert-side",
+    "window-open",
+    "window-close",
+]
+MT30 = [
+    "basketball",
+    "bin-picking",
+    "button-press-topdown",
+    "button-press",
+    "button-press-wall",
+    "coffee-button",
+    "coffee-pull",
+    "coffee-push",
+    "dial-turn",
+    "disassemble",
+    "door-close",
+    "door-lock",
+    "door-open",
+    "door-unlock",
+    "drawer-close",
+    "drawer-open",
+    "faucet-close",
+    "faucet-open",
+    "hand-insert",
+    "handle-press-side",
+    "handle-press",
+    "handle-pull-side",
+    "handle-pull",
+    "lever-pull",
+    "peg-insert-side",
+    "pick-out-of-hole",
+    "pick-place-wall",
+    "push-back",
+    "push",
+    "reach",
+]
 ML45_TEST = ["bin-picking", "box-close", "door-lock", "door-unlock", "hand-insert"]
-MT50 = ["assembly", "basketball", "bin-picking", "box-close", "button-press-topdown",
-        "button-press-topdown-wall", "button-press", "button-press-wall", "coffee-button",
-        "coffee-pull", "coffee-push", "dial-turn", "disassemble", "door-close", "door-lock",
-        "door-open", "door-unlock", "hand-insert", "drawer-close", "drawer-open", "faucet-open",
-        "faucet-close", "hammer", "handle-press-side", "handle-press", "handle-pull-side",
-        "handle-pull", "lever-pull", "pick-place-wall", "pick-out-of-hole", "pick-place",
-        "plate-slide", "plate-slide-side", "plate-slide-back", "plate-slide-back-side",
-        "peg-insert-side", "peg-unplug-side", "soccer", "stick-push", "stick-pull", "push",
-        "push-wall", "push-back", "reach", "reach-wall", "shelf-place", "sweep-into", "sweep",
-        "window-open", "window-close"]
+MT50 = [
+    "assembly",
+    "basketball",
+    "bin-picking",
+    "box-close",
+    "button-press-topdown",
+    "button-press-topdown-wall",
+    "button-press",
+    "button-press-wall",
+    "coffee-button",
+    "coffee-pull",
+    "coffee-push",
+    "dial-turn",
+    "disassemble",
+    "door-close",
+    "door-lock",
+    "door-open",
+    "door-unlock",
+    "hand-insert",
+    "drawer-close",
+    "drawer-open",
+    "faucet-open",
+    "faucet-close",
+    "hammer",
+    "handle-press-side",
+    "handle-press",
+    "handle-pull-side",
+    "handle-pull",
+    "lever-pull",
+    "pick-place-wall",
+    "pick-out-of-hole",
+    "pick-place",
+    "plate-slide",
+    "plate-slide-side",
+    "plate-slide-back",
+    "plate-slide-back-side",
+    "peg-insert-side",
+    "peg-unplug-side",
+    "soccer",
+    "stick-push",
+    "stick-pull",
+    "push",
+    "push-wall",
+    "push-back",
+    "reach",
+    "reach-wall",
+    "shelf-place",
+    "sweep-into",
+    "sweep",
+    "window-open",
+    "window-close",
+]
 TASK_SETS = {
     "mt10": MT10,
     "mt30": MT30,
@@ -153,7 +231,7 @@ class Args:
     """sac: episodes per evaluation (goals in turn)"""
     checkpoint_every: int = 50_000
     """sac: write the agent and the data collected so far every this many steps"""
-    stop_after: Optional[int] = None
+    stop_after: int | None = None
     """sac: leave after this many steps of this invocation, as a time-limited cluster job would be
     killed (the last periodic checkpoint survives; `--resume` continues from it)"""
     resume: bool = False
@@ -173,7 +251,8 @@ def resolve_tasks(spec: str) -> list[str]:
     if unknown or not names:
         raise GoSkillError(
             f"--tasks: unknown task {', '.join(unknown) or repr(spec)}; valid: named sets "
-            f"{', '.join(TASK_SETS)} or task names {', '.join(TASK_SETS['mt50'])}")
+            f"{', '.join(TASK_SETS)} or task names {', '.join(TASK_SETS['mt50'])}"
+        )
     return list(dict.fromkeys(names))
 
 
@@ -258,7 +337,7 @@ class GoSkillError(Exception):
     """Bad input to a stage (file, flag or checkpoint). The message is one line; stages exit with it."""
 
 
-def progress(iterable=None, total: Optional[int] = None, desc: str = "", enabled: bool = True, **tqdm_kwargs):
+def progress(iterable=None, total: int | None = None, desc: str = "", enabled: bool = True, **tqdm_kwargs):
     """A tqdm bar on a terminal; otherwise (nohup, cluster logs) a plain line every ~30 s with the
     step, the last postfix (loss ...), iterations per second and the ETA. Same interface: iterate,
     `update(n)`, `set_postfix(...)`, `close()`."""
@@ -387,8 +466,9 @@ def atomic_write(path: str, write) -> None:
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except OSError as e:
-        raise GoSkillError(f"{path}: could not write ({e.strerror or type(e).__name__}); "
-                           f"the previous file, if any, is unchanged") from None
+        raise GoSkillError(
+            f"{path}: could not write ({e.strerror or type(e).__name__}); the previous file, if any, is unchanged"
+        ) from None
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)
@@ -413,8 +493,10 @@ def _open_npz(path: str):
     try:
         data = np.load(path, allow_pickle=False)
         if not isinstance(data, np.lib.npyio.NpzFile):  # a plain .npy saved under the .npz name
-            raise DatasetError(f"{path}: not an .npz archive (found a single {type(data).__name__}); "
-                               f"expected a GO-Skill dataset file from collect_sac.py")
+            raise DatasetError(
+                f"{path}: not an .npz archive (found a single {type(data).__name__}); "
+                f"expected a GO-Skill dataset file from collect_sac.py"
+            )
         keys = set(data.files)
         if "metadata" not in keys:
             raise DatasetError(f"{path}: key 'metadata': missing (not a GO-Skill dataset file?)")
@@ -428,8 +510,11 @@ def _open_npz(path: str):
     if not isinstance(meta, dict) or meta.get("format_version") != FORMAT_VERSION:
         found = meta.get("format_version") if isinstance(meta, dict) else type(meta).__name__
         data.close()
-        hint = " (an old-format file: re-collect it with collect_sac.py --overwrite)" if isinstance(found, int) and \
-            found < FORMAT_VERSION else ""
+        hint = (
+            " (an old-format file: re-collect it with collect_sac.py --overwrite)"
+            if isinstance(found, int) and found < FORMAT_VERSION
+            else ""
+        )
         raise DatasetError(f"{path}: key 'metadata.format_version': expected {FORMAT_VERSION}, found {found}{hint}")
     return data, meta
 
@@ -474,29 +559,36 @@ def _validated_arrays(path: str, data) -> dict:
         if arr.dtype != dtype:
             raise DatasetError(f"{path}: key '{key}': expected dtype {np.dtype(dtype).name}, found {arr.dtype}")
         n = arr.shape[0] if (n is None and arr.ndim) else n
-        want = tuple(n if s == "N" else (arr.shape[1] if s == "D" and arr.ndim == 2 and arr.shape[1] else s)
-                     for s in shape)
+        want = tuple(
+            n if s == "N" else (arr.shape[1] if s == "D" and arr.ndim == 2 and arr.shape[1] else s) for s in shape
+        )
         if arr.shape != want:
             raise DatasetError(f"{path}: key '{key}': expected shape {want}, found {arr.shape}")
         if arr.dtype.kind == "f" and not np.isfinite(arr).all():
             raise DatasetError(f"{path}: key '{key}': expected finite values, found NaN or inf")
         if arr.dtype == np.float32 and arr.size and np.abs(arr).max() > 1e18:  # its square would overflow float32
-            raise DatasetError(f"{path}: key '{key}': expected |values| <= 1e18 (their squares overflow float32), "
-                               f"found {np.abs(arr).max():.3g}")
+            raise DatasetError(
+                f"{path}: key '{key}': expected |values| <= 1e18 (their squares overflow float32), "
+                f"found {np.abs(arr).max():.3g}"
+            )
         out[key] = arr
     if n == 0:
         raise DatasetError(f"{path}: key 'observations': expected at least one episode, found 0")
     if np.abs(out["actions"]).max() > 1.0:
-        raise DatasetError(f"{path}: key 'actions': expected values in [-1, 1], found max |a| = "
-                           f"{np.abs(out['actions']).max():.3f}")
+        raise DatasetError(
+            f"{path}: key 'actions': expected values in [-1, 1], found max |a| = {np.abs(out['actions']).max():.3f}"
+        )
     if out["goal_index"].min() < -1 or out["goal_index"].max() >= N_GOALS:
-        raise DatasetError(f"{path}: key 'goal_index': expected values in [-1, {N_GOALS}) (-1: random goal), found "
-                           f"[{out['goal_index'].min()}, {out['goal_index'].max()}]")
+        raise DatasetError(
+            f"{path}: key 'goal_index': expected values in [-1, {N_GOALS}) (-1: random goal), found "
+            f"[{out['goal_index'].min()}, {out['goal_index'].max()}]"
+        )
     return out
 
 
-def load_datasets(data_dir: str, tasks: list[str], quality: str = "near-optimal",
-                  benchmark_seed: Optional[int] = None) -> dict[str, dict]:
+def load_datasets(
+    data_dir: str, tasks: list[str], quality: str = "near-optimal", benchmark_seed: int | None = None
+) -> dict[str, dict]:
     """Load `<data_dir>/<task>.npz` for every task (validated, see `load_task_dataset`).
 
     All files must share one benchmark seed (the goals), or `benchmark_seed` if given.
@@ -511,8 +603,9 @@ def load_datasets(data_dir: str, tasks: list[str], quality: str = "near-optimal"
         if benchmark_seed is None:
             benchmark_seed = seed
         elif seed != benchmark_seed:
-            raise DatasetError(f"{path}: key 'metadata.benchmark_seed': expected {benchmark_seed} "
-                               f"(as the other files), found {seed}")
+            raise DatasetError(
+                f"{path}: key 'metadata.benchmark_seed': expected {benchmark_seed} (as the other files), found {seed}"
+            )
         out[task] = d
     return out
 
@@ -520,9 +613,13 @@ def load_datasets(data_dir: str, tasks: list[str], quality: str = "near-optimal"
 def data_fingerprint(data: dict[str, dict], quality: str) -> dict:
     """What a checkpoint was trained on: per task the episode count and the reward sum (any change of the
     data, the split or the task list changes it), so a resume on other data stops with one line."""
-    return {"data_quality": quality,
-            **{t: [int(d["rewards"].shape[0]), round(float(d["rewards"].sum(dtype=np.float64)), 3)]
-               for t, d in data.items()}}
+    return {
+        "data_quality": quality,
+        **{
+            t: [int(d["rewards"].shape[0]), round(float(d["rewards"].sum(dtype=np.float64)), 3)]
+            for t, d in data.items()
+        },
+    }
 
 
 def dataset_summary(d: dict) -> dict:
@@ -536,8 +633,17 @@ def dataset_summary(d: dict) -> dict:
 
 
 def make_metadata(task: str, args: Args, **extra) -> dict:
-    return {"format_version": FORMAT_VERSION, "task": task, "benchmark_seed": args.benchmark_seed,
-            "behavior": args.behavior, "goals": args.goals, "env_seed": task_seed(args.seed, task), "args": asdict(args), "packages": package_versions(), **extra}
+    return {
+        "format_version": FORMAT_VERSION,
+        "task": task,
+        "benchmark_seed": args.benchmark_seed,
+        "behavior": args.behavior,
+        "goals": args.goals,
+        "env_seed": task_seed(args.seed, task),
+        "args": asdict(args),
+        "packages": package_versions(),
+        **extra,
+    }
 
 
 # ----------------------------------------------------------------------------------------------
@@ -620,7 +726,7 @@ def sac_networks():
             sizes = [OBS_DIM + ACT_DIM, hidden, hidden, 1]
             self.weights, self.biases = nn.ParameterList(), nn.ParameterList()
             for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
-                bound = fan_in ** -0.5  # nn.Linear's default: U(-1/sqrt(fan_in), 1/sqrt(fan_in))
+                bound = fan_in**-0.5  # nn.Linear's default: U(-1/sqrt(fan_in), 1/sqrt(fan_in))
                 self.weights.append(nn.Parameter(torch.empty(n, fan_in, fan_out).uniform_(-bound, bound)))
                 self.biases.append(nn.Parameter(torch.empty(n, 1, fan_out).uniform_(-bound, bound)))
 
@@ -736,8 +842,14 @@ class SAC:
             return self.actor.mode(torch.as_tensor(obs, dtype=torch.float32, device=self.device)[None])[0].cpu().numpy()
 
     def modules(self) -> dict:
-        return dict(actor=self.actor, qf=self.qf, qf_target=self.qf_target, q_optimizer=self.q_optimizer,
-                    actor_optimizer=self.actor_optimizer, a_optimizer=self.a_optimizer)
+        return dict(
+            actor=self.actor,
+            qf=self.qf,
+            qf_target=self.qf_target,
+            q_optimizer=self.q_optimizer,
+            actor_optimizer=self.actor_optimizer,
+            a_optimizer=self.a_optimizer,
+        )
 
     def state_dict(self) -> dict:
         out = {k: m.state_dict() for k, m in self.modules().items()}
@@ -810,7 +922,7 @@ class SACCheckpoint:
         out = []
         for name in os.listdir(self.dir):
             if name.startswith(f"{self.task}.chunk-") and name.endswith(".npz"):
-                first, end = name[len(self.task) + 7: -4].split("-")
+                first, end = name[len(self.task) + 7 : -4].split("-")
                 out.append((int(first), int(end), os.path.join(self.dir, name)))
         return sorted(out)
 
@@ -820,11 +932,20 @@ class SACCheckpoint:
         ep = step // EPISODE_LEN
         if ep > saved_episodes:
             path = os.path.join(self.dir, f"{self.task}.chunk-{saved_episodes:07d}-{ep:07d}.npz")
-            save_npz_atomic(path, {k: d[k][saved_episodes:ep] for k in SCHEMA},
-                            make_metadata(self.task, args, partial=True, first_episode=saved_episodes))
+            save_npz_atomic(
+                path,
+                {k: d[k][saved_episodes:ep] for k in SCHEMA},
+                make_metadata(self.task, args, partial=True, first_episode=saved_episodes),
+            )
         state = agent.state_dict()
-        state.update(global_step=step, sac_ckpt_version=SAC_CKPT_VERSION, format_version=FORMAT_VERSION,
-                     args=asdict(args), torch_rng=torch.get_rng_state(), **rngs)
+        state.update(
+            global_step=step,
+            sac_ckpt_version=SAC_CKPT_VERSION,
+            format_version=FORMAT_VERSION,
+            args=asdict(args),
+            torch_rng=torch.get_rng_state(),
+            **rngs,
+        )
         atomic_write(self.agent_path, lambda f: torch.save(state, f))
         return ep
 
@@ -835,17 +956,23 @@ class SACCheckpoint:
         try:  # to the CPU: RNG states must stay CPU ByteTensors; load_state_dict moves the rest to the device
             ck = torch.load(self.agent_path, map_location="cpu", weights_only=True)
         except Exception as e:  # truncated or not a torch file
-            raise DatasetError(f"{self.agent_path}: unreadable SAC checkpoint ({type(e).__name__}: "
-                               f"{(str(e).splitlines() or ['empty or truncated file'])[0][:120]}); delete it to "
-                               f"start the task afresh") from None
+            raise DatasetError(
+                f"{self.agent_path}: unreadable SAC checkpoint ({type(e).__name__}: "
+                f"{(str(e).splitlines() or ['empty or truncated file'])[0][:120]}); delete it to "
+                f"start the task afresh"
+            ) from None
         if not isinstance(ck, dict) or ck.get("sac_ckpt_version") != SAC_CKPT_VERSION:
             found = ck.get("sac_ckpt_version") if isinstance(ck, dict) else type(ck).__name__
-            raise DatasetError(f"{self.agent_path}: field 'sac_ckpt_version': expected {SAC_CKPT_VERSION}, found "
-                               f"{found} (made by another version of collect_sac.py); delete it to start afresh")
+            raise DatasetError(
+                f"{self.agent_path}: field 'sac_ckpt_version': expected {SAC_CKPT_VERSION}, found "
+                f"{found} (made by another version of collect_sac.py); delete it to start afresh"
+            )
         for key in ("total_timesteps", "benchmark_seed", "seed", "goals", "batch_size", "learning_starts"):
             if ck["args"][key] != getattr(args, key):
-                raise DatasetError(f"{self.agent_path}: field 'args.{key}': expected {getattr(args, key)} (this "
-                                   f"run), found {ck['args'][key]}; resume with the same settings")
+                raise DatasetError(
+                    f"{self.agent_path}: field 'args.{key}': expected {getattr(args, key)} (this "
+                    f"run), found {ck['args'][key]}; resume with the same settings"
+                )
         agent.load_state_dict(ck)
         step = int(ck["global_step"])
         done_ep, filled = step // EPISODE_LEN, 0
@@ -854,15 +981,18 @@ class SACCheckpoint:
                 os.remove(path)
                 continue
             if first != filled or end > done_ep:
-                raise DatasetError(f"{path}: expected a chunk starting at episode {filled} and ending by "
-                                   f"{done_ep} (checkpoint step {step}); the checkpoint folder is inconsistent")
+                raise DatasetError(
+                    f"{path}: expected a chunk starting at episode {filled} and ending by "
+                    f"{done_ep} (checkpoint step {step}); the checkpoint folder is inconsistent"
+                )
             part = load_task_dataset(path)
             for k in SCHEMA:
                 d[k][first:end] = part[k]
             filled = end
         if filled != done_ep:
-            raise DatasetError(f"{self.dir}: chunks hold {filled} episodes, expected {done_ep} for checkpoint "
-                               f"step {step}")
+            raise DatasetError(
+                f"{self.dir}: chunks hold {filled} episodes, expected {done_ep} for checkpoint step {step}"
+            )
         torch.set_rng_state(ck["torch_rng"])
         return step, ck
 
@@ -896,8 +1026,10 @@ def collect_sac(task: str, args: Args, position: int = 0) -> tuple[dict, dict]:
     total = n_ep * EPISODE_LEN
     env, goals = make_task_env(task, args.benchmark_seed)
     eval_env, _ = make_task_env(task, args.benchmark_seed)
-    samplers = {"env": GoalSampler(env, goals, args.goals, seed),
-                "eval_env": GoalSampler(eval_env, goals, args.goals, task_seed(args.seed, task, "sac-eval"))}
+    samplers = {
+        "env": GoalSampler(env, goals, args.goals, seed),
+        "eval_env": GoalSampler(eval_env, goals, args.goals, task_seed(args.seed, task, "sac-eval")),
+    }
     d = empty_episodes(n_ep, len(env._last_rand_vec))
     agent = SAC(args, device)
     ckpt = SACCheckpoint(args.data_dir, task)
@@ -935,7 +1067,9 @@ def collect_sac(task: str, args: Args, position: int = 0) -> tuple[dict, dict]:
         return float(np.mean(succ)), float(np.mean(rets))
 
     writer = SummaryWriter(os.path.join("runs", f"{task}__{args.exp_name}__{args.seed}"))
-    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))
+    writer.add_text(
+        "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items())
+    )
     t0 = time.time()
     bar = progress(total=total, initial=start, desc=task, position=position, leave=False, mininterval=1.0)
     t_learn = t0  # when the gradient updates start (for the steps/s with updates)
@@ -975,22 +1109,29 @@ def collect_sac(task: str, args: Args, position: int = 0) -> tuple[dict, dict]:
             sr, ret = evaluate_policy()
             writer.add_scalar("charts/eval_success_rate", sr, step)
             writer.add_scalar("charts/eval_return", ret, step)
-            print(f"[{task}] step {step}: eval success {sr:.2f} return {ret:.0f} "
-                  f"({(step - start) / (time.time() - t0):.1f} steps/s)", flush=True)
+            print(
+                f"[{task}] step {step}: eval success {sr:.2f} return {ret:.0f} "
+                f"({(step - start) / (time.time() - t0):.1f} steps/s)",
+                flush=True,
+            )
         if step % EPISODE_LEN == 0 and step % args.checkpoint_every == 0 and step < total:
             saved_episodes = ckpt.save(agent, d, step, saved_episodes, rng_states(), args)
         if step % 100 == 0:
             bar.update(100)
         if args.stop_after is not None and step - start >= args.stop_after:
             bar.close()
-            raise Interrupted(f"{task}: stopped after {step - start} steps (--stop-after); "
-                              f"--resume continues from the last checkpoint")
+            raise Interrupted(
+                f"{task}: stopped after {step - start} steps (--stop-after); "
+                f"--resume continues from the last checkpoint"
+            )
     bar.close()
     now = time.time()
     sps = (total - start) / max(now - t0, 1e-9)
     learn_sps = (total - max(start, args.learning_starts)) / max(now - t_learn, 1e-9)
-    print(f"[{task}] SAC: {total - start} steps in {now - t0:.0f}s = {sps:.1f} steps/s "
-          f"({learn_sps:.1f} steps/s with gradient updates)")
+    print(
+        f"[{task}] SAC: {total - start} steps in {now - t0:.0f}s = {sps:.1f} steps/s "
+        f"({learn_sps:.1f} steps/s with gradient updates)"
+    )
     writer.close()
     return d, make_metadata(task, args, sac_steps_per_second=sps, sac_update_steps_per_second=learn_sps)
 
@@ -998,7 +1139,7 @@ def collect_sac(task: str, args: Args, position: int = 0) -> tuple[dict, dict]:
 # ----------------------------------------------------------------------------------------------
 # Fan-out over tasks
 # ----------------------------------------------------------------------------------------------
-def is_complete(path: str, task: Optional[str] = None, args: Optional[Args] = None) -> bool:
+def is_complete(path: str, task: str | None = None, args: Args | None = None) -> bool:
     """True: a complete, valid file exists (skip it). False: none, or a broken one (collect again).
 
     With `task` and `args`, a complete file made with other settings (task, behavior, benchmark
@@ -1017,8 +1158,10 @@ def is_complete(path: str, task: Optional[str] = None, args: Optional[Args] = No
     if d["rewards"].shape[0] != n_ep:
         bad.append(f"{d['rewards'].shape[0]} episodes (this run: {n_ep})")
     if bad:
-        raise DatasetError(f"{path}: complete file made with other settings: {', '.join(bad)}; "
-                           f"pass --overwrite to replace it, or another --data-dir")
+        raise DatasetError(
+            f"{path}: complete file made with other settings: {', '.join(bad)}; "
+            f"pass --overwrite to replace it, or another --data-dir"
+        )
     return True
 
 
@@ -1046,14 +1189,24 @@ def run_task(job: tuple[str, Args, int]) -> str:
 
 
 def check_args(args: Args) -> None:
-    require_counts(("--num-workers", args.num_workers), ("--episodes-per-task", args.episodes_per_task),
-                   ("--total-timesteps", args.total_timesteps), ("--batch-size", args.batch_size),
-                   ("--policy-frequency", args.policy_frequency),
-                   ("--target-network-frequency", args.target_network_frequency), ("--eval-every", args.eval_every),
-                   ("--eval-episodes", args.eval_episodes), ("--checkpoint-every", args.checkpoint_every))
+    require_counts(
+        ("--num-workers", args.num_workers),
+        ("--episodes-per-task", args.episodes_per_task),
+        ("--total-timesteps", args.total_timesteps),
+        ("--batch-size", args.batch_size),
+        ("--policy-frequency", args.policy_frequency),
+        ("--target-network-frequency", args.target_network_frequency),
+        ("--eval-every", args.eval_every),
+        ("--eval-episodes", args.eval_episodes),
+        ("--checkpoint-every", args.checkpoint_every),
+    )
     require_counts(("--random-episodes", args.random_episodes), ("--learning-starts", args.learning_starts), minimum=0)
-    require(args.noise_start >= 0 and args.noise_end >= 0, "--noise-start/--noise-end",
-            f"{args.noise_start}/{args.noise_end}", "action-noise stds >= 0")
+    require(
+        args.noise_start >= 0 and args.noise_end >= 0,
+        "--noise-start/--noise-end",
+        f"{args.noise_start}/{args.noise_end}",
+        "action-noise stds >= 0",
+    )
     require(0 < args.gamma <= 1, "--gamma", args.gamma, "a discount in (0, 1]")
     require(0 < args.tau <= 1, "--tau", args.tau, "a smoothing coefficient in (0, 1]")
     require(args.stop_after is None or args.stop_after >= 1, "--stop-after", args.stop_after, "a whole number >= 1")
@@ -1077,14 +1230,14 @@ def plot_datasets(data: dict[str, dict], path: str) -> None:
         ax.plot(np.arange(n), ret, lw=0.8, color="tab:blue")
         ax.set_ylim(0, EPISODE_LEN * 10)
         ax.axvline(max(1, n // 2) - 0.5, color="k", ls="--", lw=0.8)
-        ax.set_title(f"{task} (success {succ[-max(1, n // 10):].mean():.2f} at the end)", fontsize=8)
+        ax.set_title(f"{task} (success {succ[-max(1, n // 10) :].mean():.2f} at the end)", fontsize=8)
         ax2 = ax.twinx()
         w = min(10, n)
         ax2.plot(np.arange(w - 1, n), np.convolve(succ, np.ones(w) / w, mode="valid"), color="tab:orange", lw=1)
         ax2.set_ylim(-0.02, 1.02)
         ax2.tick_params(labelsize=6)
         ax.tick_params(labelsize=6)
-    for ax in list(axes.flat)[len(data):]:
+    for ax in list(axes.flat)[len(data) :]:
         ax.axis("off")
     fig.supxlabel("episode (collection order); dashed: end of Sub-Optimal", fontsize=8)
     fig.supylabel("return (blue); success, running mean of 10 (orange)", fontsize=8)
@@ -1127,18 +1280,27 @@ def summarize(data: dict[str, dict], data_dir: str) -> None:
     for quality in ("near-optimal", "sub-optimal"):
         rows = {t: dataset_summary(quality_split(d, quality)) for t, d in data.items()}
         for t, r in rows.items():
-            print(f"| {t} | {quality} | {r['episodes']} | {r['transitions']} | {r['mean_return']:.1f} "
-                  f"| {r['success_rate']:.3f} |")
-        print(f"| **mean** | {quality} | {sum(r['episodes'] for r in rows.values())} | "
-              f"{sum(r['transitions'] for r in rows.values())} | "
-              f"{np.mean([r['mean_return'] for r in rows.values()]):.1f} | "
-              f"{np.mean([r['success_rate'] for r in rows.values()]):.3f} |")
-    print("\n| task | return, first 20 episodes | success, first 20 | return, last 20 | success, last 20 |"
-          "\n|---|---|---|---|---|")
+            print(
+                f"| {t} | {quality} | {r['episodes']} | {r['transitions']} | {r['mean_return']:.1f} "
+                f"| {r['success_rate']:.3f} |"
+            )
+        print(
+            f"| **mean** | {quality} | {sum(r['episodes'] for r in rows.values())} | "
+            f"{sum(r['transitions'] for r in rows.values())} | "
+            f"{np.mean([r['mean_return'] for r in rows.values()]):.1f} | "
+            f"{np.mean([r['success_rate'] for r in rows.values()]):.3f} |"
+        )
+    print(
+        "\n| task | return, first 20 episodes | success, first 20 | return, last 20 | success, last 20 |"
+        "\n|---|---|---|---|---|"
+    )
     for t, d in data.items():
         ret, succ = d["rewards"].sum(1), d["success"].any(1)
-        print(f"| {t} | {ret[:20].mean():.0f} | {succ[:20].mean():.2f} | {ret[-20:].mean():.0f} "
-              f"| {succ[-20:].mean():.2f} |")
+        print(
+            f"| {t} | {ret[:20].mean():.0f} | {succ[:20].mean():.2f} | {ret[-20:].mean():.0f} "
+            f"| {succ[-20:].mean():.2f} |"
+        )
+
 
 if __name__ == "__main__":
     import tyro

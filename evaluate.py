@@ -22,7 +22,7 @@ batched forward per env step.
 
 Run:  python evaluate.py --skill-checkpoint checkpoints/skills.pt --policy-checkpoint checkpoints/policy.pt
       python evaluate.py --aggregate s1/results.json s2/results.json --output-dir agg   (mean +- std over seeds)
-      python evaluate.py --plot results/*/*/results.json --output-dir results          (comparison.png + comparison.md, Figure 5)
+      python evaluate.py --plot results/*/*/results.json --output-dir results   (comparison.{png,md}, Figure 5)
 """
 
 from __future__ import annotations
@@ -32,17 +32,24 @@ import os
 import sys
 import time
 from dataclasses import dataclass, field
-from typing import Literal, Optional
+from typing import Literal
 
 import numpy as np
 import torch
 
-from collect_sac import (EPISODE_LEN, GoalSampler, GoSkillError, ensure_writable, make_task_env, pick_device,
-                         require_counts,
-                         resolve_tasks, task_seed)
+from collect_sac import (
+    EPISODE_LEN,
+    GoalSampler,
+    GoSkillError,
+    ensure_writable,
+    make_task_env,
+    pick_device,
+    require_counts,
+    resolve_tasks,
+    task_seed,
+)
 from collect_sac import progress as show_progress
-from extract_skills import (CheckpointError, load_skill_model, skill_distribution_outputs, write_json,
-                            write_text)
+from extract_skills import CheckpointError, load_skill_model, skill_distribution_outputs, write_json, write_text
 from train_policy import load_policy
 
 
@@ -65,7 +72,7 @@ class Args:
     """final skill model (after enhancement); unused for the DT baselines"""
     policy_checkpoint: str = "checkpoints/policy.pt"
     """policy from train_policy.py or finetune_ml45.py"""
-    tasks: Optional[str] = None
+    tasks: str | None = None
     """tasks to evaluate (default: every task of the policy checkpoint)"""
     episodes_per_task: int = 50
     """full 500-step episodes per task, each on a fresh random position (paper: 50)"""
@@ -73,7 +80,7 @@ class Args:
     """random: the paper's random-goal setting; fixed: MetaWorld's 50 pre-sampled goals, episode e on goal e mod 50"""
     envs_per_task: int = 10
     """env instances per task stepped together; episodes run in waves of this many (memory: ~21 MB/env)"""
-    target_return: Optional[float] = None
+    target_return: float | None = None
     """return-to-go at the first decision (default: the return of the task's prompt episode)"""
     aggregate: list[str] = field(default_factory=list)
     """instead of evaluating: combine these results.json files (one per training seed) into mean +- std"""
@@ -88,8 +95,9 @@ class SeqAgent:
     """Deployment of a SeqPolicy (Sec. 3.3). GO-Skill: one policy call every H steps, the skill
     decoder acts in between. DT baselines: H = 1 and the policy's output is the action."""
 
-    def __init__(self, policy, pck: dict, skill_model=None, target_return: Optional[float] = None, device="cpu",
-                 seed: int = 1):
+    def __init__(
+        self, policy, pck: dict, skill_model=None, target_return: float | None = None, device="cpu", seed: int = 1
+    ):
         self.policy, self.skill, self.device = policy, skill_model, device
         self.prompt_gen = torch.Generator().manual_seed(seed)  # which top episode prompts each evaluation episode
         self.H = pck["horizon"] if pck["policy"] == "go-skill" else 1
@@ -122,9 +130,12 @@ class SeqAgent:
         self.hist["tokens"].append(torch.zeros(N, self.policy.token_dim, device=self.device))  # not yet chosen
         k0 = max(0, len(self.hist["rtg"]) - self.K)
         n_dec = len(self.hist["rtg"])
-        hist = (torch.stack(self.hist["rtg"][k0:], 1), torch.stack(self.hist["states"][k0:], 1),
-                torch.stack(self.hist["tokens"][k0:], 1),
-                torch.arange(k0, n_dec, device=self.device).clamp_max(self.policy.max_timestep - 1).repeat(N, 1))
+        hist = (
+            torch.stack(self.hist["rtg"][k0:], 1),
+            torch.stack(self.hist["states"][k0:], 1),
+            torch.stack(self.hist["tokens"][k0:], 1),
+            torch.arange(k0, n_dec, device=self.device).clamp_max(self.policy.max_timestep - 1).repeat(N, 1),
+        )
         out = self.policy(hist, self.prompt, self.task)[:, -1]  # prediction at the newest state token
         self.policy_calls += 1
         if self.policy.output == "skill_index":
@@ -162,7 +173,7 @@ class SeqAgent:
     def observe(self, rewards: np.ndarray) -> None:
         self.reward_since += torch.as_tensor(rewards, dtype=torch.float32, device=self.device)
 
-    def skill_usage(self) -> Optional[torch.Tensor]:
+    def skill_usage(self) -> torch.Tensor | None:
         return torch.stack(self.decisions, 1).cpu() if self.decisions else None  # [N, decisions]
 
 
@@ -187,8 +198,16 @@ class ScriptedAgent:
 # ----------------------------------------------------------------------------------------------
 # The evaluation loop
 # ----------------------------------------------------------------------------------------------
-def run_episodes(agent, tasks: list[str], episodes_per_task: int, benchmark_seed: int, envs_per_task: int = 10,
-                 seed: int = 1, progress: bool = True, goals: str = "random") -> dict:
+def run_episodes(
+    agent,
+    tasks: list[str],
+    episodes_per_task: int,
+    benchmark_seed: int,
+    envs_per_task: int = 10,
+    seed: int = 1,
+    progress: bool = True,
+    goals: str = "random",
+) -> dict:
     """Random-goal evaluation (or --goals fixed); waves of envs_per_task envs per task.
 
     Env i of a task draws its positions from seed `task_seed(seed * 1000 + i, task, "eval")`, a stream
@@ -251,24 +270,39 @@ def run_episodes(agent, tasks: list[str], episodes_per_task: int, benchmark_seed
 
 
 def summarize(per_task: dict) -> dict:
-    tasks = {t: {"success_rate": float(np.mean(v["success"])), "mean_return": float(np.mean(v["returns"])),
-                 "episodes": len(v["success"]), "success": v["success"], "returns": v["returns"],
-                 "rand_vec": v["rand_vec"]} for t, v in per_task.items()}
-    return {"tasks": tasks, "mean_success_rate": float(np.mean([v["success_rate"] for v in tasks.values()])),
-            "mean_return": float(np.mean([v["mean_return"] for v in tasks.values()]))}
+    tasks = {
+        t: {
+            "success_rate": float(np.mean(v["success"])),
+            "mean_return": float(np.mean(v["returns"])),
+            "episodes": len(v["success"]),
+            "success": v["success"],
+            "returns": v["returns"],
+            "rand_vec": v["rand_vec"],
+        }
+        for t, v in per_task.items()
+    }
+    return {
+        "tasks": tasks,
+        "mean_success_rate": float(np.mean([v["success_rate"] for v in tasks.values()])),
+        "mean_return": float(np.mean([v["mean_return"] for v in tasks.values()])),
+    }
 
 
 def markdown_table(res: dict) -> str:
     lines = ["| task | success rate | mean return | episodes |", "|---|---|---|---|"]
     for t, v in res["tasks"].items():
         if "success_rate_std" in v:
-            lines.append(f"| {t} | {v['success_rate']:.3f} ± {v['success_rate_std']:.3f} | "
-                         f"{v['mean_return']:.1f} ± {v['mean_return_std']:.1f} | {v['episodes']} |")
+            lines.append(
+                f"| {t} | {v['success_rate']:.3f} ± {v['success_rate_std']:.3f} | "
+                f"{v['mean_return']:.1f} ± {v['mean_return_std']:.1f} | {v['episodes']} |"
+            )
         else:
             lines.append(f"| {t} | {v['success_rate']:.3f} | {v['mean_return']:.1f} | {v['episodes']} |")
     if "mean_success_rate_std" in res:
-        lines.append(f"| **mean** | **{res['mean_success_rate']:.3f} ± {res['mean_success_rate_std']:.3f}** | "
-                     f"**{res['mean_return']:.1f} ± {res['mean_return_std']:.1f}** | |")
+        lines.append(
+            f"| **mean** | **{res['mean_success_rate']:.3f} ± {res['mean_success_rate_std']:.3f}** | "
+            f"**{res['mean_return']:.1f} ± {res['mean_return_std']:.1f}** | |"
+        )
     else:
         lines.append(f"| **mean** | **{res['mean_success_rate']:.3f}** | **{res['mean_return']:.1f}** | |")
     return "\n".join(lines)
@@ -280,15 +314,21 @@ def aggregate(paths: list[str]) -> dict:
     tasks = list(runs[0]["tasks"])
     for p, r in zip(paths, runs):
         if set(r["tasks"]) != set(tasks):
-            raise GoSkillError(f"{p}: key 'tasks': expected the tasks of {paths[0]} ({', '.join(tasks)}), "
-                               f"found {', '.join(r['tasks'])}")
+            raise GoSkillError(
+                f"{p}: key 'tasks': expected the tasks of {paths[0]} ({', '.join(tasks)}), "
+                f"found {', '.join(r['tasks'])}"
+            )
     out = {"tasks": {}, "runs": paths}
     for t in tasks:
         sr = [r["tasks"][t]["success_rate"] for r in runs]
         mr = [r["tasks"][t]["mean_return"] for r in runs]
-        out["tasks"][t] = {"success_rate": float(np.mean(sr)), "success_rate_std": float(np.std(sr)),
-                           "mean_return": float(np.mean(mr)), "mean_return_std": float(np.std(mr)),
-                           "episodes": sum(r["tasks"][t]["episodes"] for r in runs)}
+        out["tasks"][t] = {
+            "success_rate": float(np.mean(sr)),
+            "success_rate_std": float(np.std(sr)),
+            "mean_return": float(np.mean(mr)),
+            "mean_return_std": float(np.std(mr)),
+            "episodes": sum(r["tasks"][t]["episodes"] for r in runs),
+        }
     for key in ("mean_success_rate", "mean_return"):
         vals = [r[key] for r in runs]
         out[key], out[f"{key}_std"] = float(np.mean(vals)), float(np.std(vals))
@@ -324,8 +364,10 @@ def plot_comparison(paths: list[str], out_png: str) -> None:
     groups: dict = {}
     for p in paths:
         r = read_results(p)
-        method, quality = os.path.basename(os.path.dirname(os.path.abspath(p))), os.path.basename(
-            os.path.dirname(os.path.dirname(os.path.abspath(p))))
+        method, quality = (
+            os.path.basename(os.path.dirname(os.path.abspath(p))),
+            os.path.basename(os.path.dirname(os.path.dirname(os.path.abspath(p)))),
+        )
         groups.setdefault(quality, {})[method] = r
     methods = sorted({m for g in groups.values() for m in g})
     fig, axes = plt.subplots(1, 2, figsize=(4 + 1.2 * len(groups) * len(methods), 3.5))
@@ -362,8 +404,10 @@ def comparison_table(groups: dict) -> str:
                 cells += ["", ""]
                 continue
             seeds.add(len(r.get("runs", [None])))  # an aggregated file lists its runs; a single run is 1
-            cells += [f"{r['mean_success_rate']:.3f} ± {r.get('mean_success_rate_std', 0.0):.3f}",
-                      f"{r['mean_return']:.0f} ± {r.get('mean_return_std', 0.0):.0f}"]
+            cells += [
+                f"{r['mean_success_rate']:.3f} ± {r.get('mean_success_rate_std', 0.0):.3f}",
+                f"{r['mean_return']:.0f} ± {r.get('mean_return_std', 0.0):.0f}",
+            ]
         lines.append(f"| {m} | " + " | ".join(cells) + f" | {'/'.join(map(str, sorted(seeds)))} |")
     return "\n".join(lines)
 
@@ -375,30 +419,43 @@ def load_agent(skill_path: str, policy_path: str, device, target_return=None, se
     if pck["policy"] == "go-skill":
         skill_model, sck = load_skill_model(skill_path, device)
         if sck["skill_set_id"] != pck["skill_set_id"]:
-            raise CheckpointError(f"{policy_path}: field 'skill_set_id': expected {sck['skill_set_id']} (the skill set "
-                                  f"of {skill_path}), found {pck['skill_set_id']}: trained on another skill checkpoint")
+            raise CheckpointError(
+                f"{policy_path}: field 'skill_set_id': expected {sck['skill_set_id']} (the skill set "
+                f"of {skill_path}), found {pck['skill_set_id']}: trained on another skill checkpoint"
+            )
         if sck.get("stage") != "enhance":
             print(f"warning: {skill_path} is the skill model before enhancement (stage {sck.get('stage')!r})")
     return SeqAgent(policy, pck, skill_model, target_return, device, seed), pck
 
 
 def evaluate_and_write(agent, pck: dict, tasks: list[str], args, extra: dict, out_dir: str) -> dict:
-    raw = run_episodes(agent, tasks, args.episodes_per_task, pck["benchmark_seed"], args.envs_per_task, args.seed,
-                       goals=args.goals)
+    raw = run_episodes(
+        agent, tasks, args.episodes_per_task, pck["benchmark_seed"], args.envs_per_task, args.seed, goals=args.goals
+    )
     res = summarize(raw["tasks"])
-    res.update(extra, seed=args.seed, benchmark_seed=pck["benchmark_seed"], policy=pck["policy"], goals=args.goals,
-               env_steps_per_second=raw["env_steps_per_second"], raw_env_steps_per_second=raw["raw_env_steps_per_second"])
+    res.update(
+        extra,
+        seed=args.seed,
+        benchmark_seed=pck["benchmark_seed"],
+        policy=pck["policy"],
+        goals=args.goals,
+        env_steps_per_second=raw["env_steps_per_second"],
+        raw_env_steps_per_second=raw["raw_env_steps_per_second"],
+    )
     write_json(res, os.path.join(out_dir, "results.json"))
     table = markdown_table(res)
     write_text(table + "\n", os.path.join(out_dir, "results.md"))
     if any(v["usage"] for v in raw["tasks"].values()):  # task x skill usage while acting (Figure 7 right)
         labels = torch.cat([torch.stack(raw["tasks"][t]["usage"]) for t in tasks])
         task_of = torch.cat([torch.full((len(raw["tasks"][t]["usage"]),), i) for i, t in enumerate(tasks)])
-        skill_distribution_outputs(labels, task_of[:, None].expand_as(labels)[:, 0], tasks, agent.skill.M, out_dir,
-                                   "skill_usage_eval")
+        skill_distribution_outputs(
+            labels, task_of[:, None].expand_as(labels)[:, 0], tasks, agent.skill.M, out_dir, "skill_usage_eval"
+        )
     print(table)
-    print(f"env steps/s: {raw['env_steps_per_second']:.0f} with the agent, {raw['raw_env_steps_per_second']:.0f} "
-          f"with random actions on the same envs ({raw['env_steps_per_second'] / raw['raw_env_steps_per_second']:.0%})")
+    print(
+        f"env steps/s: {raw['env_steps_per_second']:.0f} with the agent, {raw['raw_env_steps_per_second']:.0f} "
+        f"with random actions on the same envs ({raw['env_steps_per_second'] / raw['raw_env_steps_per_second']:.0%})"
+    )
     return res
 
 
@@ -420,8 +477,17 @@ def main(args: Args) -> None:
     agent, pck = load_agent(args.skill_checkpoint, args.policy_checkpoint, device, args.target_return, args.seed)
     tasks = resolve_tasks(args.tasks) if args.tasks else pck["tasks"]
     agent.reset(tasks)  # fails early, with one line, on a task the policy has no prompt for
-    evaluate_and_write(agent, pck, tasks, args, {"skill_checkpoint": args.skill_checkpoint if pck["policy"] == "go-skill"
-                                                 else None, "policy_checkpoint": args.policy_checkpoint}, args.output_dir)
+    evaluate_and_write(
+        agent,
+        pck,
+        tasks,
+        args,
+        {
+            "skill_checkpoint": args.skill_checkpoint if pck["policy"] == "go-skill" else None,
+            "policy_checkpoint": args.policy_checkpoint,
+        },
+        args.output_dir,
+    )
 
 
 if __name__ == "__main__":

@@ -30,15 +30,27 @@ import sys
 import time
 import uuid
 from dataclasses import asdict, dataclass
-from typing import Literal, Optional
+from typing import Literal
 
 import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from collect_sac import (ACT_DIM, EPISODE_LEN, GoSkillError, atomic_write, data_fingerprint, ensure_writable,
-                         load_datasets, pick_device, progress, require, require_counts, resolve_tasks)
+from collect_sac import (
+    ACT_DIM,
+    EPISODE_LEN,
+    GoSkillError,
+    atomic_write,
+    data_fingerprint,
+    ensure_writable,
+    load_datasets,
+    pick_device,
+    progress,
+    require,
+    require_counts,
+    resolve_tasks,
+)
 
 CKPT_VERSION = 2  # v2: official goal-encoder layout; policy prompts = tails of the top episodes
 
@@ -136,18 +148,24 @@ class Block(nn.Module):
         super().__init__()
         self.ln1, self.ln2 = nn.LayerNorm(d_model), nn.LayerNorm(d_model)
         self.qkv, self.proj = nn.Linear(d_model, 3 * d_model), nn.Linear(d_model, d_model)
-        self.mlp = nn.Sequential(nn.Linear(d_model, 4 * d_model), nn.ReLU(), nn.Linear(4 * d_model, d_model), nn.Dropout(dropout))
+        self.mlp = nn.Sequential(
+            nn.Linear(d_model, 4 * d_model), nn.ReLU(), nn.Linear(4 * d_model, d_model), nn.Dropout(dropout)
+        )
         self.n_heads, self.dropout = n_heads, dropout
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         B, L, C = x.shape
-        q, k, v = self.qkv(self.ln1(x)).view(B, L, 3, self.n_heads, C // self.n_heads).permute(2, 0, 3, 1, 4)  # 3 x [B, h, L, C/h]
+        q, k, v = (
+            self.qkv(self.ln1(x)).view(B, L, 3, self.n_heads, C // self.n_heads).permute(2, 0, 3, 1, 4)
+        )  # 3 x [B, h, L, C/h]
         # CPU attention in fp32 even under autocast: its bf16 backward is ~9x slower than fp32 here (profiled)
         on_cpu = x.device.type == "cpu"
         with torch.autocast("cpu", enabled=False) if on_cpu else contextlib.nullcontext():
             if on_cpu:
                 q, k, v = q.float(), k.float(), v.float()
-            y = F.scaled_dot_product_attention(q, k, v, is_causal=True, dropout_p=self.dropout if self.training else 0.0)
+            y = F.scaled_dot_product_attention(
+                q, k, v, is_causal=True, dropout_p=self.dropout if self.training else 0.0
+            )
         x = x + F.dropout(self.proj(y.transpose(1, 2).reshape(B, L, C)), self.dropout, self.training)
         return x + self.mlp(self.ln2(x))
 
@@ -171,9 +189,16 @@ class CausalTransformer(nn.Module):
 
 def mlp(inp: int, hidden: int, out: int) -> nn.Sequential:
     """The official goal encoder's layout: Linear, LayerNorm, [Linear, ReLU] x 2, Linear, Tanh."""
-    return nn.Sequential(nn.Linear(inp, hidden), nn.LayerNorm(hidden),
-                         nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
-                         nn.Linear(hidden, out), nn.Tanh())
+    return nn.Sequential(
+        nn.Linear(inp, hidden),
+        nn.LayerNorm(hidden),
+        nn.Linear(hidden, hidden),
+        nn.ReLU(),
+        nn.Linear(hidden, hidden),
+        nn.ReLU(),
+        nn.Linear(hidden, out),
+        nn.Tanh(),
+    )
 
 
 class VectorQuantizer(nn.Module):
@@ -186,8 +211,11 @@ class VectorQuantizer(nn.Module):
     def nearest(self, z: torch.Tensor) -> torch.Tensor:
         """Eq. 5: j = argmin_j ||z - e_j||_2, for z [..., D] -> [...]. In fp32 even inside autocast."""
         with torch.autocast(z.device.type, enabled=False):
-            d = (z.float().pow(2).sum(-1, keepdim=True) - 2 * z.float() @ self.codebook.float().t()
-                 + self.codebook.float().pow(2).sum(-1))
+            d = (
+                z.float().pow(2).sum(-1, keepdim=True)
+                - 2 * z.float() @ self.codebook.float().t()
+                + self.codebook.float().pow(2).sum(-1)
+            )
         return d.argmin(-1)
 
     def forward(self, z: torch.Tensor, alpha: float):
@@ -202,16 +230,47 @@ class VectorQuantizer(nn.Module):
 class SkillModel(nn.Module):
     """Goal encoder G, skill codebook F and skill decoder P (Figure 2)."""
 
-    def __init__(self, obs_dim: int, act_dim: int, horizon: int, n_skills: int, skill_dim: int, n_layers: int,
-                 n_heads: int, d_model: int, dropout: float, encoder_hidden: int, no_reached_goal: bool,
-                 continuous_skills: bool, action_encoder: bool, multi_head: bool):
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int,
+        horizon: int,
+        n_skills: int,
+        skill_dim: int,
+        n_layers: int,
+        n_heads: int,
+        d_model: int,
+        dropout: float,
+        encoder_hidden: int,
+        no_reached_goal: bool,
+        continuous_skills: bool,
+        action_encoder: bool,
+        multi_head: bool,
+    ):
         super().__init__()
-        self.cfg = dict(obs_dim=obs_dim, act_dim=act_dim, horizon=horizon, n_skills=n_skills, skill_dim=skill_dim,
-                        n_layers=n_layers, n_heads=n_heads, d_model=d_model, dropout=dropout,
-                        encoder_hidden=encoder_hidden, no_reached_goal=no_reached_goal,
-                        continuous_skills=continuous_skills, action_encoder=action_encoder, multi_head=multi_head)
+        self.cfg = dict(
+            obs_dim=obs_dim,
+            act_dim=act_dim,
+            horizon=horizon,
+            n_skills=n_skills,
+            skill_dim=skill_dim,
+            n_layers=n_layers,
+            n_heads=n_heads,
+            d_model=d_model,
+            dropout=dropout,
+            encoder_hidden=encoder_hidden,
+            no_reached_goal=no_reached_goal,
+            continuous_skills=continuous_skills,
+            action_encoder=action_encoder,
+            multi_head=multi_head,
+        )
         self.H, self.M, self.act_dim = horizon, n_skills, act_dim
-        self.use_rg, self.use_vq, self.ae, self.mh = not no_reached_goal, not continuous_skills, action_encoder, multi_head
+        self.use_rg, self.use_vq, self.ae, self.mh = (
+            not no_reached_goal,
+            not continuous_skills,
+            action_encoder,
+            multi_head,
+        )
         self.register_buffer("obs_mean", torch.zeros(obs_dim))
         self.register_buffer("obs_std", torch.ones(obs_dim))
         self.register_buffer("act_std", torch.ones(act_dim))  # for the AE encoder input only
@@ -253,8 +312,14 @@ class SkillModel(nn.Module):
             return z, torch.full(z.shape[:-1], -1, dtype=torch.long, device=z.device), z.new_zeros(())
         return self.vq(z, alpha)
 
-    def decode(self, skill: torch.Tensor, reached: torch.Tensor, states: torch.Tensor, actions: torch.Tensor,
-               skill_idx: Optional[torch.Tensor] = None) -> torch.Tensor:
+    def decode(
+        self,
+        skill: torch.Tensor,
+        reached: torch.Tensor,
+        states: torch.Tensor,
+        actions: torch.Tensor,
+        skill_idx: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """Eq. 7. skill [B, D]; reached [B, T, D]; states [B, T, S]; actions [B, T, A] (T <= H).
 
         Tokens [skill, (z_{t,0}, s_t, a_t), ..., (z_{t,T-1}, s_{t+T-1}, a_{t+T-1})]; the action a_{t+h}
@@ -295,8 +360,11 @@ def pooled_stats(data: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """State mean / std pooled over all tasks' observations (official code), and the action std."""
     obs = np.concatenate([d["observations"].reshape(-1, d["observations"].shape[-1]) for d in data.values()])
     act = np.concatenate([d["actions"].reshape(-1, d["actions"].shape[-1]) for d in data.values()])
-    return (torch.as_tensor(obs.mean(0)), torch.as_tensor(obs.std(0)).clamp_min(1e-6),
-            torch.as_tensor(act.std(0)).clamp_min(1e-6))
+    return (
+        torch.as_tensor(obs.mean(0)),
+        torch.as_tensor(obs.std(0)).clamp_min(1e-6),
+        torch.as_tensor(act.std(0)).clamp_min(1e-6),
+    )
 
 
 class EpisodeData:
@@ -329,8 +397,15 @@ class EpisodeData:
 
 
 @torch.no_grad()
-def label_skills(model: SkillModel, obs: torch.Tensor, actions: torch.Tensor, starts: torch.Tensor,
-                 normalized: bool = False, chunk: int = 8192, embeddings: bool = False):
+def label_skills(
+    model: SkillModel,
+    obs: torch.Tensor,
+    actions: torch.Tensor,
+    starts: torch.Tensor,
+    normalized: bool = False,
+    chunk: int = 8192,
+    embeddings: bool = False,
+):
     """The skill of every window s_{t:t+H}, a_{t:t+H-1} with t in `starts` (Sec. 3.1 and 3.2).
 
     obs [E, 501, S] (raw unless normalized=True), actions [E, 500, A], starts [W] ->
@@ -344,9 +419,9 @@ def label_skills(model: SkillModel, obs: torch.Tensor, actions: torch.Tensor, st
     idx_out, emb_out = [], []
     per_chunk = max(1, chunk // len(starts))
     for e0 in range(0, obs.shape[0], per_chunk):
-        o = obs[e0: e0 + per_chunk].to(dev)
+        o = obs[e0 : e0 + per_chunk].to(dev)
         o = o if normalized else model.normalize(o)
-        a = actions[e0: e0 + o.shape[0]].to(dev)
+        a = actions[e0 : e0 + o.shape[0]].to(dev)
         E, W = o.shape[0], len(starts)
         ar = torch.arange(H + 1, device=dev)
         t = starts.to(dev)[:, None] + ar  # [W, H+1]
@@ -435,8 +510,10 @@ def load_skill_model(path: str, device="cpu") -> tuple[SkillModel, dict]:
 def restore_generator(gen: torch.Generator, state: torch.Tensor, path: str) -> None:
     """Resume the batch-sampling generator; a CPU and a CUDA generator have states of different sizes."""
     if state.numel() != gen.get_state().numel():
-        raise CheckpointError(f"{path}: field 'generator': saved by a run on another device type than this one "
-                              f"({gen.device.type}); resume on the device it was trained on")
+        raise CheckpointError(
+            f"{path}: field 'generator': saved by a run on another device type than this one "
+            f"({gen.device.type}); resume on the device it was trained on"
+        )
     gen.set_state(state.cpu())
 
 
@@ -481,7 +558,9 @@ def build_skill_index(labels: torch.Tensor, starts: torch.Tensor):
     return ep[order], t[order], classes, counts, offsets
 
 
-def sample_uniform_per_class(counts: torch.Tensor, offsets: torch.Tensor, batch: int, gen: torch.Generator) -> torch.Tensor:
+def sample_uniform_per_class(
+    counts: torch.Tensor, offsets: torch.Tensor, batch: int, gen: torch.Generator
+) -> torch.Tensor:
     """Positions in the class-sorted window list: class uniform, then a window uniform within it."""
     c = torch.randint(0, len(counts), (batch,), generator=gen, device=counts.device)
     return offsets[c] + (torch.rand(batch, generator=gen, device=counts.device) * counts[c]).long()
@@ -489,14 +568,18 @@ def sample_uniform_per_class(counts: torch.Tensor, offsets: torch.Tensor, batch:
 
 def freeze_encoder_and_codebook(model: SkillModel) -> list:
     """Enhancement (and fine-tuning) train the decoder alone; returns its parameters."""
-    for p in list(model.goal_encoder.parameters()) + list(model.vq.parameters()) + (
-            list(model.action_encoder.parameters()) if model.ae else []):
+    for p in (
+        list(model.goal_encoder.parameters())
+        + list(model.vq.parameters())
+        + (list(model.action_encoder.parameters()) if model.ae else [])
+    ):
         p.requires_grad_(False)
     return [p for p in model.parameters() if p.requires_grad]
 
 
-def enhancement_step(model: SkillModel, opt, params: list, data: "EpisodeData", index: tuple, batch: int, args, gen,
-                     amp) -> torch.Tensor:
+def enhancement_step(
+    model: SkillModel, opt, params: list, data: EpisodeData, index: tuple, batch: int, args, gen, amp
+) -> torch.Tensor:
     """One decoder-only step on windows sampled uniformly per skill class (Algorithm 1, bottom).
 
     index = build_skill_index(...) on the device; args needs no_resampling, vq_alpha, grad_clip.
@@ -517,8 +600,16 @@ def enhancement_step(model: SkillModel, opt, params: list, data: "EpisodeData", 
     return mse.detach()
 
 
-def skill_distribution_outputs(labels: torch.Tensor, task_of_ep: torch.Tensor, tasks: list[str], M: int,
-                               out_dir: str, name: str, writer=None, step: int = 0) -> dict:
+def skill_distribution_outputs(
+    labels: torch.Tensor,
+    task_of_ep: torch.Tensor,
+    tasks: list[str],
+    M: int,
+    out_dir: str,
+    name: str,
+    writer=None,
+    step: int = 0,
+) -> dict:
     """Task x skill usage table (paper Figure 7): JSON + heatmap PNG (+ TensorBoard figure)."""
     import matplotlib
 
@@ -551,12 +642,15 @@ def skill_distribution_outputs(labels: torch.Tensor, task_of_ep: torch.Tensor, t
 def check_finite(loss: torch.Tensor, what: str, step: int) -> None:
     """Stop on a non-finite loss with one line (checked at log and save time only: no per-step host sync)."""
     if not torch.isfinite(loss).all():
-        raise GoSkillError(f"{what}: non-finite loss at iteration {step}; stopped, the last good checkpoint is kept "
-                           f"(lower --lr, or check the data for extreme values)")
+        raise GoSkillError(
+            f"{what}: non-finite loss at iteration {step}; stopped, the last good checkpoint is kept "
+            f"(lower --lr, or check the data for extreme values)"
+        )
 
 
-def run_extraction(model: SkillModel, data: EpisodeData, args, opt, sched, gen, amp, writer, start: int = 0,
-                   save=None) -> None:
+def run_extraction(
+    model: SkillModel, data: EpisodeData, args, opt, sched, gen, amp, writer, start: int = 0, save=None
+) -> None:
     """Skill extraction (Algorithm 1, top): G, codebook and decoder on action MSE + L_VQ, an equal
     batch of windows per task. The codebook is set by k-means on the goal embeddings at
     --kmeans-init-step (continuous goals reach the decoder before that), and codes unused for
@@ -570,8 +664,12 @@ def run_extraction(model: SkillModel, data: EpisodeData, args, opt, sched, gen, 
         if step == args.kmeans_init_step and model.use_vq:
             with torch.no_grad():  # codebook <- k-means of early goal embeddings
                 ep, t = data.sample_per_task(max(4096 // len(data.tasks), 64), H, gen)
-                z = torch.cat([model.skill_input(*data.windows(ep[i:i + 4096], t[i:i + 4096], H)).float()
-                               for i in range(0, len(ep), 4096)])
+                z = torch.cat(
+                    [
+                        model.skill_input(*data.windows(ep[i : i + 4096], t[i : i + 4096], H)).float()
+                        for i in range(0, len(ep), 4096)
+                    ]
+                )
                 model.vq.codebook.copy_(kmeans(z, args.n_skills, 20, gen))
             usage.zero_()
         quantize = step >= args.kmeans_init_step or not model.use_vq
@@ -612,8 +710,10 @@ def run_extraction(model: SkillModel, data: EpisodeData, args, opt, sched, gen, 
             save(step + 1)
     if start < args.extract_iters:
         el = time.time() - t0
-        print(f"extraction: {args.extract_iters - start} iterations in {el:.0f}s "
-              f"({el / max(1, args.extract_iters - start):.3f} s/iteration)")
+        print(
+            f"extraction: {args.extract_iters - start} iterations in {el:.0f}s "
+            f"({el / max(1, args.extract_iters - start):.3f} s/iteration)"
+        )
 
 
 def native_bf16(device: torch.device) -> bool:
@@ -625,8 +725,10 @@ def native_bf16(device: torch.device) -> bool:
 
 def report_peak_memory(device: torch.device) -> None:
     if device.type == "cuda":
-        print(f"peak GPU memory: {torch.cuda.max_memory_allocated(device) / 2**30:.2f} GiB allocated, "
-              f"{torch.cuda.max_memory_reserved(device) / 2**30:.2f} GiB reserved")
+        print(
+            f"peak GPU memory: {torch.cuda.max_memory_allocated(device) / 2**30:.2f} GiB allocated, "
+            f"{torch.cuda.max_memory_reserved(device) / 2**30:.2f} GiB reserved"
+        )
 
 
 def setup(args):
@@ -651,34 +753,62 @@ def setup(args):
 
 
 def model_args_from(args: Args, obs_dim: int) -> dict:
-    return dict(obs_dim=obs_dim, act_dim=ACT_DIM, horizon=args.horizon, n_skills=args.n_skills,
-                skill_dim=args.skill_dim, n_layers=args.n_layers, n_heads=args.n_heads, d_model=args.d_model,
-                dropout=args.dropout, encoder_hidden=args.encoder_hidden, no_reached_goal=args.no_reached_goal,
-                continuous_skills=args.continuous_skills, action_encoder=args.action_encoder,
-                multi_head=args.multi_head)
+    return dict(
+        obs_dim=obs_dim,
+        act_dim=ACT_DIM,
+        horizon=args.horizon,
+        n_skills=args.n_skills,
+        skill_dim=args.skill_dim,
+        n_layers=args.n_layers,
+        n_heads=args.n_heads,
+        d_model=args.d_model,
+        dropout=args.dropout,
+        encoder_hidden=args.encoder_hidden,
+        no_reached_goal=args.no_reached_goal,
+        continuous_skills=args.continuous_skills,
+        action_encoder=args.action_encoder,
+        multi_head=args.multi_head,
+    )
 
 
 def check_args(args: Args) -> None:
     """Every flag in range before any work: one line naming the flag, the value and what is allowed."""
-    require_counts(("--extract-iters", args.extract_iters), ("--n-layers", args.n_layers), ("--n-heads", args.n_heads),
-                   ("--d-model", args.d_model), ("--skill-dim", args.skill_dim),
-                   ("--encoder-hidden", args.encoder_hidden), ("--batch-per-task", args.batch_per_task),
-                   ("--reseed-every", args.reseed_every), ("--log-every", args.log_every),
-                   ("--save-every", args.save_every))
+    require_counts(
+        ("--extract-iters", args.extract_iters),
+        ("--n-layers", args.n_layers),
+        ("--n-heads", args.n_heads),
+        ("--d-model", args.d_model),
+        ("--skill-dim", args.skill_dim),
+        ("--encoder-hidden", args.encoder_hidden),
+        ("--batch-per-task", args.batch_per_task),
+        ("--reseed-every", args.reseed_every),
+        ("--log-every", args.log_every),
+        ("--save-every", args.save_every),
+    )
     require_counts(("--enhance-iters", args.enhance_iters), ("--warmup-steps", args.warmup_steps), minimum=0)
     require(args.continuous_skills or args.n_skills >= 2, "--n-skills", args.n_skills, "at least 2 skills")
-    require(args.continuous_skills or 0 <= args.kmeans_init_step < args.extract_iters, "--kmeans-init-step",
-            args.kmeans_init_step, f"a step inside extraction, 0..{args.extract_iters - 1} (--extract-iters "
-            f"{args.extract_iters}), or the codebook is never fitted")
-    require(args.warmup_steps < args.extract_iters, "--warmup-steps", args.warmup_steps,
-            f"fewer than --extract-iters {args.extract_iters}")
+    require(
+        args.continuous_skills or 0 <= args.kmeans_init_step < args.extract_iters,
+        "--kmeans-init-step",
+        args.kmeans_init_step,
+        f"a step inside extraction, 0..{args.extract_iters - 1} (--extract-iters "
+        f"{args.extract_iters}), or the codebook is never fitted",
+    )
+    require(
+        args.warmup_steps < args.extract_iters,
+        "--warmup-steps",
+        args.warmup_steps,
+        f"fewer than --extract-iters {args.extract_iters}",
+    )
     require(args.lr > 0, "--lr", args.lr, "a learning rate > 0")
     require(0 <= args.dropout < 1, "--dropout", args.dropout, "a probability in [0, 1)")
     require(args.vq_alpha >= 0, "--vq-alpha", args.vq_alpha, "a weight >= 0")
     require(args.grad_clip > 0, "--grad-clip", args.grad_clip, "a norm > 0")
     if args.action_encoder and not args.no_reached_goal:
-        raise GoSkillError("--action-encoder: the AE ablation has no goal encoder for reached-goal tokens "
-                           "(Table 1 row 4); add --no-reached-goal")
+        raise GoSkillError(
+            "--action-encoder: the AE ablation has no goal encoder for reached-goal tokens "
+            "(Table 1 row 4); add --no-reached-goal"
+        )
     if args.multi_head and args.continuous_skills:
         raise GoSkillError("--multi-head: needs discrete skills (one head per code); drop --continuous-skills")
     if args.d_model % args.n_heads:
@@ -689,6 +819,7 @@ def check_args(args: Args) -> None:
 
 def main(args: Args) -> None:
     from torch.utils.tensorboard import SummaryWriter
+
     check_args(args)
     tasks = resolve_tasks(args.tasks)
     paths = {k: os.path.join(args.output_dir, f"skills{k}.pt") for k in ("_extract", "", "_last")}
@@ -712,18 +843,27 @@ def main(args: Args) -> None:
         ck = load_checkpoint(paths["_last"], "skill_model")
         if ck["model_args"] != model_args or ck["tasks"] != tasks:
             diff = sorted(k for k in model_args if ck["model_args"].get(k) != model_args[k]) or ["tasks"]
-            raise CheckpointError(f"{paths['_last']}: field 'model_args' differs from this run's args in {', '.join(diff)}")
+            raise CheckpointError(
+                f"{paths['_last']}: field 'model_args' differs from this run's args in {', '.join(diff)}"
+            )
         model.load_state_dict(ck["model"])
         if ck.get("data_fingerprint") != fingerprint:
-            raise CheckpointError(f"{paths['_last']}: field 'data_fingerprint': the checkpoint was trained on other data "
-                                  f"(files, --tasks or --data-quality differ); resume with the same data")
+            raise CheckpointError(
+                f"{paths['_last']}: field 'data_fingerprint': the checkpoint was trained on other data "
+                f"(files, --tasks or --data-quality differ); resume with the same data"
+            )
         done_extract = ck["args"]["extract_iters"] if ck["stage"] == "enhance" else int(ck["step"])
-        if int(ck["step"]) > total_iters or (ck["stage"] == "enhance" and done_extract != args.extract_iters) or \
-                done_extract > args.extract_iters:
-            raise CheckpointError(f"{paths['_last']}: field 'step': {ck['step']} ({ck['stage']}, after "
-                                  f"{done_extract} extraction iterations) is past or off this run's schedule "
-                                  f"(--extract-iters {args.extract_iters}, --enhance-iters {args.enhance_iters}); "
-                                  f"a checkpoint is never rewound")
+        if (
+            int(ck["step"]) > total_iters
+            or (ck["stage"] == "enhance" and done_extract != args.extract_iters)
+            or done_extract > args.extract_iters
+        ):
+            raise CheckpointError(
+                f"{paths['_last']}: field 'step': {ck['step']} ({ck['stage']}, after "
+                f"{done_extract} extraction iterations) is past or off this run's schedule "
+                f"(--extract-iters {args.extract_iters}, --enhance-iters {args.enhance_iters}); "
+                f"a checkpoint is never rewound"
+            )
         start, stats = int(ck["step"]), ck.get("stats", {})
         if ck["stage"] == "extract":  # an "enhance" checkpoint holds the decoder-only optimiser (below)
             opt.load_state_dict(ck["optimizer"])
@@ -735,32 +875,71 @@ def main(args: Args) -> None:
     run_name = f"{args.exp_name}__{args.seed}__{int(time.time())}"
     skill_set = ck["skill_set_id"] if start else uuid.uuid4().hex  # names this encoder + codebook; kept across --resume
     writer = SummaryWriter(os.path.join("runs", run_name))
-    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))
+    writer.add_text(
+        "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items())
+    )
     n_params = sum(p.numel() for p in model.parameters())
-    print(f"skill model: {n_params / 1e6:.2f}M parameters, {len(tasks)} tasks, {data.obs.shape[0]} episodes, device {device}")
+    print(
+        f"skill model: {n_params / 1e6:.2f}M parameters, {len(tasks)} tasks, {data.obs.shape[0]} episodes, "
+        f"device {device}"
+    )
 
     def checkpoint(step: int, stage: str, optimizer, scheduler=None) -> dict:
-        return {"format_version": CKPT_VERSION, "kind": "skill_model", "stage": stage, "model_args": model_args,
-                "model": model.state_dict(), "obs_mean": mean, "obs_std": std, "tasks": tasks,
-                "benchmark_seed": benchmark_seed, "data_quality": args.data_quality, "args": asdict(args),
-                "skill_set_id": skill_set, "step": step, "optimizer": optimizer.state_dict(),
-                "data_fingerprint": fingerprint,
-                "scheduler": scheduler.state_dict() if scheduler else None, "generator": gen.get_state(),
-                "torch_rng": torch.get_rng_state(), "stats": stats}
+        return {
+            "format_version": CKPT_VERSION,
+            "kind": "skill_model",
+            "stage": stage,
+            "model_args": model_args,
+            "model": model.state_dict(),
+            "obs_mean": mean,
+            "obs_std": std,
+            "tasks": tasks,
+            "benchmark_seed": benchmark_seed,
+            "data_quality": args.data_quality,
+            "args": asdict(args),
+            "skill_set_id": skill_set,
+            "step": step,
+            "optimizer": optimizer.state_dict(),
+            "data_fingerprint": fingerprint,
+            "scheduler": scheduler.state_dict() if scheduler else None,
+            "generator": gen.get_state(),
+            "torch_rng": torch.get_rng_state(),
+            "stats": stats,
+        }
 
     # -------- skill extraction: G, codebook and decoder trained together (Algorithm 1, top) --------
-    run_extraction(model, data, args, opt, sched, gen, amp, writer, start,
-                   save=lambda step: save_atomic(checkpoint(step, "extract", opt, sched), paths["_last"]))
+    run_extraction(
+        model,
+        data,
+        args,
+        opt,
+        sched,
+        gen,
+        amp,
+        writer,
+        start,
+        save=lambda step: save_atomic(checkpoint(step, "extract", opt, sched), paths["_last"]),
+    )
 
     # -------- label every window (stride 1) with its skill: frozen G and codebook --------
     starts = torch.arange(0, EPISODE_LEN - H + 1)
     labels, _ = label_skills(model, data.obs, data.act, starts, normalized=True)  # [E, W]
     index = tuple(x.to(device) for x in build_skill_index(labels, starts))
     sorted_ep, sorted_t, classes, counts, offsets = index
-    skill_distribution_outputs(labels.clamp_min(0), data.task_of_ep, tasks, args.n_skills,
-                               args.output_dir, "skill_distribution", writer, args.extract_iters)
-    print(f"codes in use over the data: {len(classes)} of {args.n_skills}; windows per code: "
-          f"{dict(zip(classes.tolist(), counts.tolist()))}")
+    skill_distribution_outputs(
+        labels.clamp_min(0),
+        data.task_of_ep,
+        tasks,
+        args.n_skills,
+        args.output_dir,
+        "skill_distribution",
+        writer,
+        args.extract_iters,
+    )
+    print(
+        f"codes in use over the data: {len(classes)} of {args.n_skills}; windows per code: "
+        f"{dict(zip(classes.tolist(), counts.tolist()))}"
+    )
     eval_gen = torch.Generator(device=device)
     eval_gen.manual_seed(12345)
     eval_sets = {}
@@ -768,8 +947,13 @@ def main(args: Args) -> None:
         pos = o + torch.randperm(n, generator=eval_gen, device=device)[:256]
         eval_sets[c] = (sorted_ep[pos], sorted_t[pos])
     if start <= args.extract_iters:
-        stats = {"codes_in_use": len(classes), "windows_per_code": dict(zip(map(str, classes.tolist()), counts.tolist())),
-                 "mse_per_skill_after_extraction": {str(k): v for k, v in per_skill_mse(model, data, eval_sets, amp).items()}}
+        stats = {
+            "codes_in_use": len(classes),
+            "windows_per_code": dict(zip(map(str, classes.tolist()), counts.tolist())),
+            "mse_per_skill_after_extraction": {
+                str(k): v for k, v in per_skill_mse(model, data, eval_sets, amp).items()
+            },
+        }
         save_atomic(checkpoint(args.extract_iters, "extract", opt, sched), paths["_extract"])
         print(f"wrote {paths['_extract']} (train_policy.py can start now)")
 
@@ -798,18 +982,28 @@ def main(args: Args) -> None:
             save_atomic(checkpoint(step + 1, "enhance", opt_e), paths["_last"])
     if total_iters > max(start, args.extract_iters):
         el = time.time() - t0
-        print(f"enhancement: {total_iters - max(start, args.extract_iters)} iterations in {el:.0f}s "
-              f"({el / max(1, total_iters - max(start, args.extract_iters)):.3f} s/iteration)")
+        print(
+            f"enhancement: {total_iters - max(start, args.extract_iters)} iterations in {el:.0f}s "
+            f"({el / max(1, total_iters - max(start, args.extract_iters)):.3f} s/iteration)"
+        )
 
-    stats["mse_per_skill_after_enhancement"] = {str(k): v for k, v in per_skill_mse(model, data, eval_sets, amp).items()}
-    final = checkpoint(total_iters, "enhance", opt_e) if args.enhance_iters else checkpoint(total_iters, "extract", opt, sched)
+    stats["mse_per_skill_after_enhancement"] = {
+        str(k): v for k, v in per_skill_mse(model, data, eval_sets, amp).items()
+    }
+    final = (
+        checkpoint(total_iters, "enhance", opt_e)
+        if args.enhance_iters
+        else checkpoint(total_iters, "extract", opt, sched)
+    )
     save_atomic(final, paths[""])
     save_atomic(final, paths["_last"])
     write_json(stats, os.path.join(args.output_dir, "skill_stats.json"))
     print("\n| skill | windows | MSE after extraction | MSE after enhancement |\n|---|---|---|---|")
     for k in sorted(map(int, stats["windows_per_code"])):
-        print(f"| {k} | {stats['windows_per_code'][str(k)]} | {stats['mse_per_skill_after_extraction'][str(k)]:.4f} | "
-              f"{stats['mse_per_skill_after_enhancement'][str(k)]:.4f} |")
+        print(
+            f"| {k} | {stats['windows_per_code'][str(k)]} | {stats['mse_per_skill_after_extraction'][str(k)]:.4f} | "
+            f"{stats['mse_per_skill_after_enhancement'][str(k)]:.4f} |"
+        )
     print(f"wrote {paths['']}")
     report_peak_memory(device)
     writer.close()

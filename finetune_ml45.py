@@ -34,7 +34,7 @@ import sys
 import time
 import uuid
 from dataclasses import asdict, dataclass
-from typing import Literal, Optional
+from typing import Literal
 
 import numpy as np
 import torch
@@ -78,7 +78,7 @@ class Args:
     """AdamW learning rate of both models"""
     warmup_steps: int = 100
     """linear learning-rate warm-up"""
-    batch_per_task: Optional[int] = None
+    batch_per_task: int | None = None
     """policy sequences per task (default: the pre-trained policy's); the decoder batch is 2x this per task"""
     eval_every: int = 500
     """evaluate the held-out tasks every this many iterations (official code: 500)"""
@@ -90,7 +90,7 @@ class Args:
     """env instances per task stepped together during evaluation"""
     from_scratch: bool = False
     """no pre-training: fresh models of the same sizes, extraction on the held-out tasks first"""
-    scratch_extract_iters: Optional[int] = None
+    scratch_extract_iters: int | None = None
     """--from-scratch: extraction iterations before the side-by-side phase (default 30 % of --iters)"""
     allow_pretrain_overlap: bool = False
     """allow held-out tasks that the pre-trained checkpoints were trained on (warns instead of stopping)"""
@@ -100,7 +100,7 @@ def expert_slice(d: dict, fraction: float) -> dict:
     """The last `fraction` of a task's episodes in collection order (at least one)."""
     n = d["rewards"].shape[0]
     k = max(1, int(round(fraction * n)))
-    return {key: (v[n - k:] if isinstance(v, np.ndarray) else v) for key, v in d.items()}
+    return {key: (v[n - k :] if isinstance(v, np.ndarray) else v) for key, v in d.items()}
 
 
 def main(args: Args) -> None:
@@ -109,8 +109,12 @@ def main(args: Args) -> None:
     tasks = resolve_tasks(args.tasks)
     if not 0 < args.expert_fraction <= 1:
         raise GoSkillError(f"--expert-fraction {args.expert_fraction}: expected a value in (0, 1]")
-    require_counts(("--iters", args.iters), ("--eval-every", args.eval_every),
-                   ("--episodes-per-task", args.episodes_per_task), ("--envs-per-task", args.envs_per_task))
+    require_counts(
+        ("--iters", args.iters),
+        ("--eval-every", args.eval_every),
+        ("--episodes-per-task", args.episodes_per_task),
+        ("--envs-per-task", args.envs_per_task),
+    )
     if args.scratch_extract_iters is not None and args.scratch_extract_iters < 0:
         raise GoSkillError(f"--scratch-extract-iters {args.scratch_extract_iters}: expected >= 0")
     ensure_writable(args.output_dir, "runs")
@@ -118,11 +122,15 @@ def main(args: Args) -> None:
     skill_model, sck = es.load_skill_model(args.skill_checkpoint, device)
     policy, pck = tp.load_policy(args.policy_checkpoint, device)
     if pck["policy"] != "go-skill":
-        raise es.CheckpointError(f"{args.policy_checkpoint}: field 'policy': expected 'go-skill', found "
-                                 f"{pck['policy']!r} (this stage fine-tunes the skill decoder and the skill policy)")
+        raise es.CheckpointError(
+            f"{args.policy_checkpoint}: field 'policy': expected 'go-skill', found "
+            f"{pck['policy']!r} (this stage fine-tunes the skill decoder and the skill policy)"
+        )
     if pck["skill_set_id"] != sck["skill_set_id"]:
-        raise es.CheckpointError(f"{args.policy_checkpoint}: field 'skill_set_id': expected {sck['skill_set_id']} "
-                                 f"(the skills of {args.skill_checkpoint}), found {pck['skill_set_id']}")
+        raise es.CheckpointError(
+            f"{args.policy_checkpoint}: field 'skill_set_id': expected {sck['skill_set_id']} "
+            f"(the skills of {args.skill_checkpoint}), found {pck['skill_set_id']}"
+        )
     overlap = sorted(set(tasks) & (set(sck["tasks"]) | set(pck["tasks"])))
     if overlap:
         msg = f"{args.policy_checkpoint}: field 'tasks': held-out task(s) {', '.join(overlap)} were in pre-training"
@@ -133,17 +141,25 @@ def main(args: Args) -> None:
     data = {t: expert_slice(d, args.expert_fraction) for t, d in load_datasets(args.data_dir, tasks).items()}
     obs_dim = data[tasks[0]]["observations"].shape[-1]
     if sck["model_args"]["obs_dim"] != obs_dim:
-        raise es.CheckpointError(f"{args.skill_checkpoint}: field 'model_args.obs_dim': expected {obs_dim} "
-                                 f"(the data), found {sck['model_args']['obs_dim']}")
+        raise es.CheckpointError(
+            f"{args.skill_checkpoint}: field 'model_args.obs_dim': expected {obs_dim} "
+            f"(the data), found {sck['model_args']['obs_dim']}"
+        )
     benchmark_seed = data[tasks[0]]["metadata"]["benchmark_seed"]
     sizes = ", ".join(f"{t} {d['rewards'].shape[0]} ep" for t, d in data.items())
-    print(f"fine-tuning data: {sizes} (the last {args.expert_fraction:.0%} of each task's episodes in collection order)")
+    print(
+        f"fine-tuning data: {sizes} (the last {args.expert_fraction:.0%} of each task's episodes in collection order)"
+    )
 
     # the pre-trained models' own args: sizes, loss settings, and the policy's batch
     this_run = dict(lr=args.lr, seed=args.seed, tasks=args.tasks, data_dir=args.data_dir, data_quality="near-optimal")
     sargs = dataclasses.replace(es.Args(**sck["args"]), **this_run)
-    pargs = dataclasses.replace(tp.Args(**pck["args"]), **this_run, warmup_steps=args.warmup_steps,
-                                batch_per_task=args.batch_per_task or pck["args"]["batch_per_task"])
+    pargs = dataclasses.replace(
+        tp.Args(**pck["args"]),
+        **this_run,
+        warmup_steps=args.warmup_steps,
+        batch_per_task=args.batch_per_task or pck["args"]["batch_per_task"],
+    )
     mean, std = skill_model.obs_mean.cpu(), skill_model.obs_std.cpu()
     writer = SummaryWriter(os.path.join("runs", f"{args.exp_name}__{args.seed}__{int(time.time())}"))
     skill_set_id = sck["skill_set_id"]
@@ -154,9 +170,14 @@ def main(args: Args) -> None:
         skill_model.set_normalization(mean, std, act_std)
         policy = tp.SeqPolicy(**pck["model_args"]).to(device)
         n_ex = args.scratch_extract_iters if args.scratch_extract_iters is not None else int(0.3 * args.iters)
-        xargs = dataclasses.replace(sargs, extract_iters=n_ex, kmeans_init_step=min(sargs.kmeans_init_step, n_ex // 3),
-                                    reseed_every=min(sargs.reseed_every, max(1, n_ex // 5)),
-                                    warmup_steps=args.warmup_steps, save_every=10**9)
+        xargs = dataclasses.replace(
+            sargs,
+            extract_iters=n_ex,
+            kmeans_init_step=min(sargs.kmeans_init_step, n_ex // 3),
+            reseed_every=min(sargs.reseed_every, max(1, n_ex // 5)),
+            warmup_steps=args.warmup_steps,
+            save_every=10**9,
+        )
         ep_data = es.EpisodeData(data, tasks, mean, std, device)
         opt, sched = es.make_optimizer(skill_model, xargs)  # xargs: this run's lr and warm-up
         es.run_extraction(skill_model, ep_data, xargs, opt, sched, gen, amp, writer)
@@ -180,26 +201,59 @@ def main(args: Args) -> None:
     dec_batch = len(tasks) * 2 * pargs.batch_per_task
 
     def policy_ck(step):
-        return tp.policy_checkpoint(policy, opt_p, sched_p, pargs, tasks, prompts, prompts["target_return"], mean,
-                                    std, H, {"skill_set_id": skill_set_id}, benchmark_seed, step,
-                                    {"finetune_args": asdict(args), "pretrained_policy": args.policy_checkpoint})
+        return tp.policy_checkpoint(
+            policy,
+            opt_p,
+            sched_p,
+            pargs,
+            tasks,
+            prompts,
+            prompts["target_return"],
+            mean,
+            std,
+            H,
+            {"skill_set_id": skill_set_id},
+            benchmark_seed,
+            step,
+            {"finetune_args": asdict(args), "pretrained_policy": args.policy_checkpoint},
+        )
 
     def skill_ck(step):
-        return {**sck, "model_args": skill_model.cfg, "model": skill_model.state_dict(), "obs_mean": mean, "obs_std": std,
-                "tasks": tasks, "benchmark_seed": benchmark_seed, "stage": "enhance", "skill_set_id": skill_set_id,
-                "args": asdict(sargs), "data_quality": "near-optimal", "step": step, "optimizer": opt_d.state_dict(),
-                "finetune_args": asdict(args), "pretrained_skills": args.skill_checkpoint}
+        return {
+            **sck,
+            "model_args": skill_model.cfg,
+            "model": skill_model.state_dict(),
+            "obs_mean": mean,
+            "obs_std": std,
+            "tasks": tasks,
+            "benchmark_seed": benchmark_seed,
+            "stage": "enhance",
+            "skill_set_id": skill_set_id,
+            "args": asdict(sargs),
+            "data_quality": "near-optimal",
+            "step": step,
+            "optimizer": opt_d.state_dict(),
+            "finetune_args": asdict(args),
+            "pretrained_skills": args.skill_checkpoint,
+        }
 
     def evaluate_now(step):
         agent = SeqAgent(policy.eval(), policy_ck(step), skill_model.eval(), None, device, args.seed)
-        res = summarize(run_episodes(agent, tasks, args.episodes_per_task, benchmark_seed, args.envs_per_task,
-                                     args.seed, goals=args.goals)["tasks"])
+        res = summarize(
+            run_episodes(
+                agent, tasks, args.episodes_per_task, benchmark_seed, args.envs_per_task, args.seed, goals=args.goals
+            )["tasks"]
+        )
         policy.train(), skill_model.train()
         writer.add_scalar("eval/mean_success_rate", res["mean_success_rate"], step)
         writer.add_scalar("eval/mean_return", res["mean_return"], step)
         print(f"iteration {step}: success {res['mean_success_rate']:.3f} return {res['mean_return']:.1f}")
-        return {"iteration": step, "mean_success_rate": res["mean_success_rate"], "mean_return": res["mean_return"],
-                "tasks": res["tasks"]}
+        return {
+            "iteration": step,
+            "mean_success_rate": res["mean_success_rate"],
+            "mean_return": res["mean_return"],
+            "tasks": res["tasks"],
+        }
 
     # side by side (Sec. 3.4): one decoder step with per-skill resampling + one policy step per iteration
     curve, t0 = [evaluate_now(0)], time.time()
@@ -219,15 +273,33 @@ def main(args: Args) -> None:
     es.save_atomic(skill_ck(args.iters), os.path.join(args.output_dir, "skills.pt"))
     es.save_atomic(policy_ck(args.iters), os.path.join(args.output_dir, "policy.pt"))
     agent = SeqAgent(policy.eval(), policy_ck(args.iters), skill_model.eval(), None, device, args.seed)
-    res = evaluate_and_write(agent, policy_ck(args.iters), tasks, args, {
-        "skill_checkpoint": os.path.join(args.output_dir, "skills.pt"),
-        "policy_checkpoint": os.path.join(args.output_dir, "policy.pt"), "from_scratch": args.from_scratch,
-        "pretrained_skill_checkpoint": args.skill_checkpoint, "pretrained_policy_checkpoint": args.policy_checkpoint,
-        "iters": args.iters}, args.output_dir)
-    curve.append({"iteration": args.iters, "mean_success_rate": res["mean_success_rate"],
-                  "mean_return": res["mean_return"], "tasks": res["tasks"]})
-    es.write_json({"from_scratch": args.from_scratch, "curve": curve, "args": asdict(args)},
-                  os.path.join(args.output_dir, "curve.json"))
+    res = evaluate_and_write(
+        agent,
+        policy_ck(args.iters),
+        tasks,
+        args,
+        {
+            "skill_checkpoint": os.path.join(args.output_dir, "skills.pt"),
+            "policy_checkpoint": os.path.join(args.output_dir, "policy.pt"),
+            "from_scratch": args.from_scratch,
+            "pretrained_skill_checkpoint": args.skill_checkpoint,
+            "pretrained_policy_checkpoint": args.policy_checkpoint,
+            "iters": args.iters,
+        },
+        args.output_dir,
+    )
+    curve.append(
+        {
+            "iteration": args.iters,
+            "mean_success_rate": res["mean_success_rate"],
+            "mean_return": res["mean_return"],
+            "tasks": res["tasks"],
+        }
+    )
+    es.write_json(
+        {"from_scratch": args.from_scratch, "curve": curve, "args": asdict(args)},
+        os.path.join(args.output_dir, "curve.json"),
+    )
     writer.close()
 
 

@@ -30,19 +30,40 @@ import os
 import sys
 import time
 from dataclasses import asdict, dataclass
-from typing import Literal, Optional
+from typing import Literal
 
 import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from collect_sac import (ACT_DIM, EPISODE_LEN, GoSkillError, ensure_writable, load_datasets, progress, require,
-                         require_counts, resolve_tasks)
-from extract_skills import (CKPT_VERSION, CausalTransformer, CheckpointError, build_from_checkpoint, check_finite,
-                            label_skills, load_checkpoint,
-                            load_skill_model, make_optimizer, pooled_stats, report_peak_memory, restore_generator,
-                            save_atomic, setup)
+from collect_sac import (
+    ACT_DIM,
+    EPISODE_LEN,
+    GoSkillError,
+    ensure_writable,
+    load_datasets,
+    progress,
+    require,
+    require_counts,
+    resolve_tasks,
+)
+from extract_skills import (
+    CKPT_VERSION,
+    CausalTransformer,
+    CheckpointError,
+    build_from_checkpoint,
+    check_finite,
+    label_skills,
+    load_checkpoint,
+    load_skill_model,
+    make_optimizer,
+    pooled_stats,
+    report_peak_memory,
+    restore_generator,
+    save_atomic,
+    setup,
+)
 
 
 @dataclass
@@ -128,8 +149,9 @@ def returns_to_go(rewards: np.ndarray, starts: np.ndarray) -> np.ndarray:
     return tail[:, starts].astype(np.float32)
 
 
-def build_sequences(kind: str, data: dict, skill_model, obs_mean: torch.Tensor, obs_std: torch.Tensor,
-                    return_scale: float, horizon: int) -> dict:
+def build_sequences(
+    kind: str, data: dict, skill_model, obs_mean: torch.Tensor, obs_std: torch.Tensor, return_scale: float, horizon: int
+) -> dict:
     """One task's episodes -> per-position arrays that the sampler cuts decision sequences from.
 
     GO-Skill (Sec. 3.2 "Dataset Preprocessing"): every window s_{p:p+H} (stride 1, p = 0..500-H) is
@@ -143,8 +165,13 @@ def build_sequences(kind: str, data: dict, skill_model, obs_mean: torch.Tensor, 
     obs = torch.as_tensor(data["observations"])
     if kind == "go-skill":
         starts = np.arange(0, EPISODE_LEN - horizon + 1)
-        idx, emb = label_skills(skill_model, obs, torch.as_tensor(data["actions"]), torch.as_tensor(starts),
-                                embeddings=not skill_model.use_vq)
+        idx, emb = label_skills(
+            skill_model,
+            obs,
+            torch.as_tensor(data["actions"]),
+            torch.as_tensor(starts),
+            embeddings=not skill_model.use_vq,
+        )
         tokens, targets, stride = (None, idx, horizon) if skill_model.use_vq else (emb, emb, horizon)
     else:
         starts = np.arange(EPISODE_LEN)
@@ -152,12 +179,17 @@ def build_sequences(kind: str, data: dict, skill_model, obs_mean: torch.Tensor, 
         stride = 1
     states = obs[:, starts]
     states.sub_(obs_mean).div_(obs_std)  # in place: one copy of the observations, not three
-    return {"rtg": torch.as_tensor(returns_to_go(data["rewards"], starts)) / return_scale, "states": states,
-            "tokens": None if tokens is None else tokens.float(), "targets": targets, "stride": stride,
-            "returns": torch.as_tensor(data["rewards"].sum(1))}
+    return {
+        "rtg": torch.as_tensor(returns_to_go(data["rewards"], starts)) / return_scale,
+        "states": states,
+        "tokens": None if tokens is None else tokens.float(),
+        "targets": targets,
+        "stride": stride,
+        "returns": torch.as_tensor(data["rewards"].sum(1)),
+    }
 
 
-def make_prompts(seqs: dict[str, dict], prompt_len: int, top: int, token_table: Optional[torch.Tensor]) -> dict:
+def make_prompts(seqs: dict[str, dict], prompt_len: int, top: int, token_table: torch.Tensor | None) -> dict:
     """Per task: the last K* decisions of each of its `top` best-return episodes (Prompt-DT's stochastic
     prompt, official `stochastic_prompt: true`); a batch or an evaluation episode draws one of them.
 
@@ -194,22 +226,54 @@ class SeqPolicy(nn.Module):
     (the paper's MH-MTDT / MH-Prompt-DT baselines), chosen by the task index.
     """
 
-    def __init__(self, obs_dim: int, token_dim: int, out_dim: int, max_timestep: int, n_layers: int, n_heads: int,
-                 d_model: int, dropout: float, context_len: int, prompt_len: int, use_prompt: bool, output: str,
-                 n_task_heads: int = 1):
+    def __init__(
+        self,
+        obs_dim: int,
+        token_dim: int,
+        out_dim: int,
+        max_timestep: int,
+        n_layers: int,
+        n_heads: int,
+        d_model: int,
+        dropout: float,
+        context_len: int,
+        prompt_len: int,
+        use_prompt: bool,
+        output: str,
+        n_task_heads: int = 1,
+    ):
         super().__init__()
-        self.cfg = dict(obs_dim=obs_dim, token_dim=token_dim, out_dim=out_dim, max_timestep=max_timestep,
-                        n_layers=n_layers, n_heads=n_heads, d_model=d_model, dropout=dropout, context_len=context_len,
-                        prompt_len=prompt_len, use_prompt=use_prompt, output=output, n_task_heads=n_task_heads)
+        self.cfg = dict(
+            obs_dim=obs_dim,
+            token_dim=token_dim,
+            out_dim=out_dim,
+            max_timestep=max_timestep,
+            n_layers=n_layers,
+            n_heads=n_heads,
+            d_model=d_model,
+            dropout=dropout,
+            context_len=context_len,
+            prompt_len=prompt_len,
+            use_prompt=use_prompt,
+            output=output,
+            n_task_heads=n_task_heads,
+        )
         self.use_prompt, self.output, self.K = use_prompt, output, context_len
-        self.token_dim, self.max_timestep, self.out_dim, self.n_task_heads = token_dim, max_timestep, out_dim, n_task_heads
+        self.token_dim, self.max_timestep, self.out_dim, self.n_task_heads = (
+            token_dim,
+            max_timestep,
+            out_dim,
+            n_task_heads,
+        )
         self.embed_rtg, self.embed_state = nn.Linear(1, d_model), nn.Linear(obs_dim, d_model)
         self.embed_token, self.embed_time = nn.Linear(token_dim, d_model), nn.Embedding(max_timestep, d_model)
         if use_prompt:
             self.prompt_rtg, self.prompt_state = nn.Linear(1, d_model), nn.Linear(obs_dim, d_model)
             self.prompt_token, self.prompt_time = nn.Linear(token_dim, d_model), nn.Embedding(max_timestep, d_model)
         self.embed_ln = nn.LayerNorm(d_model)
-        self.transformer = CausalTransformer(n_layers, n_heads, d_model, dropout, 3 * (context_len + prompt_len * use_prompt))
+        self.transformer = CausalTransformer(
+            n_layers, n_heads, d_model, dropout, 3 * (context_len + prompt_len * use_prompt)
+        )
         self.head = nn.Linear(d_model, out_dim * n_task_heads)
 
     @staticmethod
@@ -220,7 +284,7 @@ class SeqPolicy(nn.Module):
         seq = torch.stack([e_rtg(rtg[..., None]) + tt, e_state(states) + tt, e_token(tokens) + tt], 2)  # [B, L, 3, d]
         return seq.flatten(1, 2)
 
-    def forward(self, hist: tuple, prompt: Optional[tuple] = None, task: Optional[torch.Tensor] = None) -> torch.Tensor:
+    def forward(self, hist: tuple, prompt: tuple | None = None, task: torch.Tensor | None = None) -> torch.Tensor:
         """hist / prompt = (rtg, states, tokens, timesteps), task [B]; -> prediction at every history state token
         [B, L, out]."""
         x = self.embed((self.embed_rtg, self.embed_state, self.embed_token, self.embed_time), *hist)
@@ -230,7 +294,7 @@ class SeqPolicy(nn.Module):
             n_prompt = p.shape[1]
             x = torch.cat([p, x], 1)
         h = self.transformer(self.embed_ln(x))
-        out = self.head(h[:, n_prompt + 1:: 3])  # the state tokens of the history: [B, L, out * heads]
+        out = self.head(h[:, n_prompt + 1 :: 3])  # the state tokens of the history: [B, L, out * heads]
         if self.n_task_heads > 1:  # MH baselines: the head of each sequence's task
             B, L = out.shape[:2]
             out = out.view(B, L, self.n_task_heads, self.out_dim)[torch.arange(B, device=out.device), :, task]
@@ -275,8 +339,15 @@ class SequenceSampler:
     decision sequences at every phase of the H-step grid; augment=False keeps o = 0 (the paper's text).
     """
 
-    def __init__(self, seqs: dict[str, dict], prompts: dict, K: int, augment: bool, device,
-                 token_table: Optional[torch.Tensor] = None):
+    def __init__(
+        self,
+        seqs: dict[str, dict],
+        prompts: dict,
+        K: int,
+        augment: bool,
+        device,
+        token_table: torch.Tensor | None = None,
+    ):
         first = next(iter(seqs.values()))
         cat = lambda k: torch.cat([s[k] for s in seqs.values()]).to(device)
         self.rtg, self.states, self.targets = cat("rtg"), cat("states"), cat("targets")
@@ -324,7 +395,7 @@ def load_policy(path: str, device="cpu") -> tuple[nn.Module, dict]:
     return model, ck
 
 
-def prepare(args, tasks: list[str], device, skill_ck_path: Optional[str]):
+def prepare(args, tasks: list[str], device, skill_ck_path: str | None):
     """Data, frozen skill model and sequences for a policy run (shared with finetune_ml45.py)."""
     data = load_datasets(args.data_dir, tasks, args.data_quality)
     skill_model, skill_ck = None, None
@@ -332,8 +403,10 @@ def prepare(args, tasks: list[str], device, skill_ck_path: Optional[str]):
         skill_model, skill_ck = load_skill_model(skill_ck_path, device)
         obs_dim = data[tasks[0]]["observations"].shape[-1]
         if skill_ck["model_args"]["obs_dim"] != obs_dim:
-            raise CheckpointError(f"{skill_ck_path}: field 'model_args.obs_dim': expected {obs_dim} (the data), "
-                                  f"found {skill_ck['model_args']['obs_dim']}")
+            raise CheckpointError(
+                f"{skill_ck_path}: field 'model_args.obs_dim': expected {obs_dim} (the data), "
+                f"found {skill_ck['model_args']['obs_dim']}"
+            )
         mean, std = skill_model.obs_mean.cpu(), skill_model.obs_std.cpu()
     else:
         mean, std, _ = pooled_stats(data)
@@ -342,7 +415,7 @@ def prepare(args, tasks: list[str], device, skill_ck_path: Optional[str]):
     return data, skill_model, skill_ck, seqs, mean, std, horizon
 
 
-def token_table_of(skill_model) -> Optional[torch.Tensor]:
+def token_table_of(skill_model) -> torch.Tensor | None:
     """Skill index -> token: the frozen codebook (discrete skills), else None (tokens stored)."""
     return skill_model.vq.codebook.detach().float().cpu() if skill_model is not None and skill_model.use_vq else None
 
@@ -358,8 +431,21 @@ def build_policy(args, skill_model, obs_dim: int, max_timestep: int, n_tasks: in
         token_dim, out_dim, output = ACT_DIM, ACT_DIM, "action"
     use_prompt = args.policy in ("go-skill", "prompt-dt", "mh-prompt-dt")
     n_task_heads = n_tasks if args.policy.startswith("mh-") else 1
-    return SeqPolicy(obs_dim, token_dim, out_dim, max_timestep, args.n_layers, args.n_heads, args.d_model, args.dropout,
-                     args.context_len, args.prompt_len, use_prompt, output, n_task_heads)
+    return SeqPolicy(
+        obs_dim,
+        token_dim,
+        out_dim,
+        max_timestep,
+        args.n_layers,
+        args.n_heads,
+        args.d_model,
+        args.dropout,
+        args.context_len,
+        args.prompt_len,
+        use_prompt,
+        output,
+        n_task_heads,
+    )
 
 
 def policy_step(model, opt, sched, sampler, args, gen, amp):
@@ -376,8 +462,20 @@ def policy_step(model, opt, sched, sampler, args, gen, amp):
     return loss.detach(), pred.detach(), target, mask
 
 
-def train_steps(model, opt, sched, sampler, args, gen, amp, n_steps: int, start: int = 0, writer=None, desc="policy",
-                log_prefix: str = ""):
+def train_steps(
+    model,
+    opt,
+    sched,
+    sampler,
+    args,
+    gen,
+    amp,
+    n_steps: int,
+    start: int = 0,
+    writer=None,
+    desc="policy",
+    log_prefix: str = "",
+):
     """The policy's training loop (Algorithm 2); also driven by finetune_ml45.py. Returns the losses as one
     tensor (kept on the device: no host sync per step; `.item()` only at log time)."""
     model.train()
@@ -400,27 +498,65 @@ def train_steps(model, opt, sched, sampler, args, gen, amp, n_steps: int, start:
     return losses
 
 
-def policy_checkpoint(model, opt, sched, args, tasks, prompts, target_returns, mean, std, horizon, skill_ck,
-                      benchmark_seed, step, extra=None) -> dict:
+def policy_checkpoint(
+    model,
+    opt,
+    sched,
+    args,
+    tasks,
+    prompts,
+    target_returns,
+    mean,
+    std,
+    horizon,
+    skill_ck,
+    benchmark_seed,
+    step,
+    extra=None,
+) -> dict:
     """prompts: `make_prompts` without target_return (every top episode's tail; evaluation draws one per episode)."""
     prompts_eval = {k: v.cpu() for k, v in prompts.items() if k != "target_return"}
-    return {"format_version": CKPT_VERSION, "kind": "policy", "policy": args.policy, "model_args": model.cfg,
-            "model": model.state_dict(), "tasks": tasks, "prompts": prompts_eval,
-            "prompt_kind": "tail-of-top-episodes",
-            "target_returns": {t: float(r) for t, r in zip(tasks, target_returns)}, "return_scale": args.return_scale,
-            "obs_mean": mean, "obs_std": std, "horizon": horizon, "benchmark_seed": benchmark_seed,
-            "skill_set_id": skill_ck["skill_set_id"] if skill_ck else None, "data_quality": args.data_quality,
-            "args": asdict(args), "step": step, "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
-            **(extra or {})}
+    return {
+        "format_version": CKPT_VERSION,
+        "kind": "policy",
+        "policy": args.policy,
+        "model_args": model.cfg,
+        "model": model.state_dict(),
+        "tasks": tasks,
+        "prompts": prompts_eval,
+        "prompt_kind": "tail-of-top-episodes",
+        "target_returns": {t: float(r) for t, r in zip(tasks, target_returns)},
+        "return_scale": args.return_scale,
+        "obs_mean": mean,
+        "obs_std": std,
+        "horizon": horizon,
+        "benchmark_seed": benchmark_seed,
+        "skill_set_id": skill_ck["skill_set_id"] if skill_ck else None,
+        "data_quality": args.data_quality,
+        "args": asdict(args),
+        "step": step,
+        "optimizer": opt.state_dict(),
+        "scheduler": sched.state_dict(),
+        **(extra or {}),
+    }
 
 
 def check_args(args: Args) -> None:
     """Every flag in range before any work: one line naming the flag, the value and what is allowed."""
-    require_counts(("--iters", args.iters), ("--batch-per-task", args.batch_per_task), ("--n-layers", args.n_layers),
-                   ("--n-heads", args.n_heads), ("--d-model", args.d_model), ("--context-len", args.context_len),
-                   ("--prompt-len", args.prompt_len), ("--prompt-top-episodes", args.prompt_top_episodes),
-                   ("--bc-hidden", args.bc_hidden), ("--bc-layers", args.bc_layers), ("--log-every", args.log_every),
-                   ("--save-every", args.save_every))
+    require_counts(
+        ("--iters", args.iters),
+        ("--batch-per-task", args.batch_per_task),
+        ("--n-layers", args.n_layers),
+        ("--n-heads", args.n_heads),
+        ("--d-model", args.d_model),
+        ("--context-len", args.context_len),
+        ("--prompt-len", args.prompt_len),
+        ("--prompt-top-episodes", args.prompt_top_episodes),
+        ("--bc-hidden", args.bc_hidden),
+        ("--bc-layers", args.bc_layers),
+        ("--log-every", args.log_every),
+        ("--save-every", args.save_every),
+    )
     require_counts(("--warmup-steps", args.warmup_steps), minimum=0)
     require(args.d_model % args.n_heads == 0, "--d-model", args.d_model, f"a multiple of --n-heads {args.n_heads}")
     require(args.warmup_steps < args.iters, "--warmup-steps", args.warmup_steps, f"fewer than --iters {args.iters}")
@@ -444,8 +580,10 @@ def main(args: Args) -> None:
     data, skill_model, skill_ck, seqs, mean, std, horizon = prepare(args, tasks, device, args.skill_checkpoint)
     benchmark_seed = data[tasks[0]]["metadata"]["benchmark_seed"]
     if skill_ck is not None and skill_ck["benchmark_seed"] != benchmark_seed:
-        raise CheckpointError(f"{args.skill_checkpoint}: field 'benchmark_seed': expected {benchmark_seed} "
-                              f"(the data), found {skill_ck['benchmark_seed']}")
+        raise CheckpointError(
+            f"{args.skill_checkpoint}: field 'benchmark_seed': expected {benchmark_seed} "
+            f"(the data), found {skill_ck['benchmark_seed']}"
+        )
     first = seqs[tasks[0]]
     token_table = token_table_of(skill_model)
     prompts = make_prompts(seqs, args.prompt_len, args.prompt_top_episodes, token_table)
@@ -453,8 +591,10 @@ def main(args: Args) -> None:
     max_timestep = (first["rtg"].shape[1] - 1) // first["stride"] + 1  # decisions per episode
     model = build_policy(args, skill_model, first["states"].shape[-1], max_timestep, len(tasks)).to(device)
     opt, sched = make_optimizer(model, args)
-    print(f"policy {args.policy}: {sum(p.numel() for p in model.parameters()) / 1e6:.2f}M parameters, "
-          f"{len(tasks)} tasks, {max_timestep} decisions per episode, phase offsets {sampler.n_offsets}")
+    print(
+        f"policy {args.policy}: {sum(p.numel() for p in model.parameters()) / 1e6:.2f}M parameters, "
+        f"{len(tasks)} tasks, {max_timestep} decisions per episode, phase offsets {sampler.n_offsets}"
+    )
     if model.output == "skill_index":
         counts = torch.bincount(sampler.targets.flatten(), minlength=skill_model.M)
         print(f"skill labels at decision points: {counts.tolist()}")
@@ -465,11 +605,14 @@ def main(args: Args) -> None:
         if ck["model_args"] != model.cfg or ck["tasks"] != tasks or ck["policy"] != args.policy:
             raise CheckpointError(f"{last}: field 'model_args': differs from this run's args (policy, sizes or tasks)")
         if ck["skill_set_id"] != (skill_ck["skill_set_id"] if skill_ck else None):
-            raise CheckpointError(f"{last}: field 'skill_set_id': expected {skill_ck['skill_set_id'] if skill_ck else None} "
-                                  f"(the skills of {args.skill_checkpoint}), found {ck['skill_set_id']}")
+            raise CheckpointError(
+                f"{last}: field 'skill_set_id': expected {skill_ck['skill_set_id'] if skill_ck else None} "
+                f"(the skills of {args.skill_checkpoint}), found {ck['skill_set_id']}"
+            )
         if int(ck["step"]) > args.iters:
-            raise CheckpointError(f"{last}: field 'step': {ck['step']} is past --iters {args.iters}; resume with "
-                                  f"--iters >= {ck['step']}")
+            raise CheckpointError(
+                f"{last}: field 'step': {ck['step']} is past --iters {args.iters}; resume with --iters >= {ck['step']}"
+            )
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
         sched.load_state_dict(ck["scheduler"])
@@ -479,10 +622,25 @@ def main(args: Args) -> None:
         print(f"resumed from {last} at iteration {start}")
 
     writer = SummaryWriter(os.path.join("runs", f"{args.exp_name}__{args.seed}__{int(time.time())}"))
-    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))
-    ckpt = lambda step: policy_checkpoint(model, opt, sched, args, tasks, prompts, prompts["target_return"], mean, std,
-                                          horizon, skill_ck, benchmark_seed, step, {"generator": gen.get_state(),
-                                                                             "torch_rng": torch.get_rng_state()})
+    writer.add_text(
+        "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items())
+    )
+    ckpt = lambda step: policy_checkpoint(
+        model,
+        opt,
+        sched,
+        args,
+        tasks,
+        prompts,
+        prompts["target_return"],
+        mean,
+        std,
+        horizon,
+        skill_ck,
+        benchmark_seed,
+        step,
+        {"generator": gen.get_state(), "torch_rng": torch.get_rng_state()},
+    )
     t0, step = time.time(), start
     while step < args.iters:
         n = min(args.save_every - step % args.save_every, args.iters - step)

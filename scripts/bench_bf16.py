@@ -40,17 +40,37 @@ def build(size, gen):
     layers, width, heads, hidden, K, K_star = size
     rng = np.random.default_rng(0)
     tasks = [f"t{i}" for i in range(N_TASKS)]
-    raw = {t: {"observations": rng.normal(size=(4, cs.EPISODE_LEN + 1, cs.OBS_DIM)).astype(np.float32),
-               "actions": rng.uniform(-1, 1, (4, cs.EPISODE_LEN, cs.ACT_DIM)).astype(np.float32),
-               "rewards": rng.uniform(0, 10, (4, cs.EPISODE_LEN)).astype(np.float32)} for t in tasks}
+    raw = {
+        t: {
+            "observations": rng.normal(size=(4, cs.EPISODE_LEN + 1, cs.OBS_DIM)).astype(np.float32),
+            "actions": rng.uniform(-1, 1, (4, cs.EPISODE_LEN, cs.ACT_DIM)).astype(np.float32),
+            "rewards": rng.uniform(0, 10, (4, cs.EPISODE_LEN)).astype(np.float32),
+        }
+        for t in tasks
+    }
     mean, std, act_std = es.pooled_stats(raw)
-    model = es.SkillModel(cs.OBS_DIM, cs.ACT_DIM, 10, 16, 64, layers, heads, width, 0.1, hidden,
-                          False, False, False, False)
+    model = es.SkillModel(
+        cs.OBS_DIM, cs.ACT_DIM, 10, 16, 64, layers, heads, width, 0.1, hidden, False, False, False, False
+    )
     model.set_normalization(mean, std, act_std)
     data = es.EpisodeData(raw, tasks, mean, std, "cpu")
-    args = SimpleNamespace(lr=3e-4, weight_decay=1e-4, warmup_steps=10, grad_clip=1.0, vq_alpha=0.25,
-                           no_resampling=False, batch_per_task=8, focal_gamma=2.0, policy="go-skill",
-                           n_layers=layers, n_heads=heads, d_model=width, dropout=0.1, context_len=K, prompt_len=K_star)
+    args = SimpleNamespace(
+        lr=3e-4,
+        weight_decay=1e-4,
+        warmup_steps=10,
+        grad_clip=1.0,
+        vq_alpha=0.25,
+        no_resampling=False,
+        batch_per_task=8,
+        focal_gamma=2.0,
+        policy="go-skill",
+        n_layers=layers,
+        n_heads=heads,
+        d_model=width,
+        dropout=0.1,
+        context_len=K,
+        prompt_len=K_star,
+    )
     starts = torch.arange(0, cs.EPISODE_LEN - 10 + 1)
     labels, _ = es.label_skills(model, data.obs, data.act, starts, normalized=True)
     index = es.build_skill_index(labels, starts)
@@ -74,8 +94,9 @@ def build(size, gen):
 
     steps = {
         "extraction": extraction,
-        "enhancement": lambda amp: es.enhancement_step(model, opt_d, dec_params, data, index, N_TASKS * 16, args,
-                                                       gen, amp),
+        "enhancement": lambda amp: es.enhancement_step(
+            model, opt_d, dec_params, data, index, N_TASKS * 16, args, gen, amp
+        ),
         "policy": lambda amp: tp.policy_step(policy, opt_p, sched_p, sampler, args, gen, amp),
     }
     return model, policy, steps

@@ -12,22 +12,25 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
-
 from helpers import COLLECT_ARGS, POLICY_ARGS, SKILLS_A_ARGS, SKILLS_SHORT_ARGS, run_stage, save_proc, shared
 
 
 @pytest.fixture(scope="session")
 def dataset(tmp_path_factory) -> Path:
     """Scripted reach + push, 4 episodes each (noise std 1 -> 0): `<folder>/data/<task>.npz`."""
+
     def build(folder):
         save_proc(folder, run_stage("collect_sac", [*COLLECT_ARGS, "--data-dir", folder / "data"], folder))
+
     return shared(tmp_path_factory, "data", COLLECT_ARGS, build) / "data"
 
 
 def _skill_run(tmp_path_factory, dataset, name, args) -> SimpleNamespace:
     def build(folder):
-        save_proc(folder, run_stage("extract_skills", [*args, "--data-dir", dataset, "--output-dir", folder / "out"],
-                                    folder))
+        save_proc(
+            folder, run_stage("extract_skills", [*args, "--data-dir", dataset, "--output-dir", folder / "out"], folder)
+        )
+
     folder = shared(tmp_path_factory, name, args, build)
     return SimpleNamespace(cwd=folder, out=folder / "out", stdout=(folder / "stdout.txt").read_text())
 
@@ -49,12 +52,25 @@ def skills_short(tmp_path_factory, dataset) -> SimpleNamespace:
 def policies(tmp_path_factory, dataset, skills_a):
     """policies(kind) -> the folder of a tiny train_policy.py run (built on first use);
     the go-skill policy is trained on skills_a's `skills_extract.pt`."""
+
     def get(kind: str) -> SimpleNamespace:
         def build(folder):
             extra = ["--skill-checkpoint", skills_a.out / "skills_extract.pt"] if kind == "go-skill" else []
-            save_proc(folder, run_stage("train_policy", [*POLICY_ARGS[kind], *extra, "--data-dir", dataset,
-                                                         "--output-dir", folder / "out"], folder))
+            save_proc(
+                folder,
+                run_stage(
+                    "train_policy",
+                    [*POLICY_ARGS[kind], *extra, "--data-dir", dataset, "--output-dir", folder / "out"],
+                    folder,
+                ),
+            )
+
         folder = shared(tmp_path_factory, f"policy_{kind}", POLICY_ARGS[kind], build)
-        return SimpleNamespace(cwd=folder, out=folder / "out", path=folder / "out" / "policy.pt",
-                               stdout=(folder / "stdout.txt").read_text())
+        return SimpleNamespace(
+            cwd=folder,
+            out=folder / "out",
+            path=folder / "out" / "policy.pt",
+            stdout=(folder / "stdout.txt").read_text(),
+        )
+
     return get

@@ -31,7 +31,7 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:  # the stage scripts, importable (`import collect_sac`)
     sys.path.insert(0, str(REPO))
 
-import collect_sac as cs
+import collect_sac as cs  # noqa: E402 (after the sys.path line above)
 
 TIMEOUT = 600  # seconds per subprocess: a hung run fails its test instead of the whole job
 TASKS = ["reach-v3", "push-v3"]
@@ -40,15 +40,50 @@ OBS_DIM, ACT_DIM = cs.OBS_DIM, cs.ACT_DIM
 
 # the session fixtures' settings (tests/conftest.py): scripted data, two tiny skill runs, tiny policies
 COLLECT_ARGS = ["--behavior", "scripted", "--tasks", "reach,push", "--episodes-per-task", str(EPISODES)]
-TINY = ["--tasks", "reach,push", "--n-layers", "1", "--d-model", "32", "--n-heads", "2", "--encoder-hidden", "32",
-        "--kmeans-init-step", "20", "--reseed-every", "20", "--warmup-steps", "10", "--batch-per-task", "8",
-        "--no-cuda"]
+TINY = [
+    "--tasks",
+    "reach,push",
+    "--n-layers",
+    "1",
+    "--d-model",
+    "32",
+    "--n-heads",
+    "2",
+    "--encoder-hidden",
+    "32",
+    "--kmeans-init-step",
+    "20",
+    "--reseed-every",
+    "20",
+    "--warmup-steps",
+    "10",
+    "--batch-per-task",
+    "8",
+    "--no-cuda",
+]
 SKILLS_A_ARGS = [*TINY, "--extract-iters", "60", "--enhance-iters", "40", "--log-every", "5"]
 SKILLS_SHORT_ARGS = [*TINY, "--extract-iters", "40", "--enhance-iters", "0", "--save-every", "20", "--log-every", "10"]
 H_DEFAULT, M_DEFAULT = 10, 16  # the skill horizon and codebook size of those runs (extract_skills.py defaults)
 
-POLICY_TINY = ["--tasks", "reach,push", "--n-layers", "1", "--d-model", "32", "--n-heads", "2", "--context-len", "4",
-               "--prompt-len", "2", "--warmup-steps", "5", "--log-every", "10", "--no-cuda"]
+POLICY_TINY = [
+    "--tasks",
+    "reach,push",
+    "--n-layers",
+    "1",
+    "--d-model",
+    "32",
+    "--n-heads",
+    "2",
+    "--context-len",
+    "4",
+    "--prompt-len",
+    "2",
+    "--warmup-steps",
+    "5",
+    "--log-every",
+    "10",
+    "--no-cuda",
+]
 POLICY_ARGS = {
     # the GO-Skill policy of the integration run, long enough to see its loss go down
     "go-skill": [*POLICY_TINY, "--policy", "go-skill", "--iters", "150", "--batch-per-task", "8"],
@@ -67,16 +102,19 @@ def stage_cmd(script: str, args) -> list[str]:
 
 def run_stage(script: str, args, cwd: Path, check: bool = True) -> subprocess.CompletedProcess:
     cwd.mkdir(parents=True, exist_ok=True)
-    proc = subprocess.run(stage_cmd(script, args), cwd=cwd, capture_output=True, text=True, timeout=TIMEOUT,
-                          stdin=subprocess.DEVNULL)
+    proc = subprocess.run(
+        stage_cmd(script, args), cwd=cwd, capture_output=True, text=True, timeout=TIMEOUT, stdin=subprocess.DEVNULL
+    )
     if check:
         assert proc.returncode == 0, describe(proc)
     return proc
 
 
 def describe(proc) -> str:
-    return (f"{Path(proc.args[1]).name} {' '.join(map(str, proc.args[2:]))} exited {proc.returncode}\n"
-            f"--- stdout ---\n{proc.stdout[-4000:]}\n--- stderr ---\n{proc.stderr[-4000:]}")
+    return (
+        f"{Path(proc.args[1]).name} {' '.join(map(str, proc.args[2:]))} exited {proc.returncode}\n"
+        f"--- stdout ---\n{proc.stdout[-4000:]}\n--- stderr ---\n{proc.stderr[-4000:]}"
+    )
 
 
 def assert_one_error_line(proc, *words) -> str:
@@ -94,7 +132,7 @@ def assert_one_error_line(proc, *words) -> str:
 def with_flag(args: list, flag: str, value: str) -> list:
     """`args` with the value of `flag` replaced."""
     i = args.index(flag)
-    return [*args[:i + 1], value, *args[i + 2:]]
+    return [*args[: i + 1], value, *args[i + 2 :]]
 
 
 def no_tmp_files(folder: Path) -> None:

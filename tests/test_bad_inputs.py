@@ -8,7 +8,6 @@ import shutil
 
 import numpy as np
 import pytest
-
 from helpers import COLLECT_ARGS, POLICY_ARGS, TINY, assert_one_error_line, no_tmp_files, run_stage, with_flag
 
 SKILL = [*TINY, "--extract-iters", "60", "--enhance-iters", "40"]
@@ -23,19 +22,28 @@ ARG_CASES = {
     "n-heads-0": ("extract_skills", with_flag(SKILL, "--n-heads", "0"), ["--n-heads 0"]),
     "save-every-0": ("extract_skills", [*SKILL, "--save-every", "0"], ["--save-every 0"]),
     "skill-batch-0": ("extract_skills", with_flag(SKILL, "--batch-per-task", "0"), ["--batch-per-task 0"]),
-    "kmeans-past-extraction": ("extract_skills", with_flag(SKILL, "--kmeans-init-step", "60"),
-                               ["--kmeans-init-step 60", "never fitted"]),
+    "kmeans-past-extraction": (
+        "extract_skills",
+        with_flag(SKILL, "--kmeans-init-step", "60"),
+        ["--kmeans-init-step 60", "never fitted"],
+    ),
     "skill-d-model-heads": ("extract_skills", with_flag(SKILL, "--d-model", "31"), ["--d-model 31", "--n-heads 2"]),
     "skill-resume-nothing": ("extract_skills", [*SKILL, "--resume"], ["skills_last.pt", "--resume", "not found"]),
     "policy-iters-0": ("train_policy", with_flag(POLICY, "--iters", "0"), ["--iters 0"]),
     "policy-iters-negative": ("train_policy", with_flag(POLICY, "--iters", "-3"), ["--iters -3"]),
     "policy-batch-0": ("train_policy", with_flag(POLICY, "--batch-per-task", "0"), ["--batch-per-task 0"]),
     "policy-save-every-negative": ("train_policy", [*POLICY, "--save-every", "-1"], ["--save-every -1"]),
-    "policy-warmup-past-iters": ("train_policy", with_flag(POLICY, "--warmup-steps", "150"),
-                                 ["--warmup-steps 150", "--iters 150"]),
+    "policy-warmup-past-iters": (
+        "train_policy",
+        with_flag(POLICY, "--warmup-steps", "150"),
+        ["--warmup-steps 150", "--iters 150"],
+    ),
     "policy-resume-nothing": ("train_policy", [*POLICY, "--resume"], ["policy_last.pt", "not found"]),
-    "collect-episodes-negative": ("collect_sac", with_flag(COLLECT_ARGS, "--episodes-per-task", "-1"),
-                                  ["--episodes-per-task -1"]),
+    "collect-episodes-negative": (
+        "collect_sac",
+        with_flag(COLLECT_ARGS, "--episodes-per-task", "-1"),
+        ["--episodes-per-task -1"],
+    ),
     "collect-workers-0": ("collect_sac", [*COLLECT_ARGS, "--num-workers", "0"], ["--num-workers 0"]),
     "evaluate-episodes-0": ("evaluate", ["--episodes-per-task", "0", "--no-cuda"], ["--episodes-per-task 0"]),
 }
@@ -46,7 +54,8 @@ def test_bad_argument_is_one_line_and_writes_nothing(name, tmp_path, dataset):
     stage, args, words = ARG_CASES[name]
     out = tmp_path / "out"
     extra = {"collect_sac": ["--data-dir", out], "evaluate": ["--output-dir", out]}.get(
-        stage, ["--data-dir", dataset, "--output-dir", out])
+        stage, ["--data-dir", dataset, "--output-dir", out]
+    )
     proc = run_stage(stage, [*args, *extra], tmp_path / "cwd", check=False)
     assert_one_error_line(proc, *words)
     assert len([ln for ln in proc.stderr.splitlines() + proc.stdout.splitlines() if ln.strip()]) <= 3
@@ -66,13 +75,31 @@ def test_skill_resume_on_other_data_or_a_shorter_schedule_is_refused(tmp_path, d
     out = tmp_path / "out"
     shutil.copytree(skills_short.out, out)
     before = (out / "skills_last.pt").read_bytes()
-    base = ["--tasks", "reach,push", *TINY[2:], "--save-every", "20", "--data-dir", dataset, "--output-dir", out,
-            "--resume"]
-    other = run_stage("extract_skills", [*base, "--extract-iters", "60", "--enhance-iters", "0",
-                                         "--data-quality", "sub-optimal"], tmp_path, check=False)
+    base = [
+        "--tasks",
+        "reach,push",
+        *TINY[2:],
+        "--save-every",
+        "20",
+        "--data-dir",
+        dataset,
+        "--output-dir",
+        out,
+        "--resume",
+    ]
+    other = run_stage(
+        "extract_skills",
+        [*base, "--extract-iters", "60", "--enhance-iters", "0", "--data-quality", "sub-optimal"],
+        tmp_path,
+        check=False,
+    )
     assert_one_error_line(other, "skills_last.pt", "data_fingerprint")
-    shorter = run_stage("extract_skills", [*base, "--extract-iters", "30", "--enhance-iters", "10",
-                                           "--kmeans-init-step", "10", "--reseed-every", "10"], tmp_path, check=False)
+    shorter = run_stage(
+        "extract_skills",
+        [*base, "--extract-iters", "30", "--enhance-iters", "10", "--kmeans-init-step", "10", "--reseed-every", "10"],
+        tmp_path,
+        check=False,
+    )
     assert_one_error_line(shorter, "skills_last.pt", "never rewound")
     assert (out / "skills_last.pt").read_bytes() == before
     no_tmp_files(out)
@@ -83,9 +110,21 @@ def test_policy_resume_against_another_skill_set_is_refused(tmp_path, dataset, p
     out = tmp_path / "out"
     shutil.copytree(pol.out, out)
     before = (out / "policy_last.pt").read_bytes()
-    proc = run_stage("train_policy", [*with_flag(POLICY, "--iters", "200"), "--resume", "--data-dir", dataset,
-                                      "--skill-checkpoint", skills_short.out / "skills_extract.pt", "--output-dir", out],
-                     tmp_path, check=False)
+    proc = run_stage(
+        "train_policy",
+        [
+            *with_flag(POLICY, "--iters", "200"),
+            "--resume",
+            "--data-dir",
+            dataset,
+            "--skill-checkpoint",
+            skills_short.out / "skills_extract.pt",
+            "--output-dir",
+            out,
+        ],
+        tmp_path,
+        check=False,
+    )
     assert_one_error_line(proc, "policy_last.pt", "skill_set_id")
     assert (out / "policy_last.pt").read_bytes() == before
 
@@ -102,8 +141,9 @@ def test_observations_whose_square_overflows_are_refused(tmp_path, dataset):
         if task == "push-v3":
             arrays["observations"][0, 3, 5] = 3e38  # finite, at the float32 limit
         cs.save_npz_atomic(str(data / f"{task}.npz"), arrays, meta)
-    proc = run_stage("extract_skills", [*SKILL, "--data-dir", data, "--output-dir", tmp_path / "out"], tmp_path,
-                     check=False)
+    proc = run_stage(
+        "extract_skills", [*SKILL, "--data-dir", data, "--output-dir", tmp_path / "out"], tmp_path, check=False
+    )
     assert_one_error_line(proc, "push-v3.npz", "'observations'", "overflow")
 
 
@@ -123,10 +163,27 @@ def test_broken_policy_checkpoint_is_one_line(tmp_path, skills_a, policies, faul
             ck["model_args"] = {**ck["model_args"], "d_model": 64}
         torch.save(ck, bad)
     out = tmp_path / "results"
-    proc = run_stage("evaluate", ["--skill-checkpoint", skills_a.out / "skills.pt", "--policy-checkpoint", bad,
-                                  "--episodes-per-task", "1", "--output-dir", out, "--no-cuda"], tmp_path, check=False)
-    words = {"no-model-args": ["'model_args'", "missing"], "weights-mismatch": ["'model'", "do not match"],
-             "zero-byte": ["unreadable checkpoint"]}[fault]
+    proc = run_stage(
+        "evaluate",
+        [
+            "--skill-checkpoint",
+            skills_a.out / "skills.pt",
+            "--policy-checkpoint",
+            bad,
+            "--episodes-per-task",
+            "1",
+            "--output-dir",
+            out,
+            "--no-cuda",
+        ],
+        tmp_path,
+        check=False,
+    )
+    words = {
+        "no-model-args": ["'model_args'", "missing"],
+        "weights-mismatch": ["'model'", "do not match"],
+        "zero-byte": ["unreadable checkpoint"],
+    }[fault]
     assert_one_error_line(proc, str(bad), *words)
     assert not (out / "results.json").exists()
 
@@ -134,13 +191,20 @@ def test_broken_policy_checkpoint_is_one_line(tmp_path, skills_a, policies, faul
 def test_aggregate_with_a_malformed_task_entry_is_one_line(tmp_path):
     import json
 
-    good = {"tasks": {"reach-v3": {"success_rate": 1.0, "mean_return": 10.0, "episodes": 5}},
-            "mean_success_rate": 1.0, "mean_return": 10.0}
+    good = {
+        "tasks": {"reach-v3": {"success_rate": 1.0, "mean_return": 10.0, "episodes": 5}},
+        "mean_success_rate": 1.0,
+        "mean_return": 10.0,
+    }
     bad = {**good, "tasks": {"reach-v3": {"success_rate": 1.0}}}
     (tmp_path / "a.json").write_text(json.dumps(good))
     (tmp_path / "b.json").write_text(json.dumps(bad))
-    proc = run_stage("evaluate", ["--aggregate", tmp_path / "a.json", tmp_path / "b.json", "--output-dir",
-                                  tmp_path / "agg"], tmp_path, check=False)
+    proc = run_stage(
+        "evaluate",
+        ["--aggregate", tmp_path / "a.json", tmp_path / "b.json", "--output-dir", tmp_path / "agg"],
+        tmp_path,
+        check=False,
+    )
     assert_one_error_line(proc, "b.json", "tasks.reach-v3.mean_return")
     assert not (tmp_path / "agg" / "results.json").exists()
 
@@ -149,8 +213,12 @@ def test_truncated_sac_resume_checkpoint_is_one_line(tmp_path):
     ck_dir = tmp_path / "data" / "sac_checkpoints"
     ck_dir.mkdir(parents=True)
     (ck_dir / "reach-v3.pt").write_bytes(b"PK\x03\x04 truncated")
-    proc = run_stage("collect_sac", ["--tasks", "reach", "--total-timesteps", "1000", "--resume", "--data-dir",
-                                     tmp_path / "data"], tmp_path, check=False)
+    proc = run_stage(
+        "collect_sac",
+        ["--tasks", "reach", "--total-timesteps", "1000", "--resume", "--data-dir", tmp_path / "data"],
+        tmp_path,
+        check=False,
+    )
     assert_one_error_line(proc, "reach-v3.pt", "unreadable SAC checkpoint")
     assert not (tmp_path / "data" / "reach-v3.npz").exists()
 

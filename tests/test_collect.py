@@ -18,20 +18,40 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-
-import collect_sac as cs
 from helpers import TIMEOUT, describe, run_stage, stage_cmd  # TIMEOUT: seconds per subprocess
 
+import collect_sac as cs
+
 SCRIPTED_TASKS = ["reach-v3", "push-v3"]
-SCRIPTED_ARGS = ["--behavior", "scripted", "--tasks", "reach-v3,push", "--episodes-per-task", "3",
-                 "--random-episodes", "1"]  # noise std per episode: uniform random, 1.0, 0.0
+SCRIPTED_ARGS = [
+    "--behavior",
+    "scripted",
+    "--tasks",
+    "reach-v3,push",
+    "--episodes-per-task",
+    "3",
+    "--random-episodes",
+    "1",
+]  # noise std per episode: uniform random, 1.0, 0.0
 
 # SAC settings under which gradient updates happen (steps 300..1499), evaluations happen at steps
 # 750 and 1500, checkpoints at 500 and 1000 (two data chunks), and a run stopped after 1200 steps
 # resumes from the second checkpoint.
 SAC_LEARNING_STARTS = 300
-SAC_ARGS = ["--tasks", "reach", "--total-timesteps", "1500", "--learning-starts", str(SAC_LEARNING_STARTS),
-            "--eval-every", "750", "--eval-episodes", "1", "--checkpoint-every", "500"]
+SAC_ARGS = [
+    "--tasks",
+    "reach",
+    "--total-timesteps",
+    "1500",
+    "--learning-starts",
+    str(SAC_LEARNING_STARTS),
+    "--eval-every",
+    "750",
+    "--eval-episodes",
+    "1",
+    "--checkpoint-every",
+    "500",
+]
 SAC_STOP_AFTER = 1200
 
 
@@ -80,10 +100,15 @@ def replay(task: str, d: dict) -> None:
         where = f"{task} episode {ep}"
         bad = np.flatnonzero(np.abs(obs - d["observations"][ep]).max(1) > 1e-5)
         np.testing.assert_allclose(
-            obs, d["observations"][ep], rtol=0, atol=1e-5,
-            err_msg=f"{where}: replayed observations differ from the file from step {bad[:1]} on")
-        np.testing.assert_allclose(np.asarray(rew, np.float32), d["rewards"][ep], rtol=1e-5, atol=1e-5,
-                                   err_msg=f"{where}: rewards")
+            obs,
+            d["observations"][ep],
+            rtol=0,
+            atol=1e-5,
+            err_msg=f"{where}: replayed observations differ from the file from step {bad[:1]} on",
+        )
+        np.testing.assert_allclose(
+            np.asarray(rew, np.float32), d["rewards"][ep], rtol=1e-5, atol=1e-5, err_msg=f"{where}: rewards"
+        )
         np.testing.assert_array_equal(np.asarray(succ), d["success"][ep], err_msg=f"{where}: success")
         np.testing.assert_array_equal(np.asarray(term), d["terminals"][ep], err_msg=f"{where}: terminals")
         np.testing.assert_array_equal(np.asarray(trunc), d["timeouts"][ep], err_msg=f"{where}: timeouts")
@@ -146,8 +171,13 @@ def sac(tmp_path_factory) -> SimpleNamespace:
         cwd.mkdir()
         out, err = open(cwd / "stdout.txt", "w"), open(cwd / "stderr.txt", "w")
         args = [*SAC_ARGS, *extra, "--data-dir", cwd / "data"]
-        runs[name] = (cwd, args, subprocess.Popen(_cmd(args), cwd=cwd, stdout=out, stderr=err,
-                                                  stdin=subprocess.DEVNULL, text=True), out, err)
+        runs[name] = (
+            cwd,
+            args,
+            subprocess.Popen(_cmd(args), cwd=cwd, stdout=out, stderr=err, stdin=subprocess.DEVNULL, text=True),
+            out,
+            err,
+        )
     res = {}
     for name, (cwd, args, p, out, err) in runs.items():
         try:
@@ -159,9 +189,13 @@ def sac(tmp_path_factory) -> SimpleNamespace:
             out.close()
             err.close()
         res[name] = SimpleNamespace(
-            cwd=cwd, data=cwd / "data", path=cwd / "data" / "reach-v3.npz",
-            proc=subprocess.CompletedProcess(_cmd(args), p.returncode, (cwd / "stdout.txt").read_text(),
-                                             (cwd / "stderr.txt").read_text()))
+            cwd=cwd,
+            data=cwd / "data",
+            path=cwd / "data" / "reach-v3.npz",
+            proc=subprocess.CompletedProcess(
+                _cmd(args), p.returncode, (cwd / "stdout.txt").read_text(), (cwd / "stderr.txt").read_text()
+            ),
+        )
     return SimpleNamespace(**res)
 
 
@@ -267,8 +301,11 @@ def test_sac_stop_and_resume_is_bit_exact(sac):
     assert not part.path.exists()  # no complete file from a stopped run
     ck = part.data / "sac_checkpoints"
     # incremental checkpoints: each chunk holds only the episodes finished since the previous one
-    assert sorted(p.name for p in ck.iterdir()) == ["reach-v3.chunk-0000000-0000001.npz",
-                                                   "reach-v3.chunk-0000001-0000002.npz", "reach-v3.pt"]
+    assert sorted(p.name for p in ck.iterdir()) == [
+        "reach-v3.chunk-0000000-0000001.npz",
+        "reach-v3.chunk-0000001-0000002.npz",
+        "reach-v3.pt",
+    ]
     whole = cs.load_task_dataset(str(full.path))
     for i, name in enumerate(["reach-v3.chunk-0000000-0000001.npz", "reach-v3.chunk-0000001-0000002.npz"]):
         chunk = cs.load_task_dataset(str(ck / name))
@@ -289,8 +326,9 @@ def test_sac_stop_and_resume_is_bit_exact(sac):
 # ----------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("spec, named", [("foo", "foo-v3"), ("reach,pushh-v3", "pushh-v3"), (",", "','")])
 def test_unknown_task_is_one_error_line(tmp_path, spec, named):
-    proc = run_collect(["--behavior", "scripted", "--tasks", spec, "--data-dir", tmp_path / "data"],
-                       cwd=tmp_path, check=False)
+    proc = run_collect(
+        ["--behavior", "scripted", "--tasks", spec, "--data-dir", tmp_path / "data"], cwd=tmp_path, check=False
+    )
     line = no_traceback_one_error_line(proc)
     assert "--tasks" in line and named in line
     assert "reach-v3" in line  # lists the valid names
@@ -339,28 +377,43 @@ CORRUPTIONS = {
     "empty": (_empty, ["unreadable or truncated"]),
     "byte-flipped": (_flip_byte, ["unreadable"]),
     "missing": (lambda s, d: d, ["file not found"]),
-    "obs-size-38": (lambda s, d: _rewrite(s, d, observations=lambda o: o[..., :38]),
-                    ["'observations'", "expected shape (3, 501, 39)", "found (3, 501, 38)"]),
-    "obs-float64": (lambda s, d: _rewrite(s, d, observations=lambda o: o.astype(np.float64)),
-                    ["'observations'", "float32", "float64"]),
-    "format-version": (lambda s, d: _rewrite(s, d, meta_update={"format_version": 3}),
-                       ["'metadata.format_version'", "expected 2", "found 3"]),
-    "old-format-version": (lambda s, d: _rewrite(s, d, meta_update={"format_version": 1}),
-                           ["'metadata.format_version'", "expected 2", "found 1", "re-collect"]),
-    "no-format-version": (lambda s, d: _rewrite(s, d, meta_update={"format_version": None}),
-                          ["'metadata.format_version'", "expected 2", "found None"]),
+    "obs-size-38": (
+        lambda s, d: _rewrite(s, d, observations=lambda o: o[..., :38]),
+        ["'observations'", "expected shape (3, 501, 39)", "found (3, 501, 38)"],
+    ),
+    "obs-float64": (
+        lambda s, d: _rewrite(s, d, observations=lambda o: o.astype(np.float64)),
+        ["'observations'", "float32", "float64"],
+    ),
+    "format-version": (
+        lambda s, d: _rewrite(s, d, meta_update={"format_version": 3}),
+        ["'metadata.format_version'", "expected 2", "found 3"],
+    ),
+    "old-format-version": (
+        lambda s, d: _rewrite(s, d, meta_update={"format_version": 1}),
+        ["'metadata.format_version'", "expected 2", "found 1", "re-collect"],
+    ),
+    "no-format-version": (
+        lambda s, d: _rewrite(s, d, meta_update={"format_version": None}),
+        ["'metadata.format_version'", "expected 2", "found None"],
+    ),
     "missing-rand-vec": (lambda s, d: _rewrite(s, d, rand_vec=None), ["'rand_vec'", "missing"]),
-    "rand-vec-float32": (lambda s, d: _rewrite(s, d, rand_vec=lambda v: v.astype(np.float32)),
-                         ["'rand_vec'", "float64", "float32"]),
-    "actions-out-of-range": (lambda s, d: _rewrite(s, d, actions=lambda a: a * 1.5),
-                             ["'actions'", "[-1, 1]"]),
+    "rand-vec-float32": (
+        lambda s, d: _rewrite(s, d, rand_vec=lambda v: v.astype(np.float32)),
+        ["'rand_vec'", "float64", "float32"],
+    ),
+    "actions-out-of-range": (lambda s, d: _rewrite(s, d, actions=lambda a: a * 1.5), ["'actions'", "[-1, 1]"]),
     "nan-reward": (lambda s, d: _rewrite(s, d, rewards=_nan_reward), ["'rewards'", "finite"]),
     "missing-success": (lambda s, d: _rewrite(s, d, success=None), ["'success'", "missing"]),
-    "short-actions": (lambda s, d: _rewrite(s, d, actions=lambda a: a[:2]),
-                      ["'actions'", "expected shape (3, 500, 4)", "found (2, 500, 4)"]),
+    "short-actions": (
+        lambda s, d: _rewrite(s, d, actions=lambda a: a[:2]),
+        ["'actions'", "expected shape (3, 500, 4)", "found (2, 500, 4)"],
+    ),
     "goal-index-50": (lambda s, d: _rewrite(s, d, goal_index=np.int64([0, 1, 50])), ["'goal_index'", "50"]),
-    "no-episodes": (lambda s, d: _rewrite(s, d, **{k: (lambda v: v[:0]) for k in [*cs.SCHEMA, "noise_std"]}),
-                    ["at least one episode"]),
+    "no-episodes": (
+        lambda s, d: _rewrite(s, d, **{k: (lambda v: v[:0]) for k in [*cs.SCHEMA, "noise_std"]}),
+        ["at least one episode"],
+    ),
 }
 
 
@@ -493,15 +546,23 @@ def test_resolve_tasks_sets():
     from metaworld.policies import ENV_POLICY_MAP
 
     sets = {name: cs.resolve_tasks(name) for name in ("mt10", "mt30", "mt50", "ml45-train", "ml45-test")}
-    assert {k: len(v) for k, v in sets.items()} == {"mt10": 10, "mt30": 30, "mt50": 50, "ml45-train": 45,
-                                                     "ml45-test": 5}
+    assert {k: len(v) for k, v in sets.items()} == {
+        "mt10": 10,
+        "mt30": 30,
+        "mt50": 50,
+        "ml45-train": 45,
+        "ml45-test": 5,
+    }
     for name, tasks in sets.items():
         assert len(set(tasks)) == len(tasks), name
         assert set(tasks) <= set(sets["mt50"]), name
     assert set(sets["mt50"]) == set(ed.ALL_V3_ENVIRONMENTS) <= set(ENV_POLICY_MAP)  # every task has an expert
     assert sets["mt10"] == list(ed.MT10_V3)
-    assert set(sets["ml45-test"]) == set(ed.ML45_V3["test"]) == {
-        "bin-picking-v3", "box-close-v3", "door-lock-v3", "door-unlock-v3", "hand-insert-v3"}
+    assert (
+        set(sets["ml45-test"])
+        == set(ed.ML45_V3["test"])
+        == {"bin-picking-v3", "box-close-v3", "door-lock-v3", "door-unlock-v3", "hand-insert-v3"}
+    )
     assert set(sets["ml45-train"]) == set(ed.ML45_V3["train"])
     assert not set(sets["ml45-train"]) & set(sets["ml45-test"])
     assert set(sets["ml45-train"]) | set(sets["ml45-test"]) == set(sets["mt50"])
@@ -521,8 +582,21 @@ def test_resolve_tasks_names():
 # 9. the random-goal setting (paper appendix A) and MetaWorld's fixed goals as an option
 # ----------------------------------------------------------------------------------------------
 def test_fixed_goals_option_uses_the_pre_sampled_goals(tmp_path):
-    run_collect(["--behavior", "scripted", "--tasks", "reach", "--episodes-per-task", "2", "--goals", "fixed",
-                 "--data-dir", tmp_path / "data"], cwd=tmp_path)
+    run_collect(
+        [
+            "--behavior",
+            "scripted",
+            "--tasks",
+            "reach",
+            "--episodes-per-task",
+            "2",
+            "--goals",
+            "fixed",
+            "--data-dir",
+            tmp_path / "data",
+        ],
+        cwd=tmp_path,
+    )
     d = cs.load_task_dataset(str(tmp_path / "data" / "reach-v3.npz"))
     np.testing.assert_array_equal(d["goal_index"], [0, 1])
     _, goals = cs.make_task_env("reach-v3", 0)
@@ -552,8 +626,12 @@ def test_old_format_file_stops_a_stage_with_one_line(scripted, tmp_path):
     data.mkdir()
     for task in SCRIPTED_TASKS:
         _rewrite(scripted.paths[task], data / f"{task}.npz", meta_update={"format_version": 1})
-    proc = run_stage("extract_skills", ["--tasks", "reach,push", "--data-dir", data, "--output-dir", tmp_path / "out",
-                                        "--no-cuda"], tmp_path, check=False)
+    proc = run_stage(
+        "extract_skills",
+        ["--tasks", "reach,push", "--data-dir", data, "--output-dir", tmp_path / "out", "--no-cuda"],
+        tmp_path,
+        check=False,
+    )
     line = no_traceback_one_error_line(proc)
     assert "reach-v3.npz" in line and "format_version" in line and "re-collect" in line
     assert not (tmp_path / "out").exists() or not list((tmp_path / "out").iterdir())

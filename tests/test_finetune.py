@@ -25,19 +25,32 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import numpy as np
 import pytest
 import torch
+from helpers import H_DEFAULT, OBS_DIM, assert_one_error_line, describe, no_tmp_files, run_stage, with_flag
 
 import collect_sac as cs
 import evaluate as ev
 import extract_skills as es
 import finetune_ml45 as fm
-from helpers import H_DEFAULT, OBS_DIM, assert_one_error_line, describe, no_tmp_files, run_stage, with_flag
 
 HELDOUT = "drawer-close-v3"
 HELDOUT_EPISODES = 5
 HELDOUT_ARGS = ["--behavior", "scripted", "--tasks", "drawer-close", "--episodes-per-task", str(HELDOUT_EPISODES)]
 FT_ITERS = 20
-FT_TINY = ["--tasks", "drawer-close", "--iters", str(FT_ITERS), "--eval-every", "10", "--episodes-per-task", "1",
-           "--envs-per-task", "1", "--expert-fraction", "0.4", "--no-cuda"]
+FT_TINY = [
+    "--tasks",
+    "drawer-close",
+    "--iters",
+    str(FT_ITERS),
+    "--eval-every",
+    "10",
+    "--episodes-per-task",
+    "1",
+    "--envs-per-task",
+    "1",
+    "--expert-fraction",
+    "0.4",
+    "--no-cuda",
+]
 EXPERT_EPISODES = 2  # round(0.4 * 5): the last two episodes in collection order (noise std 0.25 and 0)
 SCRATCH_EXTRACT = 12
 FROZEN = ("goal_encoder.", "vq.")  # the skill set: goal encoder and codebook
@@ -63,8 +76,23 @@ def pretrained(skills_a, policies) -> SimpleNamespace:
 
 def finetune(cwd: Path, skill, policy, data, args=FT_TINY, *extra, check: bool = True) -> SimpleNamespace:
     out = cwd / "out"
-    proc = run_stage("finetune_ml45", ["--skill-checkpoint", skill, "--policy-checkpoint", policy, "--data-dir", data,
-                                       "--output-dir", out, *args, *extra], cwd, check=check)
+    proc = run_stage(
+        "finetune_ml45",
+        [
+            "--skill-checkpoint",
+            skill,
+            "--policy-checkpoint",
+            policy,
+            "--data-dir",
+            data,
+            "--output-dir",
+            out,
+            *args,
+            *extra,
+        ],
+        cwd,
+        check=check,
+    )
     return SimpleNamespace(cwd=cwd, out=out, proc=proc)
 
 
@@ -86,8 +114,16 @@ def finetuned(tmp_path_factory, pretrained, heldout) -> SimpleNamespace:
 @pytest.fixture(scope="module")
 def scratch(tmp_path_factory, pretrained, heldout) -> SimpleNamespace:
     """--from-scratch: 12 extraction iterations on drawer-close, then the same 20 side by side."""
-    return finetune(tmp_path_factory.mktemp("scratch"), pretrained.skill, pretrained.policy, heldout, FT_TINY,
-                    "--from-scratch", "--scratch-extract-iters", str(SCRATCH_EXTRACT))
+    return finetune(
+        tmp_path_factory.mktemp("scratch"),
+        pretrained.skill,
+        pretrained.policy,
+        heldout,
+        FT_TINY,
+        "--from-scratch",
+        "--scratch-extract-iters",
+        str(SCRATCH_EXTRACT),
+    )
 
 
 def load(path: Path) -> dict:
@@ -191,9 +227,23 @@ def test_finetune_writes_results_and_curve(finetuned):
 
 def test_evaluate_loads_the_finetuned_checkpoints(finetuned, tmp_path):
     out = tmp_path / "results"
-    proc = run_stage("evaluate", ["--skill-checkpoint", finetuned.out / "skills.pt", "--policy-checkpoint",
-                                  finetuned.out / "policy.pt", "--episodes-per-task", "1", "--envs-per-task", "1",
-                                  "--output-dir", out, "--no-cuda"], tmp_path)
+    proc = run_stage(
+        "evaluate",
+        [
+            "--skill-checkpoint",
+            finetuned.out / "skills.pt",
+            "--policy-checkpoint",
+            finetuned.out / "policy.pt",
+            "--episodes-per-task",
+            "1",
+            "--envs-per-task",
+            "1",
+            "--output-dir",
+            out,
+            "--no-cuda",
+        ],
+        tmp_path,
+    )
     assert "warning" not in proc.stdout + proc.stderr, describe(proc)
     res = json.loads((out / "results.json").read_text())
     assert set(res["tasks"]) == {HELDOUT} and res["tasks"][HELDOUT]["episodes"] == 1  # the policy's tasks
@@ -231,8 +281,15 @@ def test_from_scratch_trains_a_new_skill_set(scratch, pretrained, heldout):
 # 4. held-out tasks that were in pre-training
 # ----------------------------------------------------------------------------------------------
 def test_heldout_task_in_pretraining_is_one_error_line(pretrained, dataset, tmp_path):
-    finetune_fails(tmp_path, pretrained.skill, pretrained.policy, dataset, "--allow-pretrain-overlap", "reach-v3",
-                   args=with_flag(FT_TINY, "--tasks", "reach"))
+    finetune_fails(
+        tmp_path,
+        pretrained.skill,
+        pretrained.policy,
+        dataset,
+        "--allow-pretrain-overlap",
+        "reach-v3",
+        args=with_flag(FT_TINY, "--tasks", "reach"),
+    )
 
 
 def test_allow_pretrain_overlap_warns_and_runs(pretrained, dataset, tmp_path):
@@ -264,8 +321,12 @@ def test_observation_size_mismatch_is_one_error_line(side, pretrained, heldout, 
     else:  # a consistent skill checkpoint (same skill set id) for 38-feature states
         ck = load(pretrained.skill)
         model_args = {**ck["model_args"], "obs_dim": OBS_DIM - 1}
-        ck.update(model_args=model_args, model=es.SkillModel(**model_args).state_dict(),
-                  obs_mean=torch.zeros(OBS_DIM - 1), obs_std=torch.ones(OBS_DIM - 1))
+        ck.update(
+            model_args=model_args,
+            model=es.SkillModel(**model_args).state_dict(),
+            obs_mean=torch.zeros(OBS_DIM - 1),
+            obs_std=torch.ones(OBS_DIM - 1),
+        )
         skill = tmp_path / "skills38.pt"
         torch.save(ck, skill)
         words = [str(skill), "obs_dim", str(OBS_DIM), str(OBS_DIM - 1)]
@@ -279,8 +340,7 @@ def test_policy_of_another_skill_set_is_one_error_line(pretrained, skills_short,
 
 
 def test_dt_baseline_policy_is_one_error_line(pretrained, policies, heldout, tmp_path):
-    finetune_fails(tmp_path, pretrained.skill, policies("prompt-dt").path, heldout, "'policy'", "prompt-dt",
-                   "go-skill")
+    finetune_fails(tmp_path, pretrained.skill, policies("prompt-dt").path, heldout, "'policy'", "prompt-dt", "go-skill")
 
 
 @pytest.mark.parametrize("flag", ["--eval-every", "--episodes-per-task", "--envs-per-task"])
@@ -289,4 +349,3 @@ def test_zero_counts_are_one_error_line(flag, pretrained, heldout, tmp_path):
     `--episodes-per-task 0` / `--envs-per-task 0` one in evaluate.run_episodes). Expected: one `error:`
     line naming the flag before any work, nothing written."""
     finetune_fails(tmp_path, pretrained.skill, pretrained.policy, heldout, flag, args=with_flag(FT_TINY, flag, "0"))
-

@@ -9,28 +9,83 @@ import json
 import numpy as np
 import pytest
 import torch
+from helpers import TASKS, run_stage, shared
 
 import collect_sac as cs
 import extract_skills as es
 import train_policy as tp
-from helpers import TASKS, run_stage, shared
 
 # long enough for the decoder to use its skill input (the shared tiny run is not: it learns the mean action)
-LEARN_SKILL_ARGS = ["--tasks", "reach,push", "--n-layers", "1", "--d-model", "64", "--n-heads", "2",
-                    "--encoder-hidden", "64", "--kmeans-init-step", "50", "--reseed-every", "50", "--warmup-steps", "20",
-                    "--batch-per-task", "16", "--extract-iters", "400", "--enhance-iters", "0", "--dropout", "0.0",
-                    "--no-cuda"]
-LEARN_POLICY_ARGS = ["--tasks", "reach,push", "--n-layers", "1", "--d-model", "64", "--n-heads", "2",
-                     "--context-len", "4", "--prompt-len", "2", "--warmup-steps", "20", "--iters", "300",
-                     "--batch-per-task", "16", "--dropout", "0.0", "--no-cuda"]
+LEARN_SKILL_ARGS = [
+    "--tasks",
+    "reach,push",
+    "--n-layers",
+    "1",
+    "--d-model",
+    "64",
+    "--n-heads",
+    "2",
+    "--encoder-hidden",
+    "64",
+    "--kmeans-init-step",
+    "50",
+    "--reseed-every",
+    "50",
+    "--warmup-steps",
+    "20",
+    "--batch-per-task",
+    "16",
+    "--extract-iters",
+    "400",
+    "--enhance-iters",
+    "0",
+    "--dropout",
+    "0.0",
+    "--no-cuda",
+]
+LEARN_POLICY_ARGS = [
+    "--tasks",
+    "reach,push",
+    "--n-layers",
+    "1",
+    "--d-model",
+    "64",
+    "--n-heads",
+    "2",
+    "--context-len",
+    "4",
+    "--prompt-len",
+    "2",
+    "--warmup-steps",
+    "20",
+    "--iters",
+    "300",
+    "--batch-per-task",
+    "16",
+    "--dropout",
+    "0.0",
+    "--no-cuda",
+]
 
 
 @pytest.fixture(scope="module")
 def learned(tmp_path_factory, dataset):
     def build(folder):
         run_stage("extract_skills", [*LEARN_SKILL_ARGS, "--data-dir", dataset, "--output-dir", folder / "out"], folder)
-        run_stage("train_policy", [*LEARN_POLICY_ARGS, "--data-dir", dataset, "--output-dir", folder / "out",
-                                   "--skill-checkpoint", folder / "out" / "skills_extract.pt"], folder)
+        run_stage(
+            "train_policy",
+            [
+                *LEARN_POLICY_ARGS,
+                "--data-dir",
+                dataset,
+                "--output-dir",
+                folder / "out",
+                "--skill-checkpoint",
+                folder / "out" / "skills_extract.pt",
+            ],
+            folder,
+        )
+
     folder = shared(tmp_path_factory, "learned", [*LEARN_SKILL_ARGS, *LEARN_POLICY_ARGS], build)
     return folder / "out"
 
@@ -56,8 +111,10 @@ def test_decoder_uses_the_skill(learned, dataset):
         mse_shuffled = es.action_mse(model.decode(emb[perm], reached, o[:, :-1], a, idx[perm]), a)
     gain, margin = significantly_below(mse_true, mse_shuffled)
     print(f"decoder MSE: true codes {mse_true.mean():.4f}, shuffled {mse_shuffled.mean():.4f}, 3 s.e. {margin:.4f}")
-    assert gain > margin, f"decoder ignores its skill: MSE {mse_true.mean():.4f} with the true codes vs " \
-                          f"{mse_shuffled.mean():.4f} shuffled (gain {gain:.4f}, 3 s.e. {margin:.4f})"
+    assert gain > margin, (
+        f"decoder ignores its skill: MSE {mse_true.mean():.4f} with the true codes vs "
+        f"{mse_shuffled.mean():.4f} shuffled (gain {gain:.4f}, 3 s.e. {margin:.4f})"
+    )
 
 
 def test_policy_beats_the_majority_label(learned, dataset):
@@ -65,11 +122,14 @@ def test_policy_beats_the_majority_label(learned, dataset):
     policy, pck = tp.load_policy(str(learned / "policy.pt"))
     skill, _ = es.load_skill_model(str(learned / "skills_extract.pt"))
     data = cs.load_datasets(str(dataset), TASKS)
-    seqs = {t: tp.build_sequences("go-skill", data[t], skill, pck["obs_mean"], pck["obs_std"], pck["return_scale"],
-                                  skill.H) for t in TASKS}
+    seqs = {
+        t: tp.build_sequences("go-skill", data[t], skill, pck["obs_mean"], pck["obs_std"], pck["return_scale"], skill.H)
+        for t in TASKS
+    }
     table = tp.token_table_of(skill)
-    sampler = tp.SequenceSampler(seqs, tp.make_prompts(seqs, policy.cfg["prompt_len"], 5, table), policy.K, True,
-                                 "cpu", table)
+    sampler = tp.SequenceSampler(
+        seqs, tp.make_prompts(seqs, policy.cfg["prompt_len"], 5, table), policy.K, True, "cpu", table
+    )
     hist, prompt, target, mask, task = sampler.sample(256, torch.Generator().manual_seed(3))
     with torch.no_grad():
         correct = (policy(hist, prompt, task).argmax(-1) == target)[mask].float()
@@ -99,15 +159,23 @@ def test_trained_agent_beats_a_random_agent_on_reach(kind, learned, dataset, tmp
     if kind == "go-skill":
         ckpts = ["--skill-checkpoint", learned / "skills.pt", "--policy-checkpoint", learned / "policy.pt"]
     else:  # a flat baseline trained as long as GO-Skill's policy, on the same data
-        run_stage("train_policy", [*LEARN_POLICY_ARGS, "--policy", kind, "--data-dir", dataset, "--output-dir", tmp_path / "ck"],
-                  tmp_path)
+        run_stage(
+            "train_policy",
+            [*LEARN_POLICY_ARGS, "--policy", kind, "--data-dir", dataset, "--output-dir", tmp_path / "ck"],
+            tmp_path,
+        )
         ckpts = ["--policy-checkpoint", tmp_path / "ck" / "policy.pt"]
-    run_stage("evaluate", [*ckpts, "--tasks", "reach-v3", "--episodes-per-task", "10", "--no-cuda",
-                           "--output-dir", tmp_path / "ev"], tmp_path)
+    run_stage(
+        "evaluate",
+        [*ckpts, "--tasks", "reach-v3", "--episodes-per-task", "10", "--no-cuda", "--output-dir", tmp_path / "ev"],
+        tmp_path,
+    )
     res = json.loads((tmp_path / "ev" / "results.json").read_text())["tasks"]["reach-v3"]
     trained = torch.tensor(res["returns"])
     random = random_agent_returns("reach-v3", res["rand_vec"])
     gain, margin = significantly_below(random, trained)
     print(f"{kind}: reach-v3 return {trained.mean():.0f} vs random {random.mean():.0f}, 3 s.e. {margin:.0f}")
-    assert gain > margin, f"{kind}: return {trained.mean():.0f} vs random agent {random.mean():.0f} on the same " \
-                          f"positions (gain {gain:.0f}, 3 s.e. {margin:.0f})"
+    assert gain > margin, (
+        f"{kind}: return {trained.mean():.0f} vs random agent {random.mean():.0f} on the same "
+        f"positions (gain {gain:.0f}, 3 s.e. {margin:.0f})"
+    )

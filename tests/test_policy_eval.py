@@ -26,19 +26,34 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+from helpers import ACT_DIM, OBS_DIM, TASKS, assert_one_error_line, no_tmp_files, run_stage
+from helpers import H_DEFAULT as H  # the skill horizon of the shared skill runs
+from helpers import M_DEFAULT as M  # their number of skills
 
 import collect_sac as cs
 import evaluate as ev
 import extract_skills as es
 import train_policy as tp
-from helpers import ACT_DIM, OBS_DIM, TASKS, assert_one_error_line, no_tmp_files, run_stage, tb_scalars
-from helpers import H_DEFAULT as H  # the skill horizon of the shared skill runs
-from helpers import M_DEFAULT as M  # their number of skills
 
 pytestmark = pytest.mark.filterwarnings("ignore:Constant.s. may be too high")  # MetaWorld's scripted experts
 
-POLICY_KEYS = {"format_version", "kind", "policy", "model_args", "model", "tasks", "prompts", "target_returns",
-               "return_scale", "obs_mean", "obs_std", "horizon", "benchmark_seed", "skill_set_id", "step"}
+POLICY_KEYS = {
+    "format_version",
+    "kind",
+    "policy",
+    "model_args",
+    "model",
+    "tasks",
+    "prompts",
+    "target_returns",
+    "return_scale",
+    "obs_mean",
+    "obs_std",
+    "horizon",
+    "benchmark_seed",
+    "skill_set_id",
+    "step",
+}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -49,8 +64,19 @@ def evaluation(tmp_path_factory, skills_a, policies) -> SimpleNamespace:
     """evaluate.py on the GO-Skill pair: 2 episodes per task, 2 envs per task."""
     cwd = tmp_path_factory.mktemp("evaluate")
     pol = policies("go-skill")
-    args = ["--skill-checkpoint", skills_a.out / "skills.pt", "--policy-checkpoint", pol.path,
-            "--episodes-per-task", "2", "--envs-per-task", "2", "--output-dir", cwd / "results", "--no-cuda"]
+    args = [
+        "--skill-checkpoint",
+        skills_a.out / "skills.pt",
+        "--policy-checkpoint",
+        pol.path,
+        "--episodes-per-task",
+        "2",
+        "--envs-per-task",
+        "2",
+        "--output-dir",
+        cwd / "results",
+        "--no-cuda",
+    ]
     proc = run_stage("evaluate", args, cwd)
     return SimpleNamespace(cwd=cwd, out=cwd / "results", proc=proc, skill=skills_a.out / "skills.pt", policy=pol.path)
 
@@ -88,12 +114,22 @@ def tiny_agent_parts(kind: str = "go-skill", horizon: int = 4, seed: int = 0, mu
     else:
         token_dim, out_dim, output, max_t = ACT_DIM, ACT_DIM, "action", cs.EPISODE_LEN
     policy = tp.SeqPolicy(OBS_DIM, token_dim, out_dim, max_t, 1, 2, 16, 0.1, K, K_star, kind != "mtdt", output).eval()
-    prompts = {"rtg": torch.rand(n_tasks, top, K_star) * 3, "states": torch.randn(n_tasks, top, K_star, OBS_DIM),
-               "tokens": torch.randn(n_tasks, top, K_star, token_dim),
-               "timesteps": torch.arange(K_star).repeat(n_tasks, top, 1)}
-    pck = {"policy": kind, "horizon": horizon if kind == "go-skill" else 1, "return_scale": 100.0,
-           "obs_mean": mean, "obs_std": std, "tasks": list(TASKS), "prompts": prompts,
-           "target_returns": {t: 300.0 + 50 * i for i, t in enumerate(TASKS)}}
+    prompts = {
+        "rtg": torch.rand(n_tasks, top, K_star) * 3,
+        "states": torch.randn(n_tasks, top, K_star, OBS_DIM),
+        "tokens": torch.randn(n_tasks, top, K_star, token_dim),
+        "timesteps": torch.arange(K_star).repeat(n_tasks, top, 1),
+    }
+    pck = {
+        "policy": kind,
+        "horizon": horizon if kind == "go-skill" else 1,
+        "return_scale": 100.0,
+        "obs_mean": mean,
+        "obs_std": std,
+        "tasks": list(TASKS),
+        "prompts": prompts,
+        "target_returns": {t: 300.0 + 50 * i for i, t in enumerate(TASKS)},
+    }
     return policy, pck, skill
 
 
@@ -104,9 +140,11 @@ def random_rollout(steps: int, n_env: int, seed: int = 3):
 
 def fake_task_data(n_ep: int = 3, seed: int = 0) -> dict:
     rng = np.random.default_rng(seed)
-    return {"observations": rng.normal(size=(n_ep, cs.EPISODE_LEN + 1, OBS_DIM)).astype(np.float32),
-            "actions": rng.uniform(-1, 1, (n_ep, cs.EPISODE_LEN, ACT_DIM)).astype(np.float32),
-            "rewards": rng.uniform(0, 10, (n_ep, cs.EPISODE_LEN)).astype(np.float32)}
+    return {
+        "observations": rng.normal(size=(n_ep, cs.EPISODE_LEN + 1, OBS_DIM)).astype(np.float32),
+        "actions": rng.uniform(-1, 1, (n_ep, cs.EPISODE_LEN, ACT_DIM)).astype(np.float32),
+        "rewards": rng.uniform(0, 10, (n_ep, cs.EPISODE_LEN)).astype(np.float32),
+    }
 
 
 # ----------------------------------------------------------------------------------------------
@@ -124,8 +162,9 @@ def test_focal_loss_gamma0_is_cross_entropy():
     target = torch.randint(0, 7, (2, 5))
     fl = tp.focal_loss(logits, target, 0.0)
     assert fl.shape == (2, 5)
-    assert torch.allclose(fl, F.cross_entropy(logits.view(-1, 7), target.view(-1), reduction="none").view(2, 5),
-                          atol=1e-6)
+    assert torch.allclose(
+        fl, F.cross_entropy(logits.view(-1, 7), target.view(-1), reduction="none").view(2, 5), atol=1e-6
+    )
 
 
 def test_focal_loss_gamma2_by_hand():
@@ -144,8 +183,13 @@ def test_focal_loss_gamma2_by_hand():
 
 
 def test_returns_to_go_at_decision_points():
-    rewards = np.stack([np.arange(500, dtype=np.float32), np.ones(500, np.float32),
-                        np.where(np.arange(500) == 250, 7.0, 0.0).astype(np.float32)])
+    rewards = np.stack(
+        [
+            np.arange(500, dtype=np.float32),
+            np.ones(500, np.float32),
+            np.where(np.arange(500) == 250, 7.0, 0.0).astype(np.float32),
+        ]
+    )
     starts = np.arange(0, 500 - H + 1, H)  # 0, 10, ..., 490
     rtg = tp.returns_to_go(rewards, starts)
     assert rtg.shape == (3, 50)
@@ -249,16 +293,16 @@ def test_batched_agent_equals_one_env_at_a_time(kind):
     singles = [ev.SeqAgent(policy, pck, skill) for _ in env_tasks]
     for i, (agent, t) in enumerate(zip(singles, env_tasks)):
         agent.reset([t])
-        agent.prompt = tuple(p[i:i + 1] for p in batched.prompt)  # the same prompt draw as the batched env i
+        agent.prompt = tuple(p[i : i + 1] for p in batched.prompt)  # the same prompt draw as the batched env i
     diff_rows = False
     for t in range(steps):
         a_b = batched.act(obs[t])
-        a_s = np.concatenate([agent.act(obs[t][i:i + 1]) for i, agent in enumerate(singles)])
+        a_s = np.concatenate([agent.act(obs[t][i : i + 1]) for i, agent in enumerate(singles)])
         np.testing.assert_allclose(a_b, a_s, atol=1e-5, err_msg=f"step {t}")
         diff_rows |= not np.allclose(a_b[0], a_b[1], atol=1e-4)
         batched.observe(rew[t])
         for i, agent in enumerate(singles):
-            agent.observe(rew[t][i:i + 1])
+            agent.observe(rew[t][i : i + 1])
     assert diff_rows  # the envs really got different actions (the comparison means something)
     if skill is not None:
         assert torch.equal(batched.skill_usage(), torch.cat([a.skill_usage() for a in singles]))
@@ -348,13 +392,16 @@ def test_scripted_expert_scores_in_the_evaluation_loop():
         assert rv.shape[0] == 3 and len({tuple(r) for r in rv}) == 3
     # (the Recorder saw the last wave: button-press-topdown's 3 envs come last in the batch)
     assert Recorder.first.shape[0] == 3 * len(tasks)
-    np.testing.assert_allclose(Recorder.first[:3, -3:], np.array(raw["tasks"]["reach-v3"]["rand_vec"])[:, -3:],
-                               atol=1e-6)  # reach: the observed goal is the position's goal
+    np.testing.assert_allclose(
+        Recorder.first[:3, -3:], np.array(raw["tasks"]["reach-v3"]["rand_vec"])[:, -3:], atol=1e-6
+    )  # reach: the observed goal is the position's goal
     # the same seed gives the same positions; another seed other ones
     again = ev.run_episodes(ev.ScriptedAgent(), tasks[:1], 3, 0, envs_per_task=3, seed=1, progress=False)
     other = ev.run_episodes(ev.ScriptedAgent(), tasks[:1], 3, 0, envs_per_task=3, seed=2, progress=False)
     assert again["tasks"][tasks[0]]["rand_vec"] == raw["tasks"][tasks[0]]["rand_vec"]
-    assert not {tuple(r) for r in other["tasks"][tasks[0]]["rand_vec"]} & {tuple(r) for r in again["tasks"][tasks[0]]["rand_vec"]}
+    assert not {tuple(r) for r in other["tasks"][tasks[0]]["rand_vec"]} & {
+        tuple(r) for r in again["tasks"][tasks[0]]["rand_vec"]
+    }
     # --goals fixed: episode e on MetaWorld's pre-sampled goal e
     fixed = ev.run_episodes(ev.ScriptedAgent(), tasks[:1], 2, 0, envs_per_task=2, seed=1, progress=False, goals="fixed")
     _, goals = cs.make_task_env(tasks[0], 0)
@@ -398,12 +445,20 @@ def test_mtdt_sees_no_prompt(policies):
         assert policy.use_prompt == (kind == "prompt-dt")
         g = torch.Generator().manual_seed(0)
         K = policy.K
-        hist = (torch.rand(2, K, generator=g), torch.randn(2, K, OBS_DIM, generator=g),
-                torch.rand(2, K, ACT_DIM, generator=g) * 2 - 1, torch.arange(K).repeat(2, 1))
+        hist = (
+            torch.rand(2, K, generator=g),
+            torch.randn(2, K, OBS_DIM, generator=g),
+            torch.rand(2, K, ACT_DIM, generator=g) * 2 - 1,
+            torch.arange(K).repeat(2, 1),
+        )
         p = {k: v[:, 0] for k, v in pck["prompts"].items()}  # each task's best episode's tail: [2, K*, ...]
         prompt = (p["rtg"], p["states"], p["tokens"], p["timesteps"])
-        other = (p["rtg"] + 1.0, p["states"] + torch.randn(p["states"].shape, generator=g), -p["tokens"],
-                 p["timesteps"] - 3)
+        other = (
+            p["rtg"] + 1.0,
+            p["states"] + torch.randn(p["states"].shape, generator=g),
+            -p["tokens"],
+            p["timesteps"] - 3,
+        )
         with torch.no_grad():
             outs[kind] = (policy(hist, prompt), policy(hist, other))
     assert torch.equal(*outs["mtdt"]), "MTDT's output depends on the prompt"
@@ -430,8 +485,25 @@ def test_mtdt_sees_no_prompt(policies):
 # ----------------------------------------------------------------------------------------------
 def _evaluate_fails(cwd: Path, skill, policy, *extra) -> subprocess.CompletedProcess:
     out = cwd / "results"
-    proc = run_stage("evaluate", ["--skill-checkpoint", skill, "--policy-checkpoint", policy, "--episodes-per-task",
-                                  "1", "--envs-per-task", "1", "--output-dir", out, "--no-cuda", *extra], cwd, check=False)
+    proc = run_stage(
+        "evaluate",
+        [
+            "--skill-checkpoint",
+            skill,
+            "--policy-checkpoint",
+            policy,
+            "--episodes-per-task",
+            "1",
+            "--envs-per-task",
+            "1",
+            "--output-dir",
+            out,
+            "--no-cuda",
+            *extra,
+        ],
+        cwd,
+        check=False,
+    )
     assert not (out / "results.json").exists()
     no_tmp_files(out)
     return proc
@@ -465,17 +537,30 @@ def test_evaluate_missing_checkpoint_is_one_error_line(tmp_path, skills_a, polic
 def test_aggregate_mean_and_std_by_hand(tmp_path):
     import tyro
 
-    a = {"tasks": {"reach-v3": {"success_rate": 1.0, "mean_return": 4000.0, "episodes": 50},
-                   "push-v3": {"success_rate": 0.5, "mean_return": 1000.0, "episodes": 50}},
-         "mean_success_rate": 0.75, "mean_return": 2500.0}
-    b = {"tasks": {"reach-v3": {"success_rate": 0.8, "mean_return": 3000.0, "episodes": 50},
-                   "push-v3": {"success_rate": 0.1, "mean_return": 600.0, "episodes": 50}},
-         "mean_success_rate": 0.45, "mean_return": 1800.0}
+    a = {
+        "tasks": {
+            "reach-v3": {"success_rate": 1.0, "mean_return": 4000.0, "episodes": 50},
+            "push-v3": {"success_rate": 0.5, "mean_return": 1000.0, "episodes": 50},
+        },
+        "mean_success_rate": 0.75,
+        "mean_return": 2500.0,
+    }
+    b = {
+        "tasks": {
+            "reach-v3": {"success_rate": 0.8, "mean_return": 3000.0, "episodes": 50},
+            "push-v3": {"success_rate": 0.1, "mean_return": 600.0, "episodes": 50},
+        },
+        "mean_success_rate": 0.45,
+        "mean_return": 1800.0,
+    }
     for name, r in (("a.json", a), ("b.json", b)):
         (tmp_path / name).write_text(json.dumps(r))
     out = tmp_path / "agg"
-    ev.main(tyro.cli(ev.Args, args=["--aggregate", str(tmp_path / "a.json"), str(tmp_path / "b.json"),
-                                    "--output-dir", str(out)]))
+    ev.main(
+        tyro.cli(
+            ev.Args, args=["--aggregate", str(tmp_path / "a.json"), str(tmp_path / "b.json"), "--output-dir", str(out)]
+        )
+    )
     res = json.loads((out / "results.json").read_text())
     # two seeds: mean = (x1 + x2) / 2, std = |x1 - x2| / 2 (numpy's population std, as the code documents)
     want = {"reach-v3": (0.9, 0.1, 3500.0, 500.0), "push-v3": (0.3, 0.2, 800.0, 200.0)}
@@ -503,12 +588,20 @@ def test_plot_writes_chart_and_table(tmp_path):
     import tyro
 
     def res(sr, sr_std, ret, ret_std, runs):
-        return {"tasks": {"reach-v3": {"success_rate": sr, "mean_return": ret, "episodes": 10}},
-                "mean_success_rate": sr, "mean_success_rate_std": sr_std, "mean_return": ret,
-                "mean_return_std": ret_std, "runs": [f"s{i}/results.json" for i in range(runs)]}
-    files = {("near-optimal", "go-skill"): res(0.7, 0.05, 3000.0, 120.0, 3),
-             ("near-optimal", "mtdt"): res(0.4, 0.1, 2000.0, 300.0, 3),
-             ("sub-optimal", "go-skill"): res(0.6, 0.0, 2500.0, 0.0, 3)}
+        return {
+            "tasks": {"reach-v3": {"success_rate": sr, "mean_return": ret, "episodes": 10}},
+            "mean_success_rate": sr,
+            "mean_success_rate_std": sr_std,
+            "mean_return": ret,
+            "mean_return_std": ret_std,
+            "runs": [f"s{i}/results.json" for i in range(runs)],
+        }
+
+    files = {
+        ("near-optimal", "go-skill"): res(0.7, 0.05, 3000.0, 120.0, 3),
+        ("near-optimal", "mtdt"): res(0.4, 0.1, 2000.0, 300.0, 3),
+        ("sub-optimal", "go-skill"): res(0.6, 0.0, 2500.0, 0.0, 3),
+    }
     paths = []
     for (q, m), r in files.items():
         (tmp_path / q / m).mkdir(parents=True)

@@ -8,11 +8,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from helpers import ACT_DIM, OBS_DIM
 
 import collect_sac as cs
 import extract_skills as es
 import train_policy as tp
-from helpers import ACT_DIM, OBS_DIM
 
 H, K, K_STAR, TOP = 5, 3, 2, 2
 
@@ -28,10 +28,14 @@ def hand_built_seqs(kind: str, n_tasks: int = 2, n_ep: int = 3) -> dict:
         states[..., 1] = torch.arange(n_ep)[:, None].float()
         states[..., 2] = torch.arange(W).float()
         targets = (torch.arange(W) % 7).repeat(n_ep, 1) if kind == "go-skill" else torch.zeros(n_ep, W, ACT_DIM)
-        seqs[f"task{i}"] = {"rtg": torch.arange(W).float().repeat(n_ep, 1), "states": states,
-                            "tokens": None if kind == "go-skill" else targets.clone(), "targets": targets,
-                            "stride": H if kind == "go-skill" else 1,
-                            "returns": 100.0 * i + torch.arange(n_ep).float()}
+        seqs[f"task{i}"] = {
+            "rtg": torch.arange(W).float().repeat(n_ep, 1),
+            "states": states,
+            "tokens": None if kind == "go-skill" else targets.clone(),
+            "targets": targets,
+            "stride": H if kind == "go-skill" else 1,
+            "returns": 100.0 * i + torch.arange(n_ep).float(),
+        }
     return seqs
 
 
@@ -100,9 +104,10 @@ def test_mh_policy_has_one_head_per_task():
         outs = [pol(hist, None, torch.tensor([t, t])) for t in range(3)]
         mixed = pol(hist, None, torch.tensor([0, 2]))
         # head t's output by hand: its slice of the head's weights
-        h = pol.transformer(pol.embed_ln(pol.embed((pol.embed_rtg, pol.embed_state, pol.embed_token, pol.embed_time),
-                                                   *hist)))[:, 1::3]
-        by_hand = torch.tanh(h @ pol.head.weight[ACT_DIM:2 * ACT_DIM].T + pol.head.bias[ACT_DIM:2 * ACT_DIM])
+        h = pol.transformer(
+            pol.embed_ln(pol.embed((pol.embed_rtg, pol.embed_state, pol.embed_token, pol.embed_time), *hist))
+        )[:, 1::3]
+        by_hand = torch.tanh(h @ pol.head.weight[ACT_DIM : 2 * ACT_DIM].T + pol.head.bias[ACT_DIM : 2 * ACT_DIM])
     assert not torch.allclose(outs[0], outs[1]) and not torch.allclose(outs[1], outs[2])  # heads differ
     assert torch.allclose(mixed[0], outs[0][0]) and torch.allclose(mixed[1], outs[2][1])  # chosen per sequence
     assert torch.allclose(outs[1], by_hand, atol=1e-6)
@@ -123,9 +128,22 @@ def test_bc_policy_ignores_everything_but_the_state():
 # ----------------------------------------------------------------------------------------------
 def tiny_skill_model(seed: int = 0, **kw) -> es.SkillModel:
     torch.manual_seed(seed)
-    args = dict(obs_dim=OBS_DIM, act_dim=ACT_DIM, horizon=H, n_skills=8, skill_dim=16, n_layers=1, n_heads=2,
-                d_model=32, dropout=0.0, encoder_hidden=32, no_reached_goal=False, continuous_skills=False,
-                action_encoder=False, multi_head=False)
+    args = dict(
+        obs_dim=OBS_DIM,
+        act_dim=ACT_DIM,
+        horizon=H,
+        n_skills=8,
+        skill_dim=16,
+        n_layers=1,
+        n_heads=2,
+        d_model=32,
+        dropout=0.0,
+        encoder_hidden=32,
+        no_reached_goal=False,
+        continuous_skills=False,
+        action_encoder=False,
+        multi_head=False,
+    )
     model = es.SkillModel(**{**args, **kw})
     with torch.no_grad():
         model.vq.codebook.normal_(0, 0.5)
@@ -135,9 +153,14 @@ def tiny_skill_model(seed: int = 0, **kw) -> es.SkillModel:
 def random_tasks_and_model():
     """Two tasks of 2 random episodes each, and a tiny skill model normalised on them."""
     rng = np.random.default_rng(0)
-    raw = {t: {"observations": rng.normal(size=(2, cs.EPISODE_LEN + 1, OBS_DIM)).astype(np.float32),
-               "actions": rng.uniform(-1, 1, (2, cs.EPISODE_LEN, ACT_DIM)).astype(np.float32),
-               "rewards": rng.uniform(0, 1, (2, cs.EPISODE_LEN)).astype(np.float32)} for t in ("a", "b")}
+    raw = {
+        t: {
+            "observations": rng.normal(size=(2, cs.EPISODE_LEN + 1, OBS_DIM)).astype(np.float32),
+            "actions": rng.uniform(-1, 1, (2, cs.EPISODE_LEN, ACT_DIM)).astype(np.float32),
+            "rewards": rng.uniform(0, 1, (2, cs.EPISODE_LEN)).astype(np.float32),
+        }
+        for t in ("a", "b")
+    }
     model = tiny_skill_model()
     mean, std, act_std = es.pooled_stats(raw)
     model.set_normalization(mean, std, act_std)
@@ -174,9 +197,23 @@ def test_one_training_step_of_every_stage_under_bf16(kind):
     amp = torch.autocast("cpu", dtype=torch.bfloat16)
     gen = torch.Generator().manual_seed(0)
     raw, model, mean, std = random_tasks_and_model()
-    args = SimpleNamespace(lr=1e-3, weight_decay=0.0, warmup_steps=1, grad_clip=1.0, n_skills=8, vq_alpha=0.25,
-                           extract_iters=3, kmeans_init_step=1, reseed_every=1, log_every=1, save_every=100,
-                           batch_per_task=4, no_resampling=False, focal_gamma=2.0, return_scale=100.0)
+    args = SimpleNamespace(
+        lr=1e-3,
+        weight_decay=0.0,
+        warmup_steps=1,
+        grad_clip=1.0,
+        n_skills=8,
+        vq_alpha=0.25,
+        extract_iters=3,
+        kmeans_init_step=1,
+        reseed_every=1,
+        log_every=1,
+        save_every=100,
+        batch_per_task=4,
+        no_resampling=False,
+        focal_gamma=2.0,
+        return_scale=100.0,
+    )
     if kind == "go-skill":
         data = es.EpisodeData(raw, ["a", "b"], mean, std, "cpu")
         opt, sched = es.make_optimizer(model, args)
@@ -194,16 +231,29 @@ def test_one_training_step_of_every_stage_under_bf16(kind):
         opt_e = torch.optim.AdamW(params, lr=1e-3)
         mse = es.enhancement_step(model, opt_e, params, data, index, 8, args, gen, amp)
         assert torch.isfinite(mse)
-    seqs = {t: tp.build_sequences(kind, raw[t], model if kind == "go-skill" else None, mean, std, 100.0, H)
-            for t in ("a", "b")}
+    seqs = {
+        t: tp.build_sequences(kind, raw[t], model if kind == "go-skill" else None, mean, std, 100.0, H)
+        for t in ("a", "b")
+    }
     table = tp.token_table_of(model if kind == "go-skill" else None)
     prompts = tp.make_prompts(seqs, K_STAR, TOP, table)
     sampler = tp.SequenceSampler(seqs, prompts, K, True, "cpu", table)
-    pargs = SimpleNamespace(policy=kind, n_layers=1, n_heads=2, d_model=16, dropout=0.0, context_len=K,
-                            prompt_len=K_STAR, bc_hidden=16, bc_layers=2, **vars(args))
+    pargs = SimpleNamespace(
+        policy=kind,
+        n_layers=1,
+        n_heads=2,
+        d_model=16,
+        dropout=0.0,
+        context_len=K,
+        prompt_len=K_STAR,
+        bc_hidden=16,
+        bc_layers=2,
+        **vars(args),
+    )
     first = seqs["a"]
-    policy = tp.build_policy(pargs, model if kind == "go-skill" else None, OBS_DIM,
-                             (first["rtg"].shape[1] - 1) // first["stride"] + 1, 2)
+    policy = tp.build_policy(
+        pargs, model if kind == "go-skill" else None, OBS_DIM, (first["rtg"].shape[1] - 1) // first["stride"] + 1, 2
+    )
     opt_p, sched_p = es.make_optimizer(policy, pargs)
     before = [p.clone() for p in policy.parameters()]
     loss, pred, target, mask = tp.policy_step(policy, opt_p, sched_p, sampler, pargs, gen, amp)
@@ -237,17 +287,37 @@ def test_training_steps_make_no_host_syncs(monkeypatch):
     gen = torch.Generator().manual_seed(0)
     raw, model, mean, std = random_tasks_and_model()
     data = es.EpisodeData(raw, ["a", "b"], mean, std, "cpu")
-    args = SimpleNamespace(lr=1e-3, weight_decay=0.0, warmup_steps=1, grad_clip=1.0, n_skills=8, vq_alpha=0.25,
-                           extract_iters=8, kmeans_init_step=0, reseed_every=10**6, log_every=10**6, save_every=10**6,
-                           batch_per_task=4, no_resampling=False, focal_gamma=2.0, policy="go-skill", n_layers=1,
-                           n_heads=2, d_model=16, dropout=0.0, context_len=K, prompt_len=K_STAR)
+    args = SimpleNamespace(
+        lr=1e-3,
+        weight_decay=0.0,
+        warmup_steps=1,
+        grad_clip=1.0,
+        n_skills=8,
+        vq_alpha=0.25,
+        extract_iters=8,
+        kmeans_init_step=0,
+        reseed_every=10**6,
+        log_every=10**6,
+        save_every=10**6,
+        batch_per_task=4,
+        no_resampling=False,
+        focal_gamma=2.0,
+        policy="go-skill",
+        n_layers=1,
+        n_heads=2,
+        d_model=16,
+        dropout=0.0,
+        context_len=K,
+        prompt_len=K_STAR,
+    )
     writer = SimpleNamespace(add_scalar=lambda *a: None)
     opt, sched = es.make_optimizer(model, args)
     per_run = []
     for n in (4, 12):  # steps 1..n-1: no k-means, no re-seeding; the last step logs (its syncs are allowed)
         calls.clear()
-        es.run_extraction(model, data, SimpleNamespace(**{**vars(args), "extract_iters": n}), opt, sched, gen, amp,
-                          writer, start=1)
+        es.run_extraction(
+            model, data, SimpleNamespace(**{**vars(args), "extract_iters": n}), opt, sched, gen, amp, writer, start=1
+        )
         per_run.append(list(calls))
     assert per_run[0] == per_run[1], f"extraction: host syncs grow with the number of steps: {per_run}"
     starts = torch.arange(0, cs.EPISODE_LEN - H + 1)
@@ -287,8 +357,13 @@ def test_checkpoint_loads_to_cpu_and_moves_with_the_model(tmp_path):
     opt = torch.optim.AdamW(model.parameters())
     model(torch.randn(4, 3)).sum().backward()
     opt.step()
-    ck = {"format_version": es.CKPT_VERSION, "kind": "skill_model", "model": model.state_dict(),
-          "optimizer": opt.state_dict(), "generator": torch.Generator().get_state()}
+    ck = {
+        "format_version": es.CKPT_VERSION,
+        "kind": "skill_model",
+        "model": model.state_dict(),
+        "optimizer": opt.state_dict(),
+        "generator": torch.Generator().get_state(),
+    }
     torch.save(ck, tmp_path / "ck.pt")
     loaded = es.load_checkpoint(str(tmp_path / "ck.pt"), "skill_model")
     assert all(v.device.type == "cpu" for v in loaded["model"].values())

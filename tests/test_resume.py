@@ -8,12 +8,16 @@ import shutil
 
 import pytest
 import torch
-
 from helpers import POLICY_TINY, TINY, run_stage, with_flag
 
 # k-means at step 10, re-seeding every 10: the interruption points (20, 50) sit on re-seeding boundaries
-SKILL = [*with_flag(with_flag(TINY, "--kmeans-init-step", "10"), "--reseed-every", "10"), "--save-every", "10",
-         "--log-every", "10"]
+SKILL = [
+    *with_flag(with_flag(TINY, "--kmeans-init-step", "10"), "--reseed-every", "10"),
+    "--save-every",
+    "10",
+    "--log-every",
+    "10",
+]
 
 
 def weights(path) -> dict:
@@ -30,31 +34,94 @@ def assert_same_weights(a, b) -> None:
 @pytest.fixture(scope="module")
 def uninterrupted(tmp_path_factory, dataset):
     root = tmp_path_factory.mktemp("uninterrupted")
-    run_stage("extract_skills", [*SKILL, "--extract-iters", "40", "--enhance-iters", "20", "--data-dir", dataset,
-                                 "--output-dir", root / "skills"], root)
-    run_stage("train_policy", [*POLICY_TINY, "--iters", "40", "--save-every", "20", "--batch-per-task", "4",
-                               "--data-dir", dataset, "--skill-checkpoint", root / "skills" / "skills_extract.pt",
-                               "--output-dir", root / "policy"], root)
+    run_stage(
+        "extract_skills",
+        [
+            *SKILL,
+            "--extract-iters",
+            "40",
+            "--enhance-iters",
+            "20",
+            "--data-dir",
+            dataset,
+            "--output-dir",
+            root / "skills",
+        ],
+        root,
+    )
+    run_stage(
+        "train_policy",
+        [
+            *POLICY_TINY,
+            "--iters",
+            "40",
+            "--save-every",
+            "20",
+            "--batch-per-task",
+            "4",
+            "--data-dir",
+            dataset,
+            "--skill-checkpoint",
+            root / "skills" / "skills_extract.pt",
+            "--output-dir",
+            root / "policy",
+        ],
+        root,
+    )
     return root
 
 
-@pytest.mark.parametrize("where, first", [("extraction", ["--extract-iters", "20", "--enhance-iters", "0"]),
-                                          ("enhancement", ["--extract-iters", "40", "--enhance-iters", "10"])])
+@pytest.mark.parametrize(
+    "where, first",
+    [
+        ("extraction", ["--extract-iters", "20", "--enhance-iters", "0"]),
+        ("enhancement", ["--extract-iters", "40", "--enhance-iters", "10"]),
+    ],
+)
 def test_skill_resume_is_bit_identical(tmp_path, dataset, uninterrupted, where, first):
     out = tmp_path / "skills"
     run_stage("extract_skills", [*SKILL, *first, "--data-dir", dataset, "--output-dir", out], tmp_path)
     step = torch.load(out / "skills_last.pt", weights_only=True)["step"]
     assert step == (20 if where == "extraction" else 50)
-    proc = run_stage("extract_skills", [*SKILL, "--extract-iters", "40", "--enhance-iters", "20", "--resume",
-                                        "--data-dir", dataset, "--output-dir", out], tmp_path)
+    proc = run_stage(
+        "extract_skills",
+        [
+            *SKILL,
+            "--extract-iters",
+            "40",
+            "--enhance-iters",
+            "20",
+            "--resume",
+            "--data-dir",
+            dataset,
+            "--output-dir",
+            out,
+        ],
+        tmp_path,
+    )
     assert f"resumed from {out / 'skills_last.pt'} at iteration {step}" in proc.stdout
     assert_same_weights(out / "skills.pt", uninterrupted / "skills" / "skills.pt")
     assert_same_weights(out / "skills_extract.pt", uninterrupted / "skills" / "skills_extract.pt")
     # control: a run that is not resumed but restarted (another seed stream) does differ
     if where == "extraction":
         other = tmp_path / "other"
-        run_stage("extract_skills", [*SKILL, "--extract-iters", "40", "--enhance-iters", "20", "--seed", "2",
-                                     "--data-dir", dataset, "--output-dir", other], tmp_path)
+        run_stage(
+            "extract_skills",
+            [
+                *SKILL,
+                "--extract-iters",
+                "40",
+                "--enhance-iters",
+                "20",
+                "--seed",
+                "2",
+                "--data-dir",
+                dataset,
+                "--output-dir",
+                other,
+            ],
+            tmp_path,
+        )
         with pytest.raises(AssertionError):
             assert_same_weights(other / "skills.pt", uninterrupted / "skills" / "skills.pt")
 
@@ -63,8 +130,19 @@ def test_policy_resume_is_bit_identical(tmp_path, dataset, uninterrupted):
     skills = tmp_path / "skills"
     shutil.copytree(uninterrupted / "skills", skills)  # the same skill set (skill_set_id)
     out = tmp_path / "policy"
-    base = [*POLICY_TINY, "--save-every", "20", "--batch-per-task", "4", "--data-dir", dataset,
-            "--skill-checkpoint", skills / "skills_extract.pt", "--output-dir", out]
+    base = [
+        *POLICY_TINY,
+        "--save-every",
+        "20",
+        "--batch-per-task",
+        "4",
+        "--data-dir",
+        dataset,
+        "--skill-checkpoint",
+        skills / "skills_extract.pt",
+        "--output-dir",
+        out,
+    ]
     run_stage("train_policy", [*base, "--iters", "20"], tmp_path)
     proc = run_stage("train_policy", [*base, "--iters", "40", "--resume"], tmp_path)
     assert "at iteration 20" in proc.stdout

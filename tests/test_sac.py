@@ -147,9 +147,16 @@ def test_update_equals_cleanrl_step(autotune):
     alpha = log_alpha.exp().item() if autotune else args.alpha
 
     g = torch.Generator().manual_seed(0)
-    batches = [(torch.randn(64, cs.OBS_DIM, generator=g), torch.rand(64, cs.ACT_DIM, generator=g) * 2 - 1,
-                torch.randn(64, generator=g), (torch.rand(64, generator=g) < 0.2).float(),
-                torch.randn(64, cs.OBS_DIM, generator=g)) for _ in range(6)]
+    batches = [
+        (
+            torch.randn(64, cs.OBS_DIM, generator=g),
+            torch.rand(64, cs.ACT_DIM, generator=g) * 2 - 1,
+            torch.randn(64, generator=g),
+            (torch.rand(64, generator=g) < 0.2).float(),
+            torch.randn(64, cs.OBS_DIM, generator=g),
+        )
+        for _ in range(6)
+    ]
     torch.manual_seed(11)
     for step, batch in enumerate(batches):
         agent.update(*batch, step)

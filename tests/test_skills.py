@@ -24,23 +24,58 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import numpy as np
 import pytest
 import torch
+from helpers import (
+    ACT_DIM,
+    EPISODES,
+    H_DEFAULT,
+    M_DEFAULT,
+    OBS_DIM,
+    TASKS,
+    TINY,
+    assert_one_error_line,
+    describe,
+    no_tmp_files,
+    run_stage,
+    tb_scalars,
+    with_flag,
+)
 
 import collect_sac as cs
 import extract_skills as es
-from helpers import (ACT_DIM, EPISODES, H_DEFAULT, M_DEFAULT, OBS_DIM, TASKS, TINY, assert_one_error_line, describe,
-                     no_tmp_files, run_stage, tb_scalars, with_flag)
 
-CKPT_KEYS = {"model_args", "model", "obs_mean", "obs_std", "tasks", "benchmark_seed", "optimizer", "step",
-             "skill_set_id"}
+CKPT_KEYS = {
+    "model_args",
+    "model",
+    "obs_mean",
+    "obs_std",
+    "tasks",
+    "benchmark_seed",
+    "optimizer",
+    "step",
+    "skill_set_id",
+}
 
 
 # ----------------------------------------------------------------------------------------------
 # helpers (the subprocess helpers and the session fixtures are in tests/helpers.py and tests/conftest.py)
 # ----------------------------------------------------------------------------------------------
 def tiny_model(seed: int = 0, **kw) -> es.SkillModel:
-    cfg = dict(obs_dim=OBS_DIM, act_dim=ACT_DIM, horizon=6, n_skills=8, skill_dim=16, n_layers=2, n_heads=2,
-               d_model=32, dropout=0.1, encoder_hidden=32, no_reached_goal=False, continuous_skills=False,
-               action_encoder=False, multi_head=False)
+    cfg = dict(
+        obs_dim=OBS_DIM,
+        act_dim=ACT_DIM,
+        horizon=6,
+        n_skills=8,
+        skill_dim=16,
+        n_layers=2,
+        n_heads=2,
+        d_model=32,
+        dropout=0.1,
+        encoder_hidden=32,
+        no_reached_goal=False,
+        continuous_skills=False,
+        action_encoder=False,
+        multi_head=False,
+    )
     cfg.update(kw)
     torch.manual_seed(seed)
     model = es.SkillModel(**cfg)
@@ -159,8 +194,9 @@ def test_goals_are_against_the_window_start():
         assert pred.shape == act.shape and pred.abs().max() <= 1
 
 
-@pytest.mark.parametrize("kw", [{}, {"no_reached_goal": True}, {"multi_head": True}],
-                         ids=["default", "no-reached-goal", "multi-head"])
+@pytest.mark.parametrize(
+    "kw", [{}, {"no_reached_goal": True}, {"multi_head": True}], ids=["default", "no-reached-goal", "multi-head"]
+)
 def test_decoder_is_causal(kw):
     model = tiny_model(**kw).eval()
     obs, act = random_windows(model)
@@ -175,19 +211,22 @@ def test_decoder_is_causal(kw):
             assert torch.equal(idx2, idx)
             assert torch.allclose(p2[:, : h + 1], pred[:, : h + 1], atol=1e-6), f"a_(t+{h}) leaks into step <= {h}"
             if h + 1 < H:
-                assert not torch.allclose(p2[:, h + 1:], pred[:, h + 1:], atol=1e-4)
+                assert not torch.allclose(p2[:, h + 1 :], pred[:, h + 1 :], atol=1e-4)
             if h + 1 < H:  # s_{t+h+1} (s_{t+H} would change the skill itself)
                 o2 = obs.clone()
                 o2[:, h + 1] += 0.7
                 p3, idx3, _, _ = model(o2, act, 0.25)
                 assert torch.equal(idx3, idx)
-                assert torch.allclose(p3[:, : h + 1], pred[:, : h + 1], atol=1e-6), f"s_(t+{h + 1}) leaks into step <= {h}"
+                assert torch.allclose(p3[:, : h + 1], pred[:, : h + 1], atol=1e-6), (
+                    f"s_(t+{h + 1}) leaks into step <= {h}"
+                )
                 assert not torch.allclose(p3[:, h + 1], pred[:, h + 1], atol=1e-4)
             # s_{t+h} itself changes the prediction at step h
             o3 = obs.clone()
             o3[:, h] += 0.7
-            p4 = model.decode(model.vq.codebook[idx], model.goals(o3[:, :-1]) if model.use_rg else None,
-                              o3[:, :-1], act, idx)
+            p4 = model.decode(
+                model.vq.codebook[idx], model.goals(o3[:, :-1]) if model.use_rg else None, o3[:, :-1], act, idx
+            )
             assert not torch.allclose(p4[:, h], pred[:, h], atol=1e-4), f"s_(t+{h}) not used at step {h}"
 
 
@@ -273,8 +312,13 @@ def test_check_args_rejects_bad_combinations():
 
 def fake_episode_data(H: int, n_ep: int = 3, seed: int = 0):
     rng = np.random.default_rng(seed)
-    data = {t: {"observations": rng.normal(size=(n_ep, cs.EPISODE_LEN + 1, OBS_DIM)).astype(np.float32),
-                "actions": rng.uniform(-1, 1, (n_ep, cs.EPISODE_LEN, ACT_DIM)).astype(np.float32)} for t in TASKS}
+    data = {
+        t: {
+            "observations": rng.normal(size=(n_ep, cs.EPISODE_LEN + 1, OBS_DIM)).astype(np.float32),
+            "actions": rng.uniform(-1, 1, (n_ep, cs.EPISODE_LEN, ACT_DIM)).astype(np.float32),
+        }
+        for t in TASKS
+    }
     return es.EpisodeData(data, TASKS, torch.zeros(OBS_DIM), torch.ones(OBS_DIM), torch.device("cpu"))
 
 
@@ -290,13 +334,13 @@ def test_no_resampling_flag_and_frozen_encoder_in_enhancement(no_resampling, mon
     orig = es.sample_uniform_per_class
     monkeypatch.setattr(es, "sample_uniform_per_class", lambda *a, **k: calls.append(1) or orig(*a, **k))
     params = es.freeze_encoder_and_codebook(model)
-    frozen = {k: v.detach().clone() for k, v in model.named_parameters()
-              if k.startswith(("goal_encoder.", "vq."))}
+    frozen = {k: v.detach().clone() for k, v in model.named_parameters() if k.startswith(("goal_encoder.", "vq."))}
     trained = {k: v.detach().clone() for k, v in model.named_parameters() if k.startswith("decoder.")}
     opt = torch.optim.AdamW(params, lr=1e-2)
     args = SimpleNamespace(no_resampling=no_resampling, vq_alpha=0.25, grad_clip=1.0)
-    mse = es.enhancement_step(model, opt, params, data, index, 16, args, torch.Generator().manual_seed(0),
-                              contextlib.nullcontext())
+    mse = es.enhancement_step(
+        model, opt, params, data, index, 16, args, torch.Generator().manual_seed(0), contextlib.nullcontext()
+    )
     assert torch.isfinite(mse)
     assert len(calls) == (0 if no_resampling else 1)
     p = dict(model.named_parameters())
@@ -305,19 +349,42 @@ def test_no_resampling_flag_and_frozen_encoder_in_enhancement(no_resampling, mon
 
 
 def test_action_encoder_needs_no_reached_goal_one_error_line(tmp_path):
-    proc = run_stage("extract_skills", [*TINY, "--action-encoder", "--data-dir", tmp_path / "nodata",
-                                        "--output-dir", tmp_path / "out"], tmp_path / "cwd", check=False)
+    proc = run_stage(
+        "extract_skills",
+        [*TINY, "--action-encoder", "--data-dir", tmp_path / "nodata", "--output-dir", tmp_path / "out"],
+        tmp_path / "cwd",
+        check=False,
+    )
     assert_one_error_line(proc, "--action-encoder", "--no-reached-goal")
     assert not (tmp_path / "out").exists()
 
 
-@pytest.mark.parametrize("flags", [["--action-encoder", "--no-reached-goal"], ["--continuous-skills"]],
-                         ids=["action-encoder", "continuous-skills"])
+@pytest.mark.parametrize(
+    "flags",
+    [["--action-encoder", "--no-reached-goal"], ["--continuous-skills"]],
+    ids=["action-encoder", "continuous-skills"],
+)
 def test_ablation_end_to_end(flags, dataset, tmp_path):
     out = tmp_path / "out"
-    proc = run_stage("extract_skills", [*TINY, *flags, "--extract-iters", "30", "--enhance-iters", "20",
-                                        "--log-every", "10", "--data-dir", dataset, "--output-dir", out],
-                     tmp_path, check=False)
+    proc = run_stage(
+        "extract_skills",
+        [
+            *TINY,
+            *flags,
+            "--extract-iters",
+            "30",
+            "--enhance-iters",
+            "20",
+            "--log-every",
+            "10",
+            "--data-dir",
+            dataset,
+            "--output-dir",
+            out,
+        ],
+        tmp_path,
+        check=False,
+    )
     assert proc.returncode == 0, describe(proc)
     model, ck = es.load_skill_model(str(out / "skills.pt"))
     assert ck["step"] == 50
@@ -327,8 +394,9 @@ def test_ablation_end_to_end(flags, dataset, tmp_path):
         assert ck["model_args"]["action_encoder"] and ck["model_args"]["no_reached_goal"] and model.ae
     d = cs.load_datasets(str(dataset), TASKS)
     obs = torch.as_tensor(d["reach-v3"]["observations"][:1])
-    idx, emb = es.label_skills(model, obs, torch.as_tensor(d["reach-v3"]["actions"][:1]), torch.arange(0, 491, 10),
-                               embeddings=True)
+    idx, emb = es.label_skills(
+        model, obs, torch.as_tensor(d["reach-v3"]["actions"][:1]), torch.arange(0, 491, 10), embeddings=True
+    )
     assert torch.isfinite(emb).all() and emb.shape == (1, 50, ck["model_args"]["skill_dim"])
     if "--continuous-skills" in flags:
         assert (idx == -1).all()
@@ -350,7 +418,7 @@ def test_uniform_resampling_balances_imbalanced_classes():
     assert offsets.tolist() == [0, 10000, 10100]
     lab_sorted = labels[ep, t // 2]
     for c, n, o in zip(classes.tolist(), counts.tolist(), offsets.tolist()):
-        assert (lab_sorted[o:o + n] == c).all()
+        assert (lab_sorted[o : o + n] == c).all()
     assert len(set(zip(ep.tolist(), t.tolist()))) == E * W  # every window once
 
     n = 30000
@@ -438,9 +506,9 @@ def test_label_skills_indices_and_embeddings(skills_a, dataset):
     assert len(idx.unique()) > 1
     # the label is the nearest code of G(s_{t+H} - s_t) of the normalised window, for any start
     for e, t in [(0, 0), (1, 37), (3, cs.EPISODE_LEN - model.H)]:
-        w = model.normalize(obs[e:e + 1, t:t + model.H + 1])
+        w = model.normalize(obs[e : e + 1, t : t + model.H + 1])
         with torch.no_grad():
-            assert model.vq.nearest(model.skill_input(w, act[e:e + 1, t:t + model.H])).item() == idx[e, t].item()
+            assert model.vq.nearest(model.skill_input(w, act[e : e + 1, t : t + model.H])).item() == idx[e, t].item()
     # chunking does not change the result
     idx2, emb2 = es.label_skills(model, obs, act, starts, chunk=700, embeddings=True)
     assert torch.equal(idx, idx2) and torch.allclose(emb, emb2)
@@ -456,15 +524,20 @@ def test_skill_distribution_outputs(skills_a, dataset):
     assert np.allclose(np.array(table["fraction"]).sum(1), 1.0, atol=1e-3)
     stats = json.loads((skills_a.out / "skill_stats.json").read_text())
     assert stats["codes_in_use"] == int((counts.sum(0) > 0).sum())
-    assert {int(k): v for k, v in stats["windows_per_code"].items()} == \
-        {j: int(c) for j, c in enumerate(counts.sum(0)) if c > 0}
+    assert {int(k): v for k, v in stats["windows_per_code"].items()} == {
+        j: int(c) for j, c in enumerate(counts.sum(0)) if c > 0
+    }
     png = (skills_a.out / "skill_distribution.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 1000
     # the labels in the table are those of the frozen model
     model, _ = es.load_skill_model(str(skills_a.out / "skills_extract.pt"))
     d = cs.load_datasets(str(dataset), TASKS)
-    idx, _ = es.label_skills(model, torch.as_tensor(d["push-v3"]["observations"]),
-                             torch.as_tensor(d["push-v3"]["actions"]), torch.arange(0, cs.EPISODE_LEN - H_DEFAULT + 1))
+    idx, _ = es.label_skills(
+        model,
+        torch.as_tensor(d["push-v3"]["observations"]),
+        torch.as_tensor(d["push-v3"]["actions"]),
+        torch.arange(0, cs.EPISODE_LEN - H_DEFAULT + 1),
+    )
     assert np.bincount(idx.flatten().numpy(), minlength=M_DEFAULT).tolist() == counts[1].tolist()
 
 
@@ -476,9 +549,27 @@ def test_resume_continues_the_step_count(skills_short, dataset, tmp_path):
     shutil.copytree(skills_short.out, out)
     first = torch.load(out / "skills_last.pt", weights_only=True)
     assert first["step"] == 40
-    proc = run_stage("extract_skills", [*TINY, "--extract-iters", "40", "--enhance-iters", "30", "--save-every", "20",
-                                        "--log-every", "10", "--resume", "--data-dir", dataset, "--output-dir", out],
-                     tmp_path / "cwd", check=False)
+    proc = run_stage(
+        "extract_skills",
+        [
+            *TINY,
+            "--extract-iters",
+            "40",
+            "--enhance-iters",
+            "30",
+            "--save-every",
+            "20",
+            "--log-every",
+            "10",
+            "--resume",
+            "--data-dir",
+            dataset,
+            "--output-dir",
+            out,
+        ],
+        tmp_path / "cwd",
+        check=False,
+    )
     assert proc.returncode == 0, describe(proc)
     assert "resumed" in proc.stdout and "at iteration 40" in proc.stdout, proc.stdout
     final = torch.load(out / "skills.pt", weights_only=True)
@@ -497,8 +588,23 @@ def test_resume_with_other_model_args_is_one_error_line(skills_short, dataset, t
     out = tmp_path / "out"
     shutil.copytree(skills_short.out, out)
     before = {p.name: p.read_bytes() for p in out.iterdir()}
-    proc = run_stage("extract_skills", [*with_flag(TINY, "--d-model", "64"), "--extract-iters", "40", "--enhance-iters", "30", "--resume",
-                                        "--data-dir", dataset, "--output-dir", out], tmp_path / "cwd", check=False)
+    proc = run_stage(
+        "extract_skills",
+        [
+            *with_flag(TINY, "--d-model", "64"),
+            "--extract-iters",
+            "40",
+            "--enhance-iters",
+            "30",
+            "--resume",
+            "--data-dir",
+            dataset,
+            "--output-dir",
+            out,
+        ],
+        tmp_path / "cwd",
+        check=False,
+    )
     assert_one_error_line(proc, "model_args", "d_model")
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before  # nothing rewritten
     no_tmp_files(out)
@@ -515,16 +621,34 @@ def test_wrong_observation_size_is_one_error_line(dataset, tmp_path):
     arrays["observations"] = np.zeros((2, cs.EPISODE_LEN + 1, OBS_DIM - 1), np.float32)
     cs.save_npz_atomic(str(bad / "reach-v3.npz"), arrays, cs.read_metadata(str(dataset / "reach-v3.npz")))
     out = tmp_path / "out"
-    proc = run_stage("extract_skills", [*TINY, "--extract-iters", "30", "--enhance-iters", "0", "--data-dir", bad,
-                                        "--output-dir", out], tmp_path / "cwd", check=False)
+    proc = run_stage(
+        "extract_skills",
+        [*TINY, "--extract-iters", "30", "--enhance-iters", "0", "--data-dir", bad, "--output-dir", out],
+        tmp_path / "cwd",
+        check=False,
+    )
     assert_one_error_line(proc, "reach-v3.npz", "observations", "39")
     assert not out.exists() or not any(out.iterdir())
 
 
 def test_task_missing_from_data_dir_is_one_error_line(dataset, tmp_path):
     out = tmp_path / "out"
-    proc = run_stage("extract_skills", [*with_flag(TINY, "--tasks", "reach,drawer-close"), "--extract-iters", "30", "--enhance-iters", "0", "--data-dir", dataset,
-                                        "--output-dir", out], tmp_path / "cwd", check=False)
+    proc = run_stage(
+        "extract_skills",
+        [
+            *with_flag(TINY, "--tasks", "reach,drawer-close"),
+            "--extract-iters",
+            "30",
+            "--enhance-iters",
+            "0",
+            "--data-dir",
+            dataset,
+            "--output-dir",
+            out,
+        ],
+        tmp_path / "cwd",
+        check=False,
+    )
     assert_one_error_line(proc, "drawer-close-v3")
     assert not out.exists() or not any(out.iterdir())
 
