@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import json
 import os
-import sys
 import time
 from dataclasses import dataclass, field
 from typing import Literal
@@ -37,19 +36,20 @@ from typing import Literal
 import numpy as np
 import torch
 
-from collect_sac import (
+from collect_sac import GoalSampler, make_task_env, resolve_tasks, task_seed
+from extract_skills import load_skill_model, skill_distribution_outputs
+from goskill_utils import (
     EPISODE_LEN,
-    GoalSampler,
+    CheckpointError,
     GoSkillError,
+    cli,
     ensure_writable,
-    make_task_env,
     pick_device,
     require_counts,
-    resolve_tasks,
-    task_seed,
+    write_json,
+    write_text,
 )
-from collect_sac import progress as show_progress
-from extract_skills import CheckpointError, load_skill_model, skill_distribution_outputs, write_json, write_text
+from goskill_utils import progress as show_progress
 from train_policy import load_policy
 
 
@@ -64,8 +64,6 @@ class Args:
     """if toggled, `torch.backends.cudnn.deterministic=True`"""
     cuda: bool = True
     """run the models on CUDA when available"""
-    track: bool = False
-    """unused here (kept for the common field order)"""
     output_dir: str = "results"
     """folder for results.json, results.md and the skill-usage heatmap"""
     skill_checkpoint: str = "checkpoints/skills.pt"
@@ -491,9 +489,4 @@ def main(args: Args) -> None:
 
 
 if __name__ == "__main__":
-    import tyro
-
-    try:
-        main(tyro.cli(Args))
-    except GoSkillError as e:
-        sys.exit(f"error: {e}")
+    cli(main, Args)

@@ -23,10 +23,7 @@ Run:  python extract_skills.py --tasks mt10 --data-dir data          (paper defa
 from __future__ import annotations
 
 import contextlib
-import json
 import os
-import random
-import sys
 import time
 import uuid
 from dataclasses import asdict, dataclass
@@ -37,22 +34,30 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from collect_sac import (
+from collect_sac import resolve_tasks
+from goskill_utils import (
     ACT_DIM,
+    CKPT_VERSION,
     EPISODE_LEN,
+    CheckpointError,
     GoSkillError,
-    atomic_write,
+    build_from_checkpoint,
+    check_finite,
+    cli,
     data_fingerprint,
     ensure_writable,
+    load_checkpoint,
     load_datasets,
-    pick_device,
+    make_writer,
     progress,
+    report_peak_memory,
     require,
     require_counts,
-    resolve_tasks,
+    restore_generator,
+    save_atomic,
+    setup,
+    write_json,
 )
-
-CKPT_VERSION = 2  # v2: official goal-encoder layout; policy prompts = tails of the top episodes
 
 
 @dataclass
@@ -69,7 +74,7 @@ class Args:
     """bf16 autocast of the training forward passes on CUDA and on CPUs with native bf16 (AMX / avx512_bf16);
     skill codes are always chosen in fp32. --no-bf16: fp32 throughout"""
     track: bool = False
-    """log to Weights & Biases as well as TensorBoard"""
+    """mirror the TensorBoard logs to Weights & Biases (`pip install wandb`; project $WANDB_PROJECT or go-skill)"""
     output_dir: str = "checkpoints"
     """folder for the skill checkpoints, the skill distribution and statistics"""
     data_dir: str = "data"
@@ -437,22 +442,6 @@ def label_skills(
 # ----------------------------------------------------------------------------------------------
 # Checkpoints
 # ----------------------------------------------------------------------------------------------
-class CheckpointError(GoSkillError):
-    """A checkpoint is missing, foreign, of another format version or does not match its inputs."""
-
-
-def save_atomic(obj: dict, path: str) -> None:
-    """A checkpoint, written atomically (collect_sac.atomic_write)."""
-    atomic_write(path, lambda f: torch.save(obj, f))
-
-
-def write_text(text: str, path: str) -> None:
-    """Atomic text write: a good file is never left half-overwritten."""
-    atomic_write(path, lambda f: f.write(text.encode()))
-
-
-def write_json(obj: dict, path: str) -> None:
-    write_text(json.dumps(obj, indent=1), path)
 
 
 def make_optimizer(model: nn.Module, args):
@@ -462,59 +451,11 @@ def make_optimizer(model: nn.Module, args):
     return opt, sched
 
 
-def load_checkpoint(path: str, kind: str) -> dict:
-    """torch.load(weights_only=True) to the CPU, with one-line errors naming the file and the field.
-
-    Always to the CPU: generator states must stay CPU ByteTensors, and load_state_dict moves the
-    weights and optimiser state to wherever the model lives (a CPU checkpoint resumes on a GPU).
-    """
-    if not os.path.exists(path):
-        raise CheckpointError(f"{path}: checkpoint not found")
-    try:
-        ck = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # truncated or not a torch file
-        first = (str(e).splitlines() or ["empty or truncated file"])[0][:120]
-        raise CheckpointError(f"{path}: unreadable checkpoint ({type(e).__name__}: {first})") from None
-    if not isinstance(ck, dict) or ck.get("format_version") != CKPT_VERSION:
-        found = ck.get("format_version") if isinstance(ck, dict) else type(ck).__name__
-        raise CheckpointError(f"{path}: field 'format_version': expected {CKPT_VERSION}, found {found}")
-    if ck.get("kind") != kind:
-        raise CheckpointError(f"{path}: field 'kind': expected {kind!r}, found {ck.get('kind')!r}")
-    return ck
-
-
-def build_from_checkpoint(cls, ck: dict, path: str) -> nn.Module:
-    """Rebuild a model from a checkpoint's `model_args` and load its `model` weights, with one-line errors."""
-    for key in ("model_args", "model"):
-        if not isinstance(ck.get(key), dict):
-            raise CheckpointError(f"{path}: field '{key}': missing or not a dict (not a checkpoint of this code?)")
-    try:
-        model = cls(**ck["model_args"])
-    except TypeError as e:
-        raise CheckpointError(f"{path}: field 'model_args': does not fit {cls.__name__} ({e})") from None
-    try:
-        model.load_state_dict(ck["model"])
-    except RuntimeError as e:
-        first = str(e).splitlines()[1].strip() if len(str(e).splitlines()) > 1 else str(e)
-        raise CheckpointError(f"{path}: field 'model': weights do not match 'model_args' ({first[:160]})") from None
-    return model
-
-
 def load_skill_model(path: str, device="cpu") -> tuple[SkillModel, dict]:
     ck = load_checkpoint(path, "skill_model")
     model = build_from_checkpoint(SkillModel, ck, path)
     model.to(device).eval()
     return model, ck
-
-
-def restore_generator(gen: torch.Generator, state: torch.Tensor, path: str) -> None:
-    """Resume the batch-sampling generator; a CPU and a CUDA generator have states of different sizes."""
-    if state.numel() != gen.get_state().numel():
-        raise CheckpointError(
-            f"{path}: field 'generator': saved by a run on another device type than this one "
-            f"({gen.device.type}); resume on the device it was trained on"
-        )
-    gen.set_state(state.cpu())
 
 
 # ----------------------------------------------------------------------------------------------
@@ -639,15 +580,6 @@ def skill_distribution_outputs(
     return table
 
 
-def check_finite(loss: torch.Tensor, what: str, step: int) -> None:
-    """Stop on a non-finite loss with one line (checked at log and save time only: no per-step host sync)."""
-    if not torch.isfinite(loss).all():
-        raise GoSkillError(
-            f"{what}: non-finite loss at iteration {step}; stopped, the last good checkpoint is kept "
-            f"(lower --lr, or check the data for extreme values)"
-        )
-
-
 def run_extraction(
     model: SkillModel, data: EpisodeData, args, opt, sched, gen, amp, writer, start: int = 0, save=None
 ) -> None:
@@ -716,42 +648,6 @@ def run_extraction(
         )
 
 
-def native_bf16(device: torch.device) -> bool:
-    """Does this device compute bf16 natively (CUDA compute capability >= 8, or a CPU with AMX / avx512_bf16)?"""
-    if device.type == "cuda":
-        return torch.cuda.is_bf16_supported(including_emulation=False)
-    return bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
-
-
-def report_peak_memory(device: torch.device) -> None:
-    if device.type == "cuda":
-        print(
-            f"peak GPU memory: {torch.cuda.max_memory_allocated(device) / 2**30:.2f} GiB allocated, "
-            f"{torch.cuda.max_memory_reserved(device) / 2**30:.2f} GiB reserved"
-        )
-
-
-def setup(args):
-    """Seeds, device and autocast shared by the training stages; prints a one-line device report."""
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
-    torch.backends.cudnn.deterministic = args.torch_deterministic
-    device = pick_device(args.cuda)
-    if device.type == "cpu":
-        # all cores unless OMP_NUM_THREADS says otherwise (on a shared machine, spinning threads are slow)
-        torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", 0)) or os.cpu_count() or 1)
-    use_bf16 = args.bf16 and native_bf16(device)
-    if args.bf16 and not use_bf16:
-        print(f"note: {device.type} has no native bf16; training in fp32")
-    amp = torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_bf16)
-    gen = torch.Generator(device=device)
-    gen.manual_seed(args.seed)
-    name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"cpu, {torch.get_num_threads()} threads"
-    print(f"device: {name}, {'bf16 autocast' if use_bf16 else 'fp32'}")
-    return device, amp, gen
-
-
 def model_args_from(args: Args, obs_dim: int) -> dict:
     return dict(
         obs_dim=obs_dim,
@@ -818,8 +714,6 @@ def check_args(args: Args) -> None:
 
 
 def main(args: Args) -> None:
-    from torch.utils.tensorboard import SummaryWriter
-
     check_args(args)
     tasks = resolve_tasks(args.tasks)
     paths = {k: os.path.join(args.output_dir, f"skills{k}.pt") for k in ("_extract", "", "_last")}
@@ -874,10 +768,7 @@ def main(args: Args) -> None:
 
     run_name = f"{args.exp_name}__{args.seed}__{int(time.time())}"
     skill_set = ck["skill_set_id"] if start else uuid.uuid4().hex  # names this encoder + codebook; kept across --resume
-    writer = SummaryWriter(os.path.join("runs", run_name))
-    writer.add_text(
-        "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items())
-    )
+    writer = make_writer(args, run_name)
     n_params = sum(p.numel() for p in model.parameters())
     print(
         f"skill model: {n_params / 1e6:.2f}M parameters, {len(tasks)} tasks, {data.obs.shape[0]} episodes, "
@@ -1010,9 +901,4 @@ def main(args: Args) -> None:
 
 
 if __name__ == "__main__":
-    import tyro
-
-    try:
-        main(tyro.cli(Args))
-    except GoSkillError as e:
-        sys.exit(f"error: {e}")
+    cli(main, Args)

@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import sys
 import time
 import uuid
 from dataclasses import asdict, dataclass
@@ -41,8 +40,9 @@ import torch
 
 import extract_skills as es
 import train_policy as tp
-from collect_sac import EPISODE_LEN, GoSkillError, ensure_writable, load_datasets, require_counts, resolve_tasks
+from collect_sac import resolve_tasks
 from evaluate import SeqAgent, evaluate_and_write, run_episodes, summarize
+from goskill_utils import EPISODE_LEN, GoSkillError, cli, ensure_writable, load_datasets, make_writer, require_counts
 
 
 @dataclass
@@ -58,7 +58,7 @@ class Args:
     bf16: bool = True
     """bf16 autocast of training on CUDA and on CPUs with native bf16; --no-bf16: fp32"""
     track: bool = False
-    """log to Weights & Biases as well as TensorBoard"""
+    """mirror the TensorBoard logs to Weights & Biases (`pip install wandb`; project $WANDB_PROJECT or go-skill)"""
     output_dir: str = "checkpoints/finetune"
     """folder for the fine-tuned checkpoints, results.json and curve.json"""
     data_dir: str = "data"
@@ -104,8 +104,6 @@ def expert_slice(d: dict, fraction: float) -> dict:
 
 
 def main(args: Args) -> None:
-    from torch.utils.tensorboard import SummaryWriter
-
     tasks = resolve_tasks(args.tasks)
     if not 0 < args.expert_fraction <= 1:
         raise GoSkillError(f"--expert-fraction {args.expert_fraction}: expected a value in (0, 1]")
@@ -161,7 +159,7 @@ def main(args: Args) -> None:
         batch_per_task=args.batch_per_task or pck["args"]["batch_per_task"],
     )
     mean, std = skill_model.obs_mean.cpu(), skill_model.obs_std.cpu()
-    writer = SummaryWriter(os.path.join("runs", f"{args.exp_name}__{args.seed}__{int(time.time())}"))
+    writer = make_writer(args, f"{args.exp_name}__{args.seed}__{int(time.time())}")
     skill_set_id = sck["skill_set_id"]
     if args.from_scratch:  # same sizes, fresh weights, normalisation from the held-out data
         torch.manual_seed(args.seed)
@@ -304,9 +302,4 @@ def main(args: Args) -> None:
 
 
 if __name__ == "__main__":
-    import tyro
-
-    try:
-        main(tyro.cli(Args))
-    except GoSkillError as e:
-        sys.exit(f"error: {e}")
+    cli(main, Args)

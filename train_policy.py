@@ -27,7 +27,6 @@ Run:  python train_policy.py --tasks mt10                       (paper defaults,
 from __future__ import annotations
 
 import os
-import sys
 import time
 from dataclasses import asdict, dataclass
 from typing import Literal
@@ -37,29 +36,24 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from collect_sac import (
+from collect_sac import resolve_tasks
+from extract_skills import CausalTransformer, label_skills, load_skill_model, make_optimizer, pooled_stats
+from goskill_utils import (
     ACT_DIM,
-    EPISODE_LEN,
-    GoSkillError,
-    ensure_writable,
-    load_datasets,
-    progress,
-    require,
-    require_counts,
-    resolve_tasks,
-)
-from extract_skills import (
     CKPT_VERSION,
-    CausalTransformer,
+    EPISODE_LEN,
     CheckpointError,
     build_from_checkpoint,
     check_finite,
-    label_skills,
+    cli,
+    ensure_writable,
     load_checkpoint,
-    load_skill_model,
-    make_optimizer,
-    pooled_stats,
+    load_datasets,
+    make_writer,
+    progress,
     report_peak_memory,
+    require,
+    require_counts,
     restore_generator,
     save_atomic,
     setup,
@@ -79,7 +73,7 @@ class Args:
     bf16: bool = True
     """bf16 autocast of training on CUDA and on CPUs with native bf16 (AMX / avx512_bf16); --no-bf16: fp32"""
     track: bool = False
-    """log to Weights & Biases as well as TensorBoard"""
+    """mirror the TensorBoard logs to Weights & Biases (`pip install wandb`; project $WANDB_PROJECT or go-skill)"""
     output_dir: str = "checkpoints"
     """folder for `policy.pt`"""
     data_dir: str = "data"
@@ -568,8 +562,6 @@ def check_args(args: Args) -> None:
 
 
 def main(args: Args) -> None:
-    from torch.utils.tensorboard import SummaryWriter
-
     check_args(args)
     tasks = resolve_tasks(args.tasks)
     last = os.path.join(args.output_dir, "policy_last.pt")
@@ -621,10 +613,7 @@ def main(args: Args) -> None:
         start = int(ck["step"])
         print(f"resumed from {last} at iteration {start}")
 
-    writer = SummaryWriter(os.path.join("runs", f"{args.exp_name}__{args.seed}__{int(time.time())}"))
-    writer.add_text(
-        "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items())
-    )
+    writer = make_writer(args, f"{args.exp_name}__{args.seed}__{int(time.time())}")
     ckpt = lambda step: policy_checkpoint(
         model,
         opt,
@@ -657,9 +646,4 @@ def main(args: Args) -> None:
 
 
 if __name__ == "__main__":
-    import tyro
-
-    try:
-        main(tyro.cli(Args))
-    except GoSkillError as e:
-        sys.exit(f"error: {e}")
+    cli(main, Args)

@@ -27,6 +27,7 @@ import torch  # noqa: E402
 
 import collect_sac as cs  # noqa: E402
 import extract_skills as es  # noqa: E402
+import goskill_utils as gu  # noqa: E402
 import train_policy as tp  # noqa: E402
 
 SIZES = {  # name: (layers, width, heads, encoder hidden, policy context K, prompt K*)
@@ -42,15 +43,15 @@ def build(size, gen):
     tasks = [f"t{i}" for i in range(N_TASKS)]
     raw = {
         t: {
-            "observations": rng.normal(size=(4, cs.EPISODE_LEN + 1, cs.OBS_DIM)).astype(np.float32),
-            "actions": rng.uniform(-1, 1, (4, cs.EPISODE_LEN, cs.ACT_DIM)).astype(np.float32),
-            "rewards": rng.uniform(0, 10, (4, cs.EPISODE_LEN)).astype(np.float32),
+            "observations": rng.normal(size=(4, gu.EPISODE_LEN + 1, gu.OBS_DIM)).astype(np.float32),
+            "actions": rng.uniform(-1, 1, (4, gu.EPISODE_LEN, gu.ACT_DIM)).astype(np.float32),
+            "rewards": rng.uniform(0, 10, (4, gu.EPISODE_LEN)).astype(np.float32),
         }
         for t in tasks
     }
     mean, std, act_std = es.pooled_stats(raw)
     model = es.SkillModel(
-        cs.OBS_DIM, cs.ACT_DIM, 10, 16, 64, layers, heads, width, 0.1, hidden, False, False, False, False
+        gu.OBS_DIM, gu.ACT_DIM, 10, 16, 64, layers, heads, width, 0.1, hidden, False, False, False, False
     )
     model.set_normalization(mean, std, act_std)
     data = es.EpisodeData(raw, tasks, mean, std, "cpu")
@@ -71,13 +72,13 @@ def build(size, gen):
         context_len=K,
         prompt_len=K_star,
     )
-    starts = torch.arange(0, cs.EPISODE_LEN - 10 + 1)
+    starts = torch.arange(0, gu.EPISODE_LEN - 10 + 1)
     labels, _ = es.label_skills(model, data.obs, data.act, starts, normalized=True)
     index = es.build_skill_index(labels, starts)
     seqs = {t: tp.build_sequences("go-skill", raw[t], model, mean, std, 1000.0, 10) for t in tasks}
     table = tp.token_table_of(model)
     sampler = tp.SequenceSampler(seqs, tp.make_prompts(seqs, K_star, 5, table), K, True, "cpu", table)
-    policy = tp.build_policy(args, model, cs.OBS_DIM, 50, N_TASKS)
+    policy = tp.build_policy(args, model, gu.OBS_DIM, 50, N_TASKS)
     opt_s, _ = es.make_optimizer(model, args)
     opt_p, sched_p = es.make_optimizer(policy, args)
     dec_params = [p for n, p in model.named_parameters() if not n.startswith(("goal_encoder.", "vq."))]
@@ -105,7 +106,7 @@ def build(size, gen):
 def learning_curves(data_dir: str, n_steps: int) -> None:
     """Extraction in fp32 and in bf16 from the same init and batches: held-out action MSE every n_steps / 6."""
     tasks = cs.resolve_tasks("mt10")
-    raw = cs.load_datasets(data_dir, tasks)
+    raw = gu.load_datasets(data_dir, tasks)
     mean, std, act_std = es.pooled_stats(raw)
     data = es.EpisodeData(raw, tasks, mean, std, "cpu")
     eval_windows = data.windows(*data.sample_per_task(64, 10, torch.Generator().manual_seed(123)), 10)
@@ -113,7 +114,7 @@ def learning_curves(data_dir: str, n_steps: int) -> None:
     curves = {}
     for mode in ("fp32", "bf16"):
         torch.manual_seed(1)
-        model = es.SkillModel(cs.OBS_DIM, cs.ACT_DIM, 10, 16, 64, 2, 4, 128, 0.1, 128, False, False, False, False)
+        model = es.SkillModel(gu.OBS_DIM, gu.ACT_DIM, 10, 16, 64, 2, 4, 128, 0.1, 128, False, False, False, False)
         model.set_normalization(mean, std, act_std)
         opt, sched = es.make_optimizer(model, args)
         gen = torch.Generator().manual_seed(1)
@@ -154,7 +155,7 @@ def main():
     torch.set_num_threads(a.threads)
     if a.learn:
         return learning_curves(a.learn, a.learn_steps)
-    print(f"native bf16 on this CPU: {es.native_bf16(torch.device('cpu'))}; {a.threads} threads")
+    print(f"native bf16 on this CPU: {gu.native_bf16(torch.device('cpu'))}; {a.threads} threads")
     print("| size | stage | fp32 s/iter | bf16 s/iter | speed-up |\n|---|---|---|---|---|")
     for name, size in SIZES.items():
         gen = torch.Generator().manual_seed(0)

@@ -31,12 +31,12 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:  # the stage scripts, importable (`import collect_sac`)
     sys.path.insert(0, str(REPO))
 
-import collect_sac as cs  # noqa: E402 (after the sys.path line above)
+import goskill_utils as gu  # noqa: E402 (after the sys.path line above)
 
 TIMEOUT = 600  # seconds per subprocess: a hung run fails its test instead of the whole job
 TASKS = ["reach-v3", "push-v3"]
 EPISODES = 4
-OBS_DIM, ACT_DIM = cs.OBS_DIM, cs.ACT_DIM
+OBS_DIM, ACT_DIM = gu.OBS_DIM, gu.ACT_DIM
 
 # the session fixtures' settings (tests/conftest.py): scripted data, two tiny skill runs, tiny policies
 COLLECT_ARGS = ["--behavior", "scripted", "--tasks", "reach,push", "--episodes-per-task", str(EPISODES)]

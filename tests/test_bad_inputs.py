@@ -10,6 +10,8 @@ import numpy as np
 import pytest
 from helpers import COLLECT_ARGS, POLICY_ARGS, TINY, assert_one_error_line, no_tmp_files, run_stage, with_flag
 
+import goskill_utils as gu
+
 SKILL = [*TINY, "--extract-iters", "60", "--enhance-iters", "40"]
 POLICY = POLICY_ARGS["go-skill"]
 
@@ -130,7 +132,6 @@ def test_policy_resume_against_another_skill_set_is_refused(tmp_path, dataset, p
 
 
 def test_observations_whose_square_overflows_are_refused(tmp_path, dataset):
-    import collect_sac as cs
 
     data = tmp_path / "data"
     data.mkdir()
@@ -140,7 +141,7 @@ def test_observations_whose_square_overflows_are_refused(tmp_path, dataset):
             meta = __import__("json").loads(str(z["metadata"]))
         if task == "push-v3":
             arrays["observations"][0, 3, 5] = 3e38  # finite, at the float32 limit
-        cs.save_npz_atomic(str(data / f"{task}.npz"), arrays, meta)
+        gu.save_npz_atomic(str(data / f"{task}.npz"), arrays, meta)
     proc = run_stage(
         "extract_skills", [*SKILL, "--data-dir", data, "--output-dir", tmp_path / "out"], tmp_path, check=False
     )
@@ -224,10 +225,9 @@ def test_truncated_sac_resume_checkpoint_is_one_line(tmp_path):
 
 
 def test_plain_npy_under_a_dataset_name_is_one_line(tmp_path):
-    import collect_sac as cs
 
     path = tmp_path / "reach-v3.npz"
     with open(path, "wb") as f:
         np.save(f, np.zeros(3))
-    with pytest.raises(cs.DatasetError, match=r"reach-v3\.npz: not an \.npz archive"):
-        cs.load_task_dataset(str(path))
+    with pytest.raises(gu.DatasetError, match=r"reach-v3\.npz: not an \.npz archive"):
+        gu.load_task_dataset(str(path))

@@ -21,6 +21,7 @@ import pytest
 from helpers import TIMEOUT, describe, run_stage, stage_cmd  # TIMEOUT: seconds per subprocess
 
 import collect_sac as cs
+import goskill_utils as gu
 
 SCRIPTED_TASKS = ["reach-v3", "push-v3"]
 SCRIPTED_ARGS = [
@@ -85,11 +86,11 @@ def assert_same_arrays(a_path, b_path) -> None:
 def replay(task: str, d: dict) -> None:
     """Re-run the recorded actions in a fresh env; the file must be what the env returns."""
     env, goals = cs.make_task_env(task, d["metadata"]["benchmark_seed"])
-    assert len(goals) == cs.N_GOALS
+    assert len(goals) == gu.N_GOALS
     for ep in range(d["actions"].shape[0]):
         o = cs.replay_reset(env, goals, d["rand_vec"][ep])  # the episode's stored position
         obs, rew, term, trunc, succ = [o], [], [], [], []
-        for t in range(cs.EPISODE_LEN):
+        for t in range(gu.EPISODE_LEN):
             o, r, te, tr, info = env.step(d["actions"][ep, t])
             obs.append(o)
             rew.append(r)
@@ -115,12 +116,12 @@ def replay(task: str, d: dict) -> None:
 
 
 def assert_episode_structure(d: dict, n: int) -> None:
-    assert d["observations"].shape == (n, cs.EPISODE_LEN + 1, 39)
+    assert d["observations"].shape == (n, gu.EPISODE_LEN + 1, 39)
     assert d["observations"].dtype == np.float32
-    assert d["actions"].shape == (n, cs.EPISODE_LEN, 4)
+    assert d["actions"].shape == (n, gu.EPISODE_LEN, 4)
     assert np.abs(d["actions"]).max() <= 1.0
     for k in ("rewards", "terminals", "timeouts", "success"):
-        assert d[k].shape == (n, cs.EPISODE_LEN), k
+        assert d[k].shape == (n, gu.EPISODE_LEN), k
     # MetaWorld never terminates; it truncates at step 500 and only there
     assert not d["terminals"].any()
     assert d["timeouts"][:, -1].all()
@@ -203,7 +204,7 @@ def sac(tmp_path_factory) -> SimpleNamespace:
 # 1. scripted collection: valid files that are what the environment did
 # ----------------------------------------------------------------------------------------------
 def test_scripted_files_valid(scripted):
-    datasets = cs.load_datasets(str(scripted.data), SCRIPTED_TASKS)
+    datasets = gu.load_datasets(str(scripted.data), SCRIPTED_TASKS)
     assert sorted(os.listdir(scripted.data)) == sorted([*(f"{t}.npz" for t in SCRIPTED_TASKS), "data_overview.png"])
     for task, d in datasets.items():
         assert_episode_structure(d, 3)
@@ -219,7 +220,7 @@ def test_scripted_files_valid(scripted):
         meta = d["metadata"]
         for key in ("format_version", "task", "benchmark_seed", "behavior", "args", "packages"):
             assert key in meta, key
-        assert meta["format_version"] == cs.FORMAT_VERSION == 2
+        assert meta["format_version"] == gu.FORMAT_VERSION == 2
         assert meta["goals"] == "random" and meta["env_seed"] == cs.task_seed(1, task)
         assert meta["task"] == task
         assert meta["benchmark_seed"] == 0
@@ -253,7 +254,7 @@ def test_scripted_writes_the_data_picture(scripted):
 @pytest.mark.parametrize("task", SCRIPTED_TASKS)
 def test_scripted_actions_replay(scripted, task):
     """Uniform-random, noisy and noise-free episodes all replay to the recorded data."""
-    replay(task, cs.load_task_dataset(str(scripted.paths[task])))
+    replay(task, gu.load_task_dataset(str(scripted.paths[task])))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -262,7 +263,7 @@ def test_scripted_actions_replay(scripted, task):
 def test_sac_run_trains_and_logs(sac):
     full = sac.full
     assert full.proc.returncode == 0, describe(full.proc)
-    d = cs.load_task_dataset(str(full.path))
+    d = gu.load_task_dataset(str(full.path))
     assert_episode_structure(d, 3)
     meta = d["metadata"]
     assert meta["behavior"] == "sac" and meta["task"] == "reach-v3"
@@ -287,7 +288,7 @@ def test_sac_run_trains_and_logs(sac):
 def test_sac_actions_replay(sac):
     """Both the random warm-up (steps < learning_starts) and the policy's actions replay."""
     assert sac.full.proc.returncode == 0, describe(sac.full.proc)
-    replay("reach-v3", cs.load_task_dataset(str(sac.full.path)))
+    replay("reach-v3", gu.load_task_dataset(str(sac.full.path)))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -306,9 +307,9 @@ def test_sac_stop_and_resume_is_bit_exact(sac):
         "reach-v3.chunk-0000001-0000002.npz",
         "reach-v3.pt",
     ]
-    whole = cs.load_task_dataset(str(full.path))
+    whole = gu.load_task_dataset(str(full.path))
     for i, name in enumerate(["reach-v3.chunk-0000000-0000001.npz", "reach-v3.chunk-0000001-0000002.npz"]):
-        chunk = cs.load_task_dataset(str(ck / name))
+        chunk = gu.load_task_dataset(str(ck / name))
         assert chunk["rewards"].shape[0] == 1 and chunk["metadata"]["first_episode"] == i
         np.testing.assert_array_equal(chunk["observations"][0], whole["observations"][i])
     # a kill between the chunk and the agent file leaves a chunk ahead of the agent: it is redone
@@ -316,7 +317,7 @@ def test_sac_stop_and_resume_is_bit_exact(sac):
 
     resumed = run_collect([*SAC_ARGS, "--resume", "--data-dir", part.data], cwd=part.cwd)
     assert "resumed at step 1000" in resumed.stdout
-    cs.load_task_dataset(str(part.path))
+    gu.load_task_dataset(str(part.path))
     assert_same_arrays(full.path, part.path)
     assert not ck.exists()
 
@@ -343,7 +344,7 @@ def _rewrite(src: Path, dst: Path, meta_update=None, **changes) -> Path:
         else:
             arrays[k] = v(arrays[k]) if callable(v) else v
     meta.update(meta_update or {})
-    cs.save_npz_atomic(str(dst), arrays, meta)
+    gu.save_npz_atomic(str(dst), arrays, meta)
     return dst
 
 
@@ -411,7 +412,7 @@ CORRUPTIONS = {
     ),
     "goal-index-50": (lambda s, d: _rewrite(s, d, goal_index=np.int64([0, 1, 50])), ["'goal_index'", "50"]),
     "no-episodes": (
-        lambda s, d: _rewrite(s, d, **{k: (lambda v: v[:0]) for k in [*cs.SCHEMA, "noise_std"]}),
+        lambda s, d: _rewrite(s, d, **{k: (lambda v: v[:0]) for k in [*gu.SCHEMA, "noise_std"]}),
         ["at least one episode"],
     ),
 }
@@ -421,8 +422,8 @@ CORRUPTIONS = {
 def test_loader_rejects_bad_file(scripted, tmp_path, name):
     make, expected = CORRUPTIONS[name]
     path = make(scripted.paths["reach-v3"], tmp_path / "reach-v3.npz")
-    with pytest.raises(cs.DatasetError) as e:
-        cs.load_task_dataset(str(path))
+    with pytest.raises(gu.DatasetError) as e:
+        gu.load_task_dataset(str(path))
     msg = str(e.value)
     assert msg.startswith(f"{path}: ") and "\n" not in msg, msg
     for s in expected:
@@ -433,14 +434,14 @@ def test_loader_rejects_bad_file(scripted, tmp_path, name):
 def test_load_datasets_checks_task_and_benchmark_seed(scripted, tmp_path):
     src = scripted.paths["reach-v3"]
     shutil.copy(src, tmp_path / "push-v3.npz")  # a reach file under push's name
-    with pytest.raises(cs.DatasetError, match=r"push-v3\.npz: key 'metadata\.task': expected push-v3, found reach-v3"):
-        cs.load_datasets(str(tmp_path), ["push-v3"])
+    with pytest.raises(gu.DatasetError, match=r"push-v3\.npz: key 'metadata\.task': expected push-v3, found reach-v3"):
+        gu.load_datasets(str(tmp_path), ["push-v3"])
     shutil.copy(src, tmp_path / "reach-v3.npz")
     _rewrite(scripted.paths["push-v3"], tmp_path / "push-v3.npz", meta_update={"benchmark_seed": 7})
-    with pytest.raises(cs.DatasetError, match=r"push-v3\.npz: key 'metadata\.benchmark_seed': expected 0 .*found 7"):
-        cs.load_datasets(str(tmp_path), ["reach-v3", "push-v3"])
-    with pytest.raises(cs.GoSkillError, match="data-quality"):
-        cs.load_task_dataset(str(src), "half")
+    with pytest.raises(gu.DatasetError, match=r"push-v3\.npz: key 'metadata\.benchmark_seed': expected 0 .*found 7"):
+        gu.load_datasets(str(tmp_path), ["reach-v3", "push-v3"])
+    with pytest.raises(gu.GoSkillError, match="data-quality"):
+        gu.load_task_dataset(str(src), "half")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -464,7 +465,7 @@ def test_rerun_skips_complete_files_and_overwrite_recollects(scripted, tmp_path)
     proc = run_collect([*SCRIPTED_ARGS, "--tasks", "reach", "--overwrite", "--data-dir", data], cwd=tmp_path / "cwd")
     assert "skipped" not in proc.stdout and "collected 1 task(s)" in proc.stdout, describe(proc)
     assert reach.stat().st_mtime_ns != reach_mtime
-    assert cs.read_metadata(str(reach))["args"]["overwrite"] is True
+    assert gu.read_metadata(str(reach))["args"]["overwrite"] is True
     assert_same_arrays(scripted.paths["reach-v3"], reach)
     assert sorted(os.listdir(data)) == ["data_overview.png", "push-v3.npz", "reach-v3.npz"]
 
@@ -474,7 +475,7 @@ def test_rerun_skips_complete_files_and_overwrite_recollects(scripted, tmp_path)
 # ----------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("n", [6, 5, 1])
 def test_sub_optimal_is_first_half_in_collection_order(tmp_path, n):
-    d = cs.empty_episodes(n, 6)
+    d = gu.empty_episodes(n, 6)
     perm = np.random.default_rng(n).permutation(n)
     if n > 1:
         assert not np.array_equal(perm, np.arange(n))
@@ -489,18 +490,18 @@ def test_sub_optimal_is_first_half_in_collection_order(tmp_path, n):
     d["rand_vec"][:] = ids[:, None]
     d["noise_std"] = ids.astype(np.float32)
     path = tmp_path / "reach-v3.npz"
-    cs.save_npz_atomic(str(path), d, cs.make_metadata("reach-v3", cs.Args()))
+    gu.save_npz_atomic(str(path), d, cs.make_metadata("reach-v3", cs.Args()))
 
     by_order = np.argsort(perm)  # stored index of the episode collected 0th, 1st, ...
-    near = cs.load_task_dataset(str(path), "near-optimal")
-    sub = cs.load_task_dataset(str(path), "sub-optimal")
+    near = gu.load_task_dataset(str(path), "near-optimal")
+    sub = gu.load_task_dataset(str(path), "sub-optimal")
     half = max(1, n // 2)
     np.testing.assert_array_equal(near["collection_order"], np.arange(n))
     np.testing.assert_array_equal(sub["collection_order"], np.arange(half))
     for out, idx in ((near, by_order), (sub, by_order[:half])):
-        for k in [*cs.SCHEMA, "noise_std"]:
+        for k in [*gu.SCHEMA, "noise_std"]:
             np.testing.assert_array_equal(out[k], d[k][idx], err_msg=k)
-    assert sub["rewards"].size == half * cs.EPISODE_LEN
+    assert sub["rewards"].size == half * gu.EPISODE_LEN
     assert sub["metadata"]["task"] == "reach-v3"
 
 
@@ -509,10 +510,10 @@ def test_sub_optimal_is_first_half_in_collection_order(tmp_path, n):
 # ----------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("exc", [OSError("No space left on device"), KeyboardInterrupt()])
 def test_save_npz_atomic_keeps_previous_file(tmp_path, monkeypatch, exc):
-    arrays = cs.empty_episodes(1, 6)
+    arrays = gu.empty_episodes(1, 6)
     meta = cs.make_metadata("reach-v3", cs.Args())
     path = tmp_path / "sub" / "reach-v3.npz"
-    cs.save_npz_atomic(str(path), arrays, meta)  # creates the folder, writes exactly `path`
+    gu.save_npz_atomic(str(path), arrays, meta)  # creates the folder, writes exactly `path`
     assert os.listdir(path.parent) == ["reach-v3.npz"]
     before = path.read_bytes()
 
@@ -524,18 +525,18 @@ def test_save_npz_atomic_keeps_previous_file(tmp_path, monkeypatch, exc):
         raise exc  # ... and then the write fails (disk full, kill)
 
     monkeypatch.setattr(cs.np, "savez", savez_then_fail)
-    expected = cs.GoSkillError if isinstance(exc, OSError) else type(exc)  # an OS error becomes one line
+    expected = gu.GoSkillError if isinstance(exc, OSError) else type(exc)  # an OS error becomes one line
     with pytest.raises(expected) as e:
-        cs.save_npz_atomic(str(path), cs.empty_episodes(2, 6), meta)
-    if expected is cs.GoSkillError:
+        gu.save_npz_atomic(str(path), gu.empty_episodes(2, 6), meta)
+    if expected is gu.GoSkillError:
         assert str(e.value).startswith(f"{path}: could not write (") and "\n" not in str(e.value)
     with pytest.raises(expected):
-        cs.save_npz_atomic(str(tmp_path / "sub" / "push-v3.npz"), arrays, meta)
+        gu.save_npz_atomic(str(tmp_path / "sub" / "push-v3.npz"), arrays, meta)
     monkeypatch.undo()
 
     assert os.listdir(path.parent) == ["reach-v3.npz"]  # no .tmp, no half-written push file
     assert path.read_bytes() == before
-    assert cs.load_task_dataset(str(path))["rewards"].shape == (1, cs.EPISODE_LEN)
+    assert gu.load_task_dataset(str(path))["rewards"].shape == (1, gu.EPISODE_LEN)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -574,7 +575,7 @@ def test_resolve_tasks_names():
     assert cs.resolve_tasks(" reach-v3 , push,pick-place ") == ["reach-v3", "push-v3", "pick-place-v3"]
     assert cs.resolve_tasks("push,reach,push-v3") == ["push-v3", "reach-v3"]  # order kept, duplicates dropped
     for bad in ("foo", "reach,foo", "", " , ", "reach-v2"):
-        with pytest.raises(cs.GoSkillError, match="unknown task"):
+        with pytest.raises(gu.GoSkillError, match="unknown task"):
             cs.resolve_tasks(bad)
 
 
@@ -597,7 +598,7 @@ def test_fixed_goals_option_uses_the_pre_sampled_goals(tmp_path):
         ],
         cwd=tmp_path,
     )
-    d = cs.load_task_dataset(str(tmp_path / "data" / "reach-v3.npz"))
+    d = gu.load_task_dataset(str(tmp_path / "data" / "reach-v3.npz"))
     np.testing.assert_array_equal(d["goal_index"], [0, 1])
     _, goals = cs.make_task_env("reach-v3", 0)
     import pickle

@@ -27,10 +27,10 @@ import pytest
 import torch
 from helpers import H_DEFAULT, OBS_DIM, assert_one_error_line, describe, no_tmp_files, run_stage, with_flag
 
-import collect_sac as cs
 import evaluate as ev
 import extract_skills as es
 import finetune_ml45 as fm
+import goskill_utils as gu
 
 HELDOUT = "drawer-close-v3"
 HELDOUT_EPISODES = 5
@@ -132,7 +132,7 @@ def load(path: Path) -> dict:
 
 def expert_end(heldout: Path) -> dict:
     """The fine-tuning data by hand: the last 2 of drawer-close's 5 episodes in collection order."""
-    d = cs.load_datasets(str(heldout), [HELDOUT])[HELDOUT]
+    d = gu.load_datasets(str(heldout), [HELDOUT])[HELDOUT]
     order = np.argsort(d["collection_order"])
     return {k: v[order[-EXPERT_EPISODES:]] for k, v in d.items() if isinstance(v, np.ndarray)}
 
@@ -141,7 +141,7 @@ def expert_end(heldout: Path) -> dict:
 # 1. the fine-tuning data: the expert end of each task's collection order
 # ----------------------------------------------------------------------------------------------
 def test_expert_slice_is_the_end_of_the_collection_order(heldout):
-    d = cs.load_datasets(str(heldout), [HELDOUT])[HELDOUT]
+    d = gu.load_datasets(str(heldout), [HELDOUT])[HELDOUT]
     assert d["collection_order"].tolist() == list(range(HELDOUT_EPISODES))
     s = fm.expert_slice(d, 0.4)
     assert s["rewards"].shape[0] == EXPERT_EPISODES
@@ -187,14 +187,14 @@ def test_finetune_keeps_the_skill_set_and_trains_on_the_expert_end(finetuned, pr
     # ... and labels every window of those 2 episodes with the frozen skills
     line = next(ln for ln in stdout.splitlines() if ln.startswith("skills in the held-out data: "))
     counts = ast.literal_eval(line.split(": ", 1)[1])
-    assert sum(counts.values()) == EXPERT_EPISODES * (cs.EPISODE_LEN - H_DEFAULT + 1), line
+    assert sum(counts.values()) == EXPERT_EPISODES * (gu.EPISODE_LEN - H_DEFAULT + 1), line
     # the policy's prompt and target return are those of the best expert-end episode
     d = expert_end(heldout)
     best = int(np.argmax(d["rewards"].sum(1)))
     assert pft["tasks"] == [HELDOUT] and pft["horizon"] == H_DEFAULT
     assert pft["target_returns"][HELDOUT] == pytest.approx(float(d["rewards"][best].sum()), rel=1e-5)
     K_star = pft["prompts"]["states"].shape[2]  # [tasks, top episodes, K*, S]: the tails of the best episodes
-    n_dec = (cs.EPISODE_LEN - H_DEFAULT) // H_DEFAULT + 1
+    n_dec = (gu.EPISODE_LEN - H_DEFAULT) // H_DEFAULT + 1
     obs = torch.as_tensor(d["observations"][best, [H_DEFAULT * k for k in range(n_dec - K_star, n_dec)]])
     assert torch.allclose(pft["prompts"]["states"][0, 0], (obs - pre["obs_mean"]) / pre["obs_std"], atol=1e-5)
     # the pre-trained normalisation is kept: the frozen encoder sees states as in pre-training
@@ -316,7 +316,7 @@ def test_observation_size_mismatch_is_one_error_line(side, pretrained, heldout, 
         with np.load(src, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files if k != "metadata"}
         arrays["observations"] = np.ascontiguousarray(arrays["observations"][:, :, : OBS_DIM - 1])
-        cs.save_npz_atomic(str(data / f"{HELDOUT}.npz"), arrays, cs.read_metadata(str(src)))
+        gu.save_npz_atomic(str(data / f"{HELDOUT}.npz"), arrays, gu.read_metadata(str(src)))
         words = [f"{HELDOUT}.npz", "observations", str(OBS_DIM - 1)]
     else:  # a consistent skill checkpoint (same skill set id) for 38-feature states
         ck = load(pretrained.skill)

@@ -13,6 +13,7 @@ from helpers import TASKS, run_stage, shared
 
 import collect_sac as cs
 import extract_skills as es
+import goskill_utils as gu
 import train_policy as tp
 
 # long enough for the decoder to use its skill input (the shared tiny run is not: it learns the mean action)
@@ -99,7 +100,7 @@ def significantly_below(a: torch.Tensor, b: torch.Tensor) -> tuple[float, float]
 def test_decoder_uses_the_skill(learned, dataset):
     """Action MSE with each window's own skill vs with the skills of other windows (shuffled codes)."""
     model, _ = es.load_skill_model(str(learned / "skills_extract.pt"))
-    data = es.EpisodeData(cs.load_datasets(str(dataset), TASKS), TASKS, model.obs_mean, model.obs_std, "cpu")
+    data = es.EpisodeData(gu.load_datasets(str(dataset), TASKS), TASKS, model.obs_mean, model.obs_std, "cpu")
     g = torch.Generator().manual_seed(0)
     o, a = data.windows(*data.sample_per_task(1024, model.H, g), model.H)
     with torch.no_grad():
@@ -121,7 +122,7 @@ def test_policy_beats_the_majority_label(learned, dataset):
     """The skill policy's accuracy at the decision points beats always predicting the most frequent skill."""
     policy, pck = tp.load_policy(str(learned / "policy.pt"))
     skill, _ = es.load_skill_model(str(learned / "skills_extract.pt"))
-    data = cs.load_datasets(str(dataset), TASKS)
+    data = gu.load_datasets(str(dataset), TASKS)
     seqs = {
         t: tp.build_sequences("go-skill", data[t], skill, pck["obs_mean"], pck["obs_std"], pck["return_scale"], skill.H)
         for t in TASKS
@@ -147,7 +148,7 @@ def random_agent_returns(task: str, rand_vecs: list, seed: int = 0) -> torch.Ten
     out = []
     for rv in rand_vecs:
         cs.replay_reset(env, goals, np.array(rv))
-        out.append(sum(env.step(rng.uniform(-1, 1, cs.ACT_DIM).astype(np.float32))[1] for _ in range(cs.EPISODE_LEN)))
+        out.append(sum(env.step(rng.uniform(-1, 1, gu.ACT_DIM).astype(np.float32))[1] for _ in range(gu.EPISODE_LEN)))
     return torch.tensor(out)
 
 

@@ -33,6 +33,7 @@ from helpers import M_DEFAULT as M  # their number of skills
 import collect_sac as cs
 import evaluate as ev
 import extract_skills as es
+import goskill_utils as gu
 import train_policy as tp
 
 pytestmark = pytest.mark.filterwarnings("ignore:Constant.s. may be too high")  # MetaWorld's scripted experts
@@ -110,9 +111,9 @@ def tiny_agent_parts(kind: str = "go-skill", horizon: int = 4, seed: int = 0, mu
         with torch.no_grad():
             skill.obs_mean.copy_(mean), skill.obs_std.copy_(std)
         skill.eval()
-        token_dim, out_dim, output, max_t = D, 6, "skill_index", (cs.EPISODE_LEN - horizon) // horizon + 1
+        token_dim, out_dim, output, max_t = D, 6, "skill_index", (gu.EPISODE_LEN - horizon) // horizon + 1
     else:
-        token_dim, out_dim, output, max_t = ACT_DIM, ACT_DIM, "action", cs.EPISODE_LEN
+        token_dim, out_dim, output, max_t = ACT_DIM, ACT_DIM, "action", gu.EPISODE_LEN
     policy = tp.SeqPolicy(OBS_DIM, token_dim, out_dim, max_t, 1, 2, 16, 0.1, K, K_star, kind != "mtdt", output).eval()
     prompts = {
         "rtg": torch.rand(n_tasks, top, K_star) * 3,
@@ -141,9 +142,9 @@ def random_rollout(steps: int, n_env: int, seed: int = 3):
 def fake_task_data(n_ep: int = 3, seed: int = 0) -> dict:
     rng = np.random.default_rng(seed)
     return {
-        "observations": rng.normal(size=(n_ep, cs.EPISODE_LEN + 1, OBS_DIM)).astype(np.float32),
-        "actions": rng.uniform(-1, 1, (n_ep, cs.EPISODE_LEN, ACT_DIM)).astype(np.float32),
-        "rewards": rng.uniform(0, 10, (n_ep, cs.EPISODE_LEN)).astype(np.float32),
+        "observations": rng.normal(size=(n_ep, gu.EPISODE_LEN + 1, OBS_DIM)).astype(np.float32),
+        "actions": rng.uniform(-1, 1, (n_ep, gu.EPISODE_LEN, ACT_DIM)).astype(np.float32),
+        "rewards": rng.uniform(0, 10, (n_ep, gu.EPISODE_LEN)).astype(np.float32),
     }
 
 
@@ -210,7 +211,7 @@ def test_build_sequences_go_skill(horizon):
         skill.obs_mean.copy_(mean), skill.obs_std.copy_(std)
     data = fake_task_data()
     seq = tp.build_sequences("go-skill", data, skill, mean, std, 1000.0, horizon)
-    starts = np.arange(0, cs.EPISODE_LEN - horizon + 1)  # every window (stride 1); decisions take every H-th
+    starts = np.arange(0, gu.EPISODE_LEN - horizon + 1)  # every window (stride 1); decisions take every H-th
     assert seq["stride"] == horizon and seq["tokens"] is None  # tokens: the codebook rows, looked up when sampled
     obs = torch.as_tensor(data["observations"])
     assert torch.allclose(seq["states"], (obs[:, starts] - mean) / std, atol=1e-6)
@@ -228,7 +229,7 @@ def test_build_sequences_dt_baselines_every_step():
     data = fake_task_data()
     mean, std = torch.zeros(OBS_DIM), torch.ones(OBS_DIM) * 2
     seq = tp.build_sequences("prompt-dt", data, None, mean, std, 100.0, 1)
-    assert seq["stride"] == 1 and seq["states"].shape == (3, cs.EPISODE_LEN, OBS_DIM)
+    assert seq["stride"] == 1 and seq["states"].shape == (3, gu.EPISODE_LEN, OBS_DIM)
     assert torch.equal(seq["tokens"], torch.as_tensor(data["actions"])) and torch.equal(seq["targets"], seq["tokens"])
     assert torch.allclose(seq["states"], torch.as_tensor(data["observations"][:, :500]) / 2)
     assert torch.allclose(seq["rtg"][:, 0] * 100, torch.as_tensor(data["rewards"]).sum(1), rtol=1e-5)
@@ -322,7 +323,7 @@ def test_integration_four_stages(dataset, skills_a, policies, evaluation):
     assert pck["skill_set_id"] == sck["skill_set_id"] and pck["horizon"] == H
     assert pck["model_args"]["output"] == "skill_index" and pck["model_args"]["out_dim"] == M
     assert torch.equal(pck["obs_mean"], sck["obs_mean"]) and torch.equal(pck["obs_std"], sck["obs_std"])
-    d = cs.load_datasets(str(dataset), TASKS)
+    d = gu.load_datasets(str(dataset), TASKS)
     for t in TASKS:  # the evaluation target return: the best episode's return
         assert pck["target_returns"][t] == pytest.approx(float(d[t]["rewards"].sum(1).max()), rel=1e-5)
     # top 5 of 4 episodes per task: all 4, best first, the best repeated to fill the 5th slot
@@ -330,12 +331,12 @@ def test_integration_four_stages(dataset, skills_a, policies, evaluation):
     # the prompts are the last K* = 2 decisions (on the 0, H, 2H grid) of the best episodes, best first
     for i, t in enumerate(TASKS):
         order = np.argsort(-d[t]["rewards"].sum(1), kind="stable")
-        tail = d[t]["observations"][order[0], [cs.EPISODE_LEN - 2 * H, cs.EPISODE_LEN - H]]
+        tail = d[t]["observations"][order[0], [gu.EPISODE_LEN - 2 * H, gu.EPISODE_LEN - H]]
         want = (torch.as_tensor(tail) - pck["obs_mean"]) / pck["obs_std"]
         assert torch.allclose(pck["prompts"]["states"][i, 0], want, atol=1e-5)
         assert torch.equal(pck["prompts"]["states"][i, 4], pck["prompts"]["states"][i, 0])
         assert len({tuple(pck["prompts"]["states"][i, j, 0, :3].tolist()) for j in range(4)}) == 4  # 4 episodes
-        assert pck["prompts"]["timesteps"][i, 0].tolist() == [cs.EPISODE_LEN // H - 2, cs.EPISODE_LEN // H - 1]
+        assert pck["prompts"]["timesteps"][i, 0].tolist() == [gu.EPISODE_LEN // H - 2, gu.EPISODE_LEN // H - 1]
 
     res = json.loads((evaluation.out / "results.json").read_text())
     for key in ("tasks", "mean_success_rate", "mean_return", "skill_checkpoint", "policy_checkpoint", "seed"):
@@ -356,7 +357,7 @@ def test_integration_four_stages(dataset, skills_a, policies, evaluation):
     png = (evaluation.out / "skill_usage_eval.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
     usage = json.loads((evaluation.out / "skill_usage_eval.json").read_text())
-    n_dec = -(-cs.EPISODE_LEN // H)  # decisions per episode
+    n_dec = -(-gu.EPISODE_LEN // H)  # decisions per episode
     assert np.array(usage["counts"]).shape == (len(TASKS), M)
     assert np.array(usage["counts"]).sum(1).tolist() == [2 * n_dec] * len(TASKS)
     no_tmp_files(evaluation.out)
@@ -432,10 +433,10 @@ def test_policy_variant_trains_and_acts(kind, policies, skills_a):
     raw = ev.run_episodes(agent, ["reach-v3"], 1, pck2["benchmark_seed"], envs_per_task=1, progress=False)
     r = raw["tasks"]["reach-v3"]
     assert len(r["success"]) == 1 and math.isfinite(r["returns"][0]) and r["returns"][0] > 0
-    assert agent.policy_calls == (cs.EPISODE_LEN // H if kind == "go-skill" else cs.EPISODE_LEN)
+    assert agent.policy_calls == (gu.EPISODE_LEN // H if kind == "go-skill" else gu.EPISODE_LEN)
     if kind == "go-skill":
         usage = r["usage"][0]
-        assert usage.shape == (cs.EPISODE_LEN // H,) and usage.min() >= 0 and usage.max() < M
+        assert usage.shape == (gu.EPISODE_LEN // H,) and usage.min() >= 0 and usage.max() < M
 
 
 def test_mtdt_sees_no_prompt(policies):
@@ -576,7 +577,7 @@ def test_aggregate_mean_and_std_by_hand(tmp_path):
     no_tmp_files(out)
     # a file that is not a results.json: one GoSkillError line
     (tmp_path / "bad.json").write_text(json.dumps({"tasks": {}}))
-    with pytest.raises(cs.GoSkillError, match="mean_success_rate") as e:
+    with pytest.raises(gu.GoSkillError, match="mean_success_rate") as e:
         ev.aggregate([str(tmp_path / "a.json"), str(tmp_path / "bad.json")])
     assert "\n" not in str(e.value)
 
@@ -616,5 +617,5 @@ def test_plot_writes_chart_and_table(tmp_path):
     assert "0.400 ± 0.100 | 2000 ± 300 |  |  | 3" in rows["mtdt"]  # no sub-optimal run: empty cells
     # a file that is not a results.json: one GoSkillError line naming it
     (tmp_path / "bad.json").write_text("[1, 2]")
-    with pytest.raises(cs.GoSkillError, match="bad.json: key 'tasks'"):
+    with pytest.raises(gu.GoSkillError, match="bad.json: key 'tasks'"):
         ev.main(tyro.cli(ev.Args, args=["--plot", str(tmp_path / "bad.json"), "--output-dir", str(out)]))

@@ -12,6 +12,7 @@ from helpers import ACT_DIM, OBS_DIM
 
 import collect_sac as cs
 import extract_skills as es
+import goskill_utils as gu
 import train_policy as tp
 
 H, K, K_STAR, TOP = 5, 3, 2, 2
@@ -22,7 +23,7 @@ def hand_built_seqs(kind: str, n_tasks: int = 2, n_ep: int = 3) -> dict:
     [..., 2] = position p; episode e of task i has return 100 * i + e (the last episode is the best)."""
     seqs = {}
     for i in range(n_tasks):
-        W = cs.EPISODE_LEN - H + 1 if kind == "go-skill" else cs.EPISODE_LEN
+        W = gu.EPISODE_LEN - H + 1 if kind == "go-skill" else gu.EPISODE_LEN
         states = torch.zeros(n_ep, W, OBS_DIM)
         states[..., 0] = i
         states[..., 1] = torch.arange(n_ep)[:, None].float()
@@ -43,7 +44,7 @@ def test_prompts_are_the_tails_of_the_top_episodes():
     seqs = hand_built_seqs("go-skill")
     table = torch.randn(7, 4)
     p = tp.make_prompts(seqs, K_STAR, TOP, table)
-    n_dec = (cs.EPISODE_LEN - H) // H + 1  # decisions at 0, H, ..., 500 - H
+    n_dec = (gu.EPISODE_LEN - H) // H + 1  # decisions at 0, H, ..., 500 - H
     for i in range(2):
         # best episodes first: episode 2, then 1
         assert p["states"][i, :, 0, 1].tolist() == [2.0, 1.0]
@@ -66,7 +67,7 @@ def test_sampler_prompt_changes_between_batches_and_belongs_to_the_task():
         assert torch.equal(prompt[1][:, 0, 0], task.float())  # a prompt of the sequence's own task
         assert torch.equal(hist[1][:, 0, 0], task.float())
         assert (prompt[1][:, :, 1] >= 2).all()  # one of the two best episodes (2 and 3)
-        assert (prompt[1][:, -1, 2] == cs.EPISODE_LEN - 1).all()  # ending at the episode's last step
+        assert (prompt[1][:, -1, 2] == gu.EPISODE_LEN - 1).all()  # ending at the episode's last step
         seen |= set(prompt[1][:, 0, 1].tolist())
     assert seen == {2.0, 3.0}  # drawn anew: both top episodes occur
 
@@ -91,7 +92,7 @@ def test_phase_augmented_sampler_produces_every_offset(augment):
         assert torch.equal(hist[0], pos)  # rtg aligned with the state (no shift)
         # a short window is left-aligned at the episode start, padded (masked) at the end
         assert mask[:, 0].all()
-        assert (pos[:, -1] <= cs.EPISODE_LEN - H).all()
+        assert (pos[:, -1] <= gu.EPISODE_LEN - H).all()
     assert offsets == (set(range(H)) if augment else {0})
 
 
@@ -155,9 +156,9 @@ def random_tasks_and_model():
     rng = np.random.default_rng(0)
     raw = {
         t: {
-            "observations": rng.normal(size=(2, cs.EPISODE_LEN + 1, OBS_DIM)).astype(np.float32),
-            "actions": rng.uniform(-1, 1, (2, cs.EPISODE_LEN, ACT_DIM)).astype(np.float32),
-            "rewards": rng.uniform(0, 1, (2, cs.EPISODE_LEN)).astype(np.float32),
+            "observations": rng.normal(size=(2, gu.EPISODE_LEN + 1, OBS_DIM)).astype(np.float32),
+            "actions": rng.uniform(-1, 1, (2, gu.EPISODE_LEN, ACT_DIM)).astype(np.float32),
+            "rewards": rng.uniform(0, 1, (2, gu.EPISODE_LEN)).astype(np.float32),
         }
         for t in ("a", "b")
     }
@@ -170,9 +171,9 @@ def random_tasks_and_model():
 def test_code_choice_is_fp32_under_bf16_autocast_and_matches_label_skills():
     model = tiny_skill_model()
     g = torch.Generator().manual_seed(0)
-    obs = torch.randn(6, cs.EPISODE_LEN + 1, OBS_DIM, generator=g)
-    act = torch.rand(6, cs.EPISODE_LEN, ACT_DIM, generator=g) * 2 - 1
-    starts = torch.arange(0, cs.EPISODE_LEN - H + 1)
+    obs = torch.randn(6, gu.EPISODE_LEN + 1, OBS_DIM, generator=g)
+    act = torch.rand(6, gu.EPISODE_LEN, ACT_DIM, generator=g) * 2 - 1
+    starts = torch.arange(0, gu.EPISODE_LEN - H + 1)
     labels, _ = es.label_skills(model, obs, act, starts, normalized=True)  # fp32, no autocast
     ar = torch.arange(H + 1)
     ep = torch.arange(6).repeat_interleave(len(starts))
@@ -225,8 +226,8 @@ def test_one_training_step_of_every_stage_under_bf16(kind):
 
         es.run_extraction(model, data, args, opt, sched, gen, amp, Writer())
         assert any(not torch.equal(before[k], v) for k, v in model.state_dict().items() if k.startswith("decoder."))
-        labels, _ = es.label_skills(model, data.obs, data.act, torch.arange(0, cs.EPISODE_LEN - H + 1), normalized=True)
-        index = es.build_skill_index(labels, torch.arange(0, cs.EPISODE_LEN - H + 1))
+        labels, _ = es.label_skills(model, data.obs, data.act, torch.arange(0, gu.EPISODE_LEN - H + 1), normalized=True)
+        index = es.build_skill_index(labels, torch.arange(0, gu.EPISODE_LEN - H + 1))
         params = es.freeze_encoder_and_codebook(model)
         opt_e = torch.optim.AdamW(params, lr=1e-3)
         mse = es.enhancement_step(model, opt_e, params, data, index, 8, args, gen, amp)
@@ -320,7 +321,7 @@ def test_training_steps_make_no_host_syncs(monkeypatch):
         )
         per_run.append(list(calls))
     assert per_run[0] == per_run[1], f"extraction: host syncs grow with the number of steps: {per_run}"
-    starts = torch.arange(0, cs.EPISODE_LEN - H + 1)
+    starts = torch.arange(0, gu.EPISODE_LEN - H + 1)
     labels, _ = es.label_skills(model, data.obs, data.act, starts, normalized=True)
     index = es.build_skill_index(labels, starts)
     params = es.freeze_encoder_and_codebook(model)
@@ -346,9 +347,9 @@ def test_training_steps_make_no_host_syncs(monkeypatch):
 def test_generator_state_of_another_device_type_is_refused():
     gen = torch.Generator()
     state = gen.get_state()
-    es.restore_generator(gen, state.clone(), "x.pt")  # same kind: restored
-    with pytest.raises(es.CheckpointError, match=r"x\.pt: field 'generator': saved by a run on another device"):
-        es.restore_generator(gen, torch.zeros(16, dtype=torch.uint8), "x.pt")  # a CUDA generator's state size
+    gu.restore_generator(gen, state.clone(), "x.pt")  # same kind: restored
+    with pytest.raises(gu.CheckpointError, match=r"x\.pt: field 'generator': saved by a run on another device"):
+        gu.restore_generator(gen, torch.zeros(16, dtype=torch.uint8), "x.pt")  # a CUDA generator's state size
 
 
 def test_checkpoint_loads_to_cpu_and_moves_with_the_model(tmp_path):
@@ -358,14 +359,14 @@ def test_checkpoint_loads_to_cpu_and_moves_with_the_model(tmp_path):
     model(torch.randn(4, 3)).sum().backward()
     opt.step()
     ck = {
-        "format_version": es.CKPT_VERSION,
+        "format_version": gu.CKPT_VERSION,
         "kind": "skill_model",
         "model": model.state_dict(),
         "optimizer": opt.state_dict(),
         "generator": torch.Generator().get_state(),
     }
     torch.save(ck, tmp_path / "ck.pt")
-    loaded = es.load_checkpoint(str(tmp_path / "ck.pt"), "skill_model")
+    loaded = gu.load_checkpoint(str(tmp_path / "ck.pt"), "skill_model")
     assert all(v.device.type == "cpu" for v in loaded["model"].values())
     assert loaded["generator"].dtype == torch.uint8 and loaded["generator"].device.type == "cpu"
     model2 = torch.nn.Linear(3, 2)

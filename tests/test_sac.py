@@ -17,6 +17,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 import collect_sac as cs
+import goskill_utils as gu
 
 CPU = torch.device("cpu")
 
@@ -24,8 +25,8 @@ CPU = torch.device("cpu")
 def numbered_episodes(n: int = 2) -> dict:
     """Episodes whose every row says where it is: observation (e, t) = e*1000 + t, action and reward
     (e, s) = e*1000 + s, a terminal at episode 1 step 7."""
-    d = cs.empty_episodes(n, 3)
-    e, t = np.meshgrid(np.arange(n), np.arange(cs.EPISODE_LEN + 1), indexing="ij")
+    d = gu.empty_episodes(n, 3)
+    e, t = np.meshgrid(np.arange(n), np.arange(gu.EPISODE_LEN + 1), indexing="ij")
     d["observations"][:] = (e * 1000 + t)[..., None]
     d["actions"][:] = (e * 1000 + t)[:, :-1, None]
     d["rewards"][:] = (e * 1000 + t)[:, :-1]
@@ -57,7 +58,7 @@ def test_replay_is_a_view_of_the_dataset():
     d = numbered_episodes()
     replay = cs.Replay(d, CPU)
     d["observations"][1, 3] = -5.0
-    assert torch.equal(replay.observation(cs.EPISODE_LEN + 1 + 3), torch.full((cs.OBS_DIM,), -5.0))
+    assert torch.equal(replay.observation(gu.EPISODE_LEN + 1 + 3), torch.full((gu.OBS_DIM,), -5.0))
 
 
 def two_linear_critics(twin) -> list[nn.Sequential]:
@@ -80,7 +81,7 @@ def test_twin_q_is_two_independent_critics():
     torch.manual_seed(0)
     twin = TwinQ()
     q1, q2 = two_linear_critics(twin)
-    obs, act = torch.randn(32, cs.OBS_DIM), torch.rand(32, cs.ACT_DIM) * 2 - 1
+    obs, act = torch.randn(32, gu.OBS_DIM), torch.rand(32, gu.ACT_DIM) * 2 - 1
     x = torch.cat([obs, act], 1)
     torch.testing.assert_close(twin(obs, act), torch.stack([q1(x)[:, 0], q2(x)[:, 0]]))
     assert not torch.equal(twin.weights[0][0], twin.weights[0][1])  # two different initialisations
@@ -110,7 +111,7 @@ def test_td_target_by_hand_on_two_transitions():
         for p in agent.qf_target.parameters():
             p.add_(0.05 * torch.randn_like(p))
     d = numbered_episodes(1)
-    d["observations"][0, :3] = torch.randn(3, cs.OBS_DIM).numpy()
+    d["observations"][0, :3] = torch.randn(3, gu.OBS_DIM).numpy()
     d["rewards"][0, :2] = [1.5, -2.0]
     d["terminals"][0] = False
     d["terminals"][0, 1] = True
@@ -149,11 +150,11 @@ def test_update_equals_cleanrl_step(autotune):
     g = torch.Generator().manual_seed(0)
     batches = [
         (
-            torch.randn(64, cs.OBS_DIM, generator=g),
-            torch.rand(64, cs.ACT_DIM, generator=g) * 2 - 1,
+            torch.randn(64, gu.OBS_DIM, generator=g),
+            torch.rand(64, gu.ACT_DIM, generator=g) * 2 - 1,
             torch.randn(64, generator=g),
             (torch.rand(64, generator=g) < 0.2).float(),
-            torch.randn(64, cs.OBS_DIM, generator=g),
+            torch.randn(64, gu.OBS_DIM, generator=g),
         )
         for _ in range(6)
     ]

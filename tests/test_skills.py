@@ -40,8 +40,8 @@ from helpers import (
     with_flag,
 )
 
-import collect_sac as cs
 import extract_skills as es
+import goskill_utils as gu
 
 CKPT_KEYS = {
     "model_args",
@@ -301,11 +301,11 @@ def test_action_encoder_skill_comes_from_the_actions():
 
 
 def test_check_args_rejects_bad_combinations():
-    with pytest.raises(cs.GoSkillError, match="--no-reached-goal"):
+    with pytest.raises(gu.GoSkillError, match="--no-reached-goal"):
         es.check_args(es.Args(action_encoder=True))
-    with pytest.raises(cs.GoSkillError, match="continuous"):
+    with pytest.raises(gu.GoSkillError, match="continuous"):
         es.check_args(es.Args(multi_head=True, continuous_skills=True))
-    with pytest.raises(cs.GoSkillError, match="n-heads"):
+    with pytest.raises(gu.GoSkillError, match="n-heads"):
         es.check_args(es.Args(d_model=30, n_heads=4))
     es.check_args(es.Args(action_encoder=True, no_reached_goal=True))
 
@@ -314,8 +314,8 @@ def fake_episode_data(H: int, n_ep: int = 3, seed: int = 0):
     rng = np.random.default_rng(seed)
     data = {
         t: {
-            "observations": rng.normal(size=(n_ep, cs.EPISODE_LEN + 1, OBS_DIM)).astype(np.float32),
-            "actions": rng.uniform(-1, 1, (n_ep, cs.EPISODE_LEN, ACT_DIM)).astype(np.float32),
+            "observations": rng.normal(size=(n_ep, gu.EPISODE_LEN + 1, OBS_DIM)).astype(np.float32),
+            "actions": rng.uniform(-1, 1, (n_ep, gu.EPISODE_LEN, ACT_DIM)).astype(np.float32),
         }
         for t in TASKS
     }
@@ -326,7 +326,7 @@ def fake_episode_data(H: int, n_ep: int = 3, seed: int = 0):
 def test_no_resampling_flag_and_frozen_encoder_in_enhancement(no_resampling, monkeypatch):
     model = tiny_model().train()
     data = fake_episode_data(model.H)
-    starts = torch.arange(0, cs.EPISODE_LEN - model.H + 1)
+    starts = torch.arange(0, gu.EPISODE_LEN - model.H + 1)
     labels, _ = es.label_skills(model, data.obs, data.act, starts, normalized=True)
     model.train()
     index = es.build_skill_index(labels, starts)
@@ -392,7 +392,7 @@ def test_ablation_end_to_end(flags, dataset, tmp_path):
         assert ck["model_args"]["continuous_skills"] and not model.use_vq
     else:
         assert ck["model_args"]["action_encoder"] and ck["model_args"]["no_reached_goal"] and model.ae
-    d = cs.load_datasets(str(dataset), TASKS)
+    d = gu.load_datasets(str(dataset), TASKS)
     obs = torch.as_tensor(d["reach-v3"]["observations"][:1])
     idx, emb = es.label_skills(
         model, obs, torch.as_tensor(d["reach-v3"]["actions"][:1]), torch.arange(0, 491, 10), embeddings=True
@@ -452,13 +452,13 @@ def test_skill_stats_count_the_codes_in_use(skills_a):
 def test_checkpoints_load_with_weights_only(skills_a, dataset, name, step, stage):
     ck = torch.load(skills_a.out / name, map_location="cpu", weights_only=True)
     assert CKPT_KEYS <= set(ck), CKPT_KEYS - set(ck)
-    assert ck["step"] == step and ck["stage"] == stage and ck["format_version"] == es.CKPT_VERSION
+    assert ck["step"] == step and ck["stage"] == stage and ck["format_version"] == gu.CKPT_VERSION
     assert ck["tasks"] == TASKS and ck["benchmark_seed"] == 0
     assert ck["model_args"]["horizon"] == H_DEFAULT and ck["model_args"]["n_skills"] == M_DEFAULT
     assert ck["model_args"]["d_model"] == 32 and ck["model_args"]["n_layers"] == 1
     assert ck["obs_mean"].shape == (OBS_DIM,) and (ck["obs_std"] > 0).all()
     # obs_mean / obs_std: pooled over all tasks' observations
-    d = cs.load_datasets(str(dataset), TASKS)
+    d = gu.load_datasets(str(dataset), TASKS)
     all_obs = np.concatenate([d[t]["observations"].reshape(-1, OBS_DIM) for t in TASKS])
     assert np.allclose(ck["obs_mean"].numpy(), all_obs.mean(0), atol=1e-4)
     assert torch.equal(ck["model"]["obs_mean"], ck["obs_mean"])
@@ -483,7 +483,7 @@ def test_load_skill_model_rebuilds_the_trained_model(skills_a, dataset):
     manual = es.SkillModel(**ck["model_args"])
     manual.load_state_dict(ck["model"])
     manual.eval()
-    d = cs.load_datasets(str(dataset), TASKS)
+    d = gu.load_datasets(str(dataset), TASKS)
     obs = model.normalize(torch.as_tensor(d["push-v3"]["observations"][:2, 100:111]))
     act = torch.as_tensor(d["push-v3"]["actions"][:2, 100:110])
     with torch.no_grad():
@@ -495,17 +495,17 @@ def test_load_skill_model_rebuilds_the_trained_model(skills_a, dataset):
 
 def test_label_skills_indices_and_embeddings(skills_a, dataset):
     model, _ = es.load_skill_model(str(skills_a.out / "skills.pt"))
-    d = cs.load_datasets(str(dataset), TASKS)
+    d = gu.load_datasets(str(dataset), TASKS)
     obs = torch.as_tensor(d["reach-v3"]["observations"])
     act = torch.as_tensor(d["reach-v3"]["actions"])
-    starts = torch.arange(0, cs.EPISODE_LEN - model.H + 1)
+    starts = torch.arange(0, gu.EPISODE_LEN - model.H + 1)
     idx, emb = es.label_skills(model, obs, act, starts, embeddings=True)
     assert idx.shape == (EPISODES, len(starts)) and emb.shape == (EPISODES, len(starts), model.cfg["skill_dim"])
     assert idx.dtype == torch.long and idx.min() >= 0 and idx.max() < model.M
     assert torch.allclose(emb, model.vq.codebook.detach()[idx], atol=1e-6)
     assert len(idx.unique()) > 1
     # the label is the nearest code of G(s_{t+H} - s_t) of the normalised window, for any start
-    for e, t in [(0, 0), (1, 37), (3, cs.EPISODE_LEN - model.H)]:
+    for e, t in [(0, 0), (1, 37), (3, gu.EPISODE_LEN - model.H)]:
         w = model.normalize(obs[e : e + 1, t : t + model.H + 1])
         with torch.no_grad():
             assert model.vq.nearest(model.skill_input(w, act[e : e + 1, t : t + model.H])).item() == idx[e, t].item()
@@ -519,7 +519,7 @@ def test_skill_distribution_outputs(skills_a, dataset):
     counts = np.array(table["counts"])
     assert table["tasks"] == TASKS and table["n_skills"] == M_DEFAULT
     assert counts.shape == (len(TASKS), M_DEFAULT)
-    n_windows = EPISODES * (cs.EPISODE_LEN + 1 - H_DEFAULT)  # stride-1 windows of one task
+    n_windows = EPISODES * (gu.EPISODE_LEN + 1 - H_DEFAULT)  # stride-1 windows of one task
     assert counts.sum(1).tolist() == [n_windows] * len(TASKS)
     assert np.allclose(np.array(table["fraction"]).sum(1), 1.0, atol=1e-3)
     stats = json.loads((skills_a.out / "skill_stats.json").read_text())
@@ -531,12 +531,12 @@ def test_skill_distribution_outputs(skills_a, dataset):
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 1000
     # the labels in the table are those of the frozen model
     model, _ = es.load_skill_model(str(skills_a.out / "skills_extract.pt"))
-    d = cs.load_datasets(str(dataset), TASKS)
+    d = gu.load_datasets(str(dataset), TASKS)
     idx, _ = es.label_skills(
         model,
         torch.as_tensor(d["push-v3"]["observations"]),
         torch.as_tensor(d["push-v3"]["actions"]),
-        torch.arange(0, cs.EPISODE_LEN - H_DEFAULT + 1),
+        torch.arange(0, gu.EPISODE_LEN - H_DEFAULT + 1),
     )
     assert np.bincount(idx.flatten().numpy(), minlength=M_DEFAULT).tolist() == counts[1].tolist()
 
@@ -617,9 +617,9 @@ def test_wrong_observation_size_is_one_error_line(dataset, tmp_path):
     bad = tmp_path / "data"
     bad.mkdir()
     shutil.copy(dataset / "push-v3.npz", bad / "push-v3.npz")
-    arrays = cs.empty_episodes(2, 6)
-    arrays["observations"] = np.zeros((2, cs.EPISODE_LEN + 1, OBS_DIM - 1), np.float32)
-    cs.save_npz_atomic(str(bad / "reach-v3.npz"), arrays, cs.read_metadata(str(dataset / "reach-v3.npz")))
+    arrays = gu.empty_episodes(2, 6)
+    arrays["observations"] = np.zeros((2, gu.EPISODE_LEN + 1, OBS_DIM - 1), np.float32)
+    gu.save_npz_atomic(str(bad / "reach-v3.npz"), arrays, gu.read_metadata(str(dataset / "reach-v3.npz")))
     out = tmp_path / "out"
     proc = run_stage(
         "extract_skills",
@@ -657,20 +657,20 @@ def test_checkpoint_of_another_format_version(tmp_path, skills_a):
     ck = torch.load(skills_a.out / "skills.pt", weights_only=True)
     ck["format_version"] = 999
     torch.save(ck, tmp_path / "v999.pt")
-    with pytest.raises(es.CheckpointError) as e:
-        es.load_checkpoint(str(tmp_path / "v999.pt"), "skill_model")
+    with pytest.raises(gu.CheckpointError) as e:
+        gu.load_checkpoint(str(tmp_path / "v999.pt"), "skill_model")
     msg = str(e.value)
     assert "format_version" in msg and "999" in msg and "v999.pt" in msg and "\n" not in msg
-    with pytest.raises(es.CheckpointError, match="format_version"):
+    with pytest.raises(gu.CheckpointError, match="format_version"):
         es.load_skill_model(str(tmp_path / "v999.pt"))
     # a policy checkpoint is not a skill model; a truncated file and a missing one are one line too
-    ck["format_version"] = es.CKPT_VERSION
+    ck["format_version"] = gu.CKPT_VERSION
     ck["kind"] = "policy"
     torch.save(ck, tmp_path / "policy.pt")
-    with pytest.raises(es.CheckpointError, match="kind"):
-        es.load_checkpoint(str(tmp_path / "policy.pt"), "skill_model")
+    with pytest.raises(gu.CheckpointError, match="kind"):
+        gu.load_checkpoint(str(tmp_path / "policy.pt"), "skill_model")
     (tmp_path / "trunc.pt").write_bytes((skills_a.out / "skills.pt").read_bytes()[:1000])
     for p in ("trunc.pt", "missing.pt"):
-        with pytest.raises(es.CheckpointError) as e:
-            es.load_checkpoint(str(tmp_path / p), "skill_model")
+        with pytest.raises(gu.CheckpointError) as e:
+            gu.load_checkpoint(str(tmp_path / p), "skill_model")
         assert p in str(e.value) and "\n" not in str(e.value)

@@ -1,0 +1,506 @@
+"""Plumbing shared by every stage: not the algorithm. (The algorithm lives in the stage files; later stages
+import the models and steps they build on from earlier stage files, as CleanRL's scripts use cleanrl_utils.)
+
+- errors and the `cli` wrapper that turns them into one line and a non-zero exit;
+- argument checks (`require`, `require_counts`, `ensure_writable`);
+- files: the one atomic writer (`atomic_write`) and what uses it (datasets, checkpoints, JSON, text);
+- the dataset format (schema, validating loader, quality splits) of `<data-dir>/<task>.npz`;
+- checkpoint load/validation (`load_checkpoint`, `build_from_checkpoint`, `restore_generator`);
+- run setup: seeds, device, threads, bf16, the TensorBoard writer with the hyperparameter table (optionally
+  mirrored to Weights & Biases with --track), progress lines that reach logs.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import random
+import sys
+import time
+import zipfile
+from dataclasses import asdict
+from importlib import metadata as importlib_metadata
+
+import numpy as np
+import torch
+
+FORMAT_VERSION = 2  # bump when the .npz schema changes; the loader refuses other versions
+# v2: random-goal setting (a fresh object/goal position per episode) and `rand_vec` per episode
+# v2: random-goal setting (a fresh object/goal position per episode) and `rand_vec` per episode
+EPISODE_LEN = 500  # MetaWorld's max_path_length: step 500 returns truncated=True
+OBS_DIM = 39  # 18 current + 18 previous hand/object features + 3 goal
+ACT_DIM = 4
+N_GOALS = 50  # every MetaWorld task has 50 pre-sampled goals
+CKPT_VERSION = 2  # v2: official goal-encoder layout; policy prompts = tails of the top episodes
+
+
+# ----------------------------------------------------------------------------------------------
+# Errors
+# ----------------------------------------------------------------------------------------------
+class GoSkillError(Exception):
+    """Bad input to a stage (file, flag or checkpoint). The message is one line; stages exit with it."""
+
+
+class DatasetError(GoSkillError):
+    """A dataset file is missing, truncated, foreign or inconsistent."""
+
+
+class CheckpointError(GoSkillError):
+    """A checkpoint is missing, foreign, of another format version or does not match its inputs."""
+
+
+def cli(main, args_class) -> None:
+    """`main(tyro.cli(args_class))`; a GoSkillError ends the run with one line `error: ...` and exit code 1."""
+    import tyro
+
+    try:
+        main(tyro.cli(args_class))
+    except GoSkillError as e:
+        sys.exit(f"error: {e}")
+
+
+# ----------------------------------------------------------------------------------------------
+# Argument checks
+# ----------------------------------------------------------------------------------------------
+def require_counts(*flags: tuple[str, int], minimum: int = 1) -> None:
+    """Counts such as --episodes-per-task must be >= minimum: one error line naming the flag, before any work."""
+    for flag, value in flags:
+        if value < minimum:
+            raise GoSkillError(f"{flag} {value}: expected a whole number >= {minimum}")
+
+
+def require(ok: bool, flag: str, value, expected: str) -> None:
+    """One error line `--flag value: expected ...` unless `ok`."""
+    if not ok:
+        raise GoSkillError(f"{flag} {value}: expected {expected}")
+
+
+def ensure_writable(*folders: str) -> None:
+    """Create every output folder and test-write it before any work, so a run does not fail at its first
+    write after hours of training. One line naming the folder and the reason."""
+    for folder in folders:
+        probe = os.path.join(folder, f".write_test.{os.getpid()}")
+        try:
+            os.makedirs(folder, exist_ok=True)
+            with open(probe, "w") as f:
+                f.write("ok")
+            os.remove(probe)
+        except OSError as e:
+            raise GoSkillError(f"{folder}: output folder not writable ({e.strerror or type(e).__name__})") from None
+
+
+# ----------------------------------------------------------------------------------------------
+# Files: one atomic writer for every file
+# ----------------------------------------------------------------------------------------------
+def atomic_write(path: str, write) -> None:
+    """The one atomic writer of every stage: `write(f)` into a temporary file in the same folder, fsync,
+    rename over `path`. A kill or a full disk leaves the previous file (or none), never half a file and no
+    temporary file; an OS error ends in one line naming the path and the reason."""
+    tmp = f"{path}.tmp.{os.getpid()}"
+    try:
+        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+        with open(tmp, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as e:
+        raise GoSkillError(
+            f"{path}: could not write ({e.strerror or type(e).__name__}); the previous file, if any, is unchanged"
+        ) from None
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def save_npz_atomic(path: str, arrays: dict[str, np.ndarray], meta: dict) -> None:
+    """Write `path` so that a kill mid-write leaves the previous file or none, never half a file."""
+    # a file object: np.savez would append ".npz" to a str path
+    atomic_write(path, lambda f: np.savez(f, metadata=np.array(json.dumps(meta)), **arrays))
+
+
+def write_text(text: str, path: str) -> None:
+    """Atomic text write: a good file is never left half-overwritten."""
+    atomic_write(path, lambda f: f.write(text.encode()))
+
+
+def write_json(obj: dict, path: str) -> None:
+    write_text(json.dumps(obj, indent=1), path)
+
+
+def save_atomic(obj: dict, path: str) -> None:
+    """A checkpoint, written atomically (`atomic_write`)."""
+    atomic_write(path, lambda f: torch.save(obj, f))
+
+
+# ----------------------------------------------------------------------------------------------
+# The dataset format: <data-dir>/<task>.npz (docs/data.md)
+# ----------------------------------------------------------------------------------------------
+def empty_episodes(n: int, rand_vec_dim: int) -> dict[str, np.ndarray]:
+    """Pre-allocated arrays for `n` full episodes (the on-disk schema, minus metadata)."""
+    return {
+        "observations": np.zeros((n, EPISODE_LEN + 1, OBS_DIM), np.float32),  # s_0..s_500
+        "actions": np.zeros((n, EPISODE_LEN, ACT_DIM), np.float32),
+        "rewards": np.zeros((n, EPISODE_LEN), np.float32),
+        "terminals": np.zeros((n, EPISODE_LEN), bool),
+        "timeouts": np.zeros((n, EPISODE_LEN), bool),
+        "success": np.zeros((n, EPISODE_LEN), bool),  # info["success"] after each step
+        "goal_index": np.full((n,), -1, np.int64),  # which of the 50 fixed goals (--goals fixed), else -1
+        "rand_vec": np.zeros((n, rand_vec_dim), np.float64),  # each episode's reset position (object, goal)
+        "collection_order": np.arange(n, dtype=np.int64),  # episode order of collection
+    }
+
+
+# key -> (dtype kind, shape with N = episodes); optional keys are checked when present
+SCHEMA = {
+    "observations": (np.float32, ("N", EPISODE_LEN + 1, OBS_DIM)),
+    "actions": (np.float32, ("N", EPISODE_LEN, ACT_DIM)),
+    "rewards": (np.float32, ("N", EPISODE_LEN)),
+    "terminals": (np.bool_, ("N", EPISODE_LEN)),
+    "timeouts": (np.bool_, ("N", EPISODE_LEN)),
+    "success": (np.bool_, ("N", EPISODE_LEN)),
+    "goal_index": (np.int64, ("N",)),
+    "collection_order": (np.int64, ("N",)),
+    "rand_vec": (np.float64, ("N", "D")),  # D: 3-6 floats by task
+}
+
+
+OPTIONAL = {"noise_std": (np.float32, ("N",))}
+
+
+def package_versions() -> dict:
+    out = {"python": platform.python_version()}
+    for pkg in ("numpy", "torch", "metaworld", "mujoco", "gymnasium"):
+        try:
+            out[pkg] = importlib_metadata.version(pkg)
+        except importlib_metadata.PackageNotFoundError:
+            out[pkg] = None
+    return out
+
+
+def read_metadata(path: str) -> dict:
+    """The JSON metadata entry of a dataset file (raises DatasetError)."""
+    data, meta = _open_npz(path)
+    data.close()
+    return meta
+
+
+def _open_npz(path: str):
+    if not os.path.exists(path):
+        raise DatasetError(f"{path}: file not found (run collect_sac.py for this task first)")
+    try:
+        data = np.load(path, allow_pickle=False)
+        if not isinstance(data, np.lib.npyio.NpzFile):  # a plain .npy saved under the .npz name
+            raise DatasetError(
+                f"{path}: not an .npz archive (found a single {type(data).__name__}); "
+                f"expected a GO-Skill dataset file from collect_sac.py"
+            )
+        keys = set(data.files)
+        if "metadata" not in keys:
+            raise DatasetError(f"{path}: key 'metadata': missing (not a GO-Skill dataset file?)")
+        meta = json.loads(str(data["metadata"]))
+    except DatasetError:
+        if hasattr(data, "close"):
+            data.close()
+        raise
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError) as e:
+        raise DatasetError(f"{path}: unreadable or truncated .npz ({type(e).__name__}: {e})") from None
+    if not isinstance(meta, dict) or meta.get("format_version") != FORMAT_VERSION:
+        found = meta.get("format_version") if isinstance(meta, dict) else type(meta).__name__
+        data.close()
+        hint = (
+            " (an old-format file: re-collect it with collect_sac.py --overwrite)"
+            if isinstance(found, int) and found < FORMAT_VERSION
+            else ""
+        )
+        raise DatasetError(f"{path}: key 'metadata.format_version': expected {FORMAT_VERSION}, found {found}{hint}")
+    return data, meta
+
+
+def load_task_dataset(path: str, quality: str = "near-optimal") -> dict:
+    """Load and validate one task file; return its episodes in collection order.
+
+    quality: `near-optimal` = every episode; `sub-optimal` = the first 50 % of the task's
+    transitions in collection order (paper appendix A). Episodes are whole 500-step episodes, so
+    that is the first floor(N/2) episodes (at least one).
+    Returns a dict with the arrays of SCHEMA (plus noise_std if present) and `metadata`.
+    """
+    data, meta = _open_npz(path)
+    try:
+        out = _validated_arrays(path, data)
+    finally:
+        data.close()
+    order = np.argsort(out["collection_order"], kind="stable")
+    out = quality_split({k: v[order] for k, v in out.items()}, quality)
+    out["metadata"] = meta
+    return out
+
+
+def quality_split(d: dict, quality: str) -> dict:
+    """Near-Optimal: every episode; Sub-Optimal: the first floor(N/2) (at least one), in collection order."""
+    if quality not in ("near-optimal", "sub-optimal"):
+        raise GoSkillError(f"--data-quality: expected near-optimal or sub-optimal, found {quality!r}")
+    n = d["rewards"].shape[0] if quality == "near-optimal" else max(1, d["rewards"].shape[0] // 2)
+    return {k: v[:n] for k, v in d.items() if k != "metadata"}
+
+
+def _validated_arrays(path: str, data) -> dict:
+    """Every key of SCHEMA (and OPTIONAL, if present) checked for dtype, shape, finiteness and range."""
+    out, n = {}, None
+    for key, (dtype, shape) in {**SCHEMA, **{k: v for k, v in OPTIONAL.items() if k in data.files}}.items():
+        if key not in data.files:
+            raise DatasetError(f"{path}: key '{key}': missing (expected {np.dtype(dtype).name} array of shape {shape})")
+        try:
+            arr = data[key]
+        except (zipfile.BadZipFile, OSError, ValueError, EOFError) as e:
+            raise DatasetError(f"{path}: key '{key}': unreadable ({type(e).__name__}: {e})") from None
+        if arr.dtype != dtype:
+            raise DatasetError(f"{path}: key '{key}': expected dtype {np.dtype(dtype).name}, found {arr.dtype}")
+        n = arr.shape[0] if (n is None and arr.ndim) else n
+        want = tuple(
+            n if s == "N" else (arr.shape[1] if s == "D" and arr.ndim == 2 and arr.shape[1] else s) for s in shape
+        )
+        if arr.shape != want:
+            raise DatasetError(f"{path}: key '{key}': expected shape {want}, found {arr.shape}")
+        if arr.dtype.kind == "f" and not np.isfinite(arr).all():
+            raise DatasetError(f"{path}: key '{key}': expected finite values, found NaN or inf")
+        if arr.dtype == np.float32 and arr.size and np.abs(arr).max() > 1e18:  # its square would overflow float32
+            raise DatasetError(
+                f"{path}: key '{key}': expected |values| <= 1e18 (their squares overflow float32), "
+                f"found {np.abs(arr).max():.3g}"
+            )
+        out[key] = arr
+    if n == 0:
+        raise DatasetError(f"{path}: key 'observations': expected at least one episode, found 0")
+    if np.abs(out["actions"]).max() > 1.0:
+        raise DatasetError(
+            f"{path}: key 'actions': expected values in [-1, 1], found max |a| = {np.abs(out['actions']).max():.3f}"
+        )
+    if out["goal_index"].min() < -1 or out["goal_index"].max() >= N_GOALS:
+        raise DatasetError(
+            f"{path}: key 'goal_index': expected values in [-1, {N_GOALS}) (-1: random goal), found "
+            f"[{out['goal_index'].min()}, {out['goal_index'].max()}]"
+        )
+    return out
+
+
+def load_datasets(
+    data_dir: str, tasks: list[str], quality: str = "near-optimal", benchmark_seed: int | None = None
+) -> dict[str, dict]:
+    """Load `<data_dir>/<task>.npz` for every task (validated, see `load_task_dataset`).
+
+    All files must share one benchmark seed (the goals), or `benchmark_seed` if given.
+    """
+    out = {}
+    for task in tasks:
+        path = os.path.join(data_dir, f"{task}.npz")
+        d = load_task_dataset(path, quality)
+        if d["metadata"].get("task") != task:
+            raise DatasetError(f"{path}: key 'metadata.task': expected {task}, found {d['metadata'].get('task')}")
+        seed = d["metadata"].get("benchmark_seed")
+        if benchmark_seed is None:
+            benchmark_seed = seed
+        elif seed != benchmark_seed:
+            raise DatasetError(
+                f"{path}: key 'metadata.benchmark_seed': expected {benchmark_seed} (as the other files), found {seed}"
+            )
+        out[task] = d
+    return out
+
+
+def data_fingerprint(data: dict[str, dict], quality: str) -> dict:
+    """What a checkpoint was trained on: per task the episode count and the reward sum (any change of the
+    data, the split or the task list changes it), so a resume on other data stops with one line."""
+    return {
+        "data_quality": quality,
+        **{
+            t: [int(d["rewards"].shape[0]), round(float(d["rewards"].sum(dtype=np.float64)), 3)]
+            for t, d in data.items()
+        },
+    }
+
+
+def dataset_summary(d: dict) -> dict:
+    """Episodes, transitions, mean episode return and success rate (success at any step)."""
+    return {
+        "episodes": int(d["rewards"].shape[0]),
+        "transitions": int(d["rewards"].size),
+        "mean_return": float(d["rewards"].sum(1).mean()),
+        "success_rate": float(d["success"].any(1).mean()),
+    }
+
+
+# ----------------------------------------------------------------------------------------------
+# Checkpoints
+# ----------------------------------------------------------------------------------------------
+def load_checkpoint(path: str, kind: str) -> dict:
+    """torch.load(weights_only=True) to the CPU, with one-line errors naming the file and the field.
+
+    Always to the CPU: generator states must stay CPU ByteTensors, and load_state_dict moves the
+    weights and optimiser state to wherever the model lives (a CPU checkpoint resumes on a GPU).
+    """
+    if not os.path.exists(path):
+        raise CheckpointError(f"{path}: checkpoint not found")
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # truncated or not a torch file
+        first = (str(e).splitlines() or ["empty or truncated file"])[0][:120]
+        raise CheckpointError(f"{path}: unreadable checkpoint ({type(e).__name__}: {first})") from None
+    if not isinstance(ck, dict) or ck.get("format_version") != CKPT_VERSION:
+        found = ck.get("format_version") if isinstance(ck, dict) else type(ck).__name__
+        raise CheckpointError(f"{path}: field 'format_version': expected {CKPT_VERSION}, found {found}")
+    if ck.get("kind") != kind:
+        raise CheckpointError(f"{path}: field 'kind': expected {kind!r}, found {ck.get('kind')!r}")
+    return ck
+
+
+def build_from_checkpoint(cls, ck: dict, path: str) -> torch.nn.Module:
+    """Rebuild a model from a checkpoint's `model_args` and load its `model` weights, with one-line errors."""
+    for key in ("model_args", "model"):
+        if not isinstance(ck.get(key), dict):
+            raise CheckpointError(f"{path}: field '{key}': missing or not a dict (not a checkpoint of this code?)")
+    try:
+        model = cls(**ck["model_args"])
+    except TypeError as e:
+        raise CheckpointError(f"{path}: field 'model_args': does not fit {cls.__name__} ({e})") from None
+    try:
+        model.load_state_dict(ck["model"])
+    except RuntimeError as e:
+        first = str(e).splitlines()[1].strip() if len(str(e).splitlines()) > 1 else str(e)
+        raise CheckpointError(f"{path}: field 'model': weights do not match 'model_args' ({first[:160]})") from None
+    return model
+
+
+def restore_generator(gen: torch.Generator, state: torch.Tensor, path: str) -> None:
+    """Resume the batch-sampling generator; a CPU and a CUDA generator have states of different sizes."""
+    if state.numel() != gen.get_state().numel():
+        raise CheckpointError(
+            f"{path}: field 'generator': saved by a run on another device type than this one "
+            f"({gen.device.type}); resume on the device it was trained on"
+        )
+    gen.set_state(state.cpu())
+
+
+# ----------------------------------------------------------------------------------------------
+# Run setup: device, seeds, bf16, logging, progress
+# ----------------------------------------------------------------------------------------------
+def pick_device(want_cuda: bool, prefix: str = ""):
+    """CUDA if asked for and usable, else the CPU, with a warning when --cuda falls back (every stage)."""
+    if want_cuda and not torch.cuda.is_available():
+        print(f"{prefix}warning: --cuda is on but no usable CUDA device was found; running on the CPU")
+    return torch.device("cuda" if want_cuda and torch.cuda.is_available() else "cpu")
+
+
+def native_bf16(device: torch.device) -> bool:
+    """Does this device compute bf16 natively (CUDA compute capability >= 8, or a CPU with AMX / avx512_bf16)?"""
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported(including_emulation=False)
+    return bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
+
+
+def setup(args):
+    """Seeds, device and autocast shared by the training stages; prints a one-line device report."""
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    device = pick_device(args.cuda)
+    if device.type == "cpu":
+        # all cores unless OMP_NUM_THREADS says otherwise (on a shared machine, spinning threads are slow)
+        torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", 0)) or os.cpu_count() or 1)
+    use_bf16 = args.bf16 and native_bf16(device)
+    if args.bf16 and not use_bf16:
+        print(f"note: {device.type} has no native bf16; training in fp32")
+    amp = torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_bf16)
+    gen = torch.Generator(device=device)
+    gen.manual_seed(args.seed)
+    name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"cpu, {torch.get_num_threads()} threads"
+    print(f"device: {name}, {'bf16 autocast' if use_bf16 else 'fp32'}")
+    return device, amp, gen
+
+
+def report_peak_memory(device: torch.device) -> None:
+    if device.type == "cuda":
+        print(
+            f"peak GPU memory: {torch.cuda.max_memory_allocated(device) / 2**30:.2f} GiB allocated, "
+            f"{torch.cuda.max_memory_reserved(device) / 2**30:.2f} GiB reserved"
+        )
+
+
+def check_finite(loss: torch.Tensor, what: str, step: int) -> None:
+    """Stop on a non-finite loss with one line (checked at log and save time only: no per-step host sync)."""
+    if not torch.isfinite(loss).all():
+        raise GoSkillError(
+            f"{what}: non-finite loss at iteration {step}; stopped, the last good checkpoint is kept "
+            f"(lower --lr, or check the data for extreme values)"
+        )
+
+
+def hyperparameter_table(args) -> str:
+    """The run's arguments as the Markdown table TensorBoard shows under TEXT (CleanRL's convention)."""
+    return "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items())
+
+
+def make_writer(args, run_name: str):
+    """A TensorBoard writer under runs/<run_name> with the hyperparameter table; with `--track` the run is
+    mirrored to Weights & Biases (optional: `pip install wandb`; project from WANDB_PROJECT, default go-skill)."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    if getattr(args, "track", False):
+        try:
+            import wandb
+        except ImportError:
+            raise GoSkillError("--track: the wandb package is not installed (pip install wandb)") from None
+        wandb.init(
+            project=os.environ.get("WANDB_PROJECT", "go-skill"),
+            sync_tensorboard=True,
+            config=asdict(args),
+            name=run_name,
+            save_code=True,
+        )
+    writer = SummaryWriter(os.path.join("runs", run_name))
+    writer.add_text("hyperparameters", hyperparameter_table(args))
+    return writer
+
+
+def progress(iterable=None, total: int | None = None, desc: str = "", enabled: bool = True, **tqdm_kwargs):
+    """A tqdm bar on a terminal; otherwise (nohup, cluster logs) a plain line every ~30 s with the
+    step, the last postfix (loss ...), iterations per second and the ETA. Same interface: iterate,
+    `update(n)`, `set_postfix(...)`, `close()`."""
+    if sys.stderr.isatty() or not enabled:
+        from tqdm import tqdm
+
+        return tqdm(iterable, total=total, desc=desc, disable=not enabled, **tqdm_kwargs)
+    return _LogProgress(iterable, total, desc, tqdm_kwargs.get("initial", 0))
+
+
+class _LogProgress:
+    EVERY = 30.0  # seconds between lines
+
+    def __init__(self, iterable, total, desc, initial):
+        self.iterable, self.desc, self.n, self.postfix = iterable, desc, initial, ""
+        self.total = total if total is not None else (len(iterable) if hasattr(iterable, "__len__") else None)
+        self.start_n, self.t0 = initial, time.time()
+        self.last = self.t0
+
+    def __iter__(self):
+        for x in self.iterable:
+            yield x
+            self.update(1)
+
+    def set_postfix(self, **kw):
+        self.postfix = " ".join(f"{k}={v}" for k, v in kw.items())
+
+    def update(self, n: int = 1):
+        self.n += n
+        now = time.time()
+        if now - self.last >= self.EVERY:
+            self.last = now
+            rate = (self.n - self.start_n) / max(now - self.t0, 1e-9)
+            eta = f", ETA {((self.total - self.n) / rate):.0f}s" if self.total and rate > 0 else ""
+            of = f"/{self.total}" if self.total else ""
+            print(f"{self.desc}: {self.n}{of} ({rate:.1f} it/s{eta}) {self.postfix}".rstrip(), flush=True)
+
+    def close(self):
+        pass
