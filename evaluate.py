@@ -42,6 +42,7 @@ from goskill_utils import (
     EPISODE_LEN,
     CheckpointError,
     GoSkillError,
+    atomic_write,
     cli,
     ensure_writable,
     pick_device,
@@ -380,7 +381,7 @@ def plot_comparison(paths: list[str], out_png: str) -> None:
         ax.set_ylabel(label)
     axes[0].legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(out_png, dpi=120)
+    atomic_write(out_png, lambda f: fig.savefig(f, format="png", dpi=120))
     plt.close(fig)
     print(f"wrote {out_png}")
     table = comparison_table(groups)

@@ -41,6 +41,7 @@ from goskill_utils import (
     EPISODE_LEN,
     CheckpointError,
     GoSkillError,
+    atomic_write,
     build_from_checkpoint,
     check_finite,
     cli,
@@ -401,49 +402,9 @@ class EpisodeData:
         return ep, t
 
 
-@torch.no_grad()
-def label_skills(
-    model: SkillModel,
-    obs: torch.Tensor,
-    actions: torch.Tensor,
-    starts: torch.Tensor,
-    normalized: bool = False,
-    chunk: int = 8192,
-    embeddings: bool = False,
-):
-    """The skill of every window s_{t:t+H}, a_{t:t+H-1} with t in `starts` (Sec. 3.1 and 3.2).
-
-    obs [E, 501, S] (raw unless normalized=True), actions [E, 500, A], starts [W] ->
-    (skill index [E, W] (-1 for continuous skills), skill embedding [E, W, D] if `embeddings` else None).
-    Frozen G and codebook; the code is chosen by `SkillModel.skill_input` + `quantize`, the same fp32
-    path as in training, so labels and training batches agree for the same window.
-    """
-    model.eval()
-    dev = model.obs_mean.device
-    H = model.H
-    idx_out, emb_out = [], []
-    per_chunk = max(1, chunk // len(starts))
-    for e0 in range(0, obs.shape[0], per_chunk):
-        o = obs[e0 : e0 + per_chunk].to(dev)
-        o = o if normalized else model.normalize(o)
-        a = actions[e0 : e0 + o.shape[0]].to(dev)
-        E, W = o.shape[0], len(starts)
-        ar = torch.arange(H + 1, device=dev)
-        t = starts.to(dev)[:, None] + ar  # [W, H+1]
-        ow = o[:, t].reshape(E * W, H + 1, -1)  # [E*W, H+1, S]
-        aw = a[:, t[:, :-1]].reshape(E * W, H, -1)  # [E*W, H, A]
-        emb, idx, _ = model.quantize(model.skill_input(ow, aw), 0.0)
-        idx_out.append(idx.view(E, W).cpu())
-        if embeddings:
-            emb_out.append(emb.float().view(E, W, -1).cpu())
-    return torch.cat(idx_out), (torch.cat(emb_out) if embeddings else None)
-
-
 # ----------------------------------------------------------------------------------------------
-# Checkpoints
+# Skill extraction (Algorithm 1, top)
 # ----------------------------------------------------------------------------------------------
-
-
 def make_optimizer(model: nn.Module, args):
     """AdamW (lr, weight_decay) with a linear warm-up over args.warmup_steps; every training stage uses it."""
     opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
@@ -451,16 +412,6 @@ def make_optimizer(model: nn.Module, args):
     return opt, sched
 
 
-def load_skill_model(path: str, device="cpu") -> tuple[SkillModel, dict]:
-    ck = load_checkpoint(path, "skill_model")
-    model = build_from_checkpoint(SkillModel, ck, path)
-    model.to(device).eval()
-    return model, ck
-
-
-# ----------------------------------------------------------------------------------------------
-# Training
-# ----------------------------------------------------------------------------------------------
 def kmeans(x: torch.Tensor, k: int, iters: int, gen: torch.Generator) -> torch.Tensor:
     """k-means++ seeding + Lloyd iterations; x [N, D] -> centres [k, D]."""
     centres = x[torch.randint(len(x), (1,), generator=gen, device=x.device)]
@@ -473,111 +424,6 @@ def kmeans(x: torch.Tensor, k: int, iters: int, gen: torch.Generator) -> torch.T
             if (assign == j).any():
                 centres[j] = x[assign == j].mean(0)
     return centres
-
-
-def per_skill_mse(model: SkillModel, data: EpisodeData, eval_sets: dict, amp) -> dict:
-    """Decoder action MSE on a fixed sample of windows of each skill class (dropout off)."""
-    model.eval()
-    out = {}
-    with torch.no_grad(), amp:
-        for k, (ep, t) in eval_sets.items():
-            o, a = data.windows(ep, t, model.H)
-            out[k] = float(action_mse(model(o, a, 0.0)[0], a).mean())
-    model.train()
-    return out
-
-
-def build_skill_index(labels: torch.Tensor, starts: torch.Tensor):
-    """Window list sorted by skill class, for uniform-per-class sampling (Sec. 3.1 "resampling")."""
-    E, W = labels.shape
-    ep = torch.arange(E).repeat_interleave(W)
-    t = starts.repeat(E)
-    lab = labels.flatten()
-    order = torch.argsort(lab, stable=True)
-    classes, counts = torch.unique(lab, return_counts=True)
-    offsets = torch.cumsum(counts, 0) - counts
-    return ep[order], t[order], classes, counts, offsets
-
-
-def sample_uniform_per_class(
-    counts: torch.Tensor, offsets: torch.Tensor, batch: int, gen: torch.Generator
-) -> torch.Tensor:
-    """Positions in the class-sorted window list: class uniform, then a window uniform within it."""
-    c = torch.randint(0, len(counts), (batch,), generator=gen, device=counts.device)
-    return offsets[c] + (torch.rand(batch, generator=gen, device=counts.device) * counts[c]).long()
-
-
-def freeze_encoder_and_codebook(model: SkillModel) -> list:
-    """Enhancement (and fine-tuning) train the decoder alone; returns its parameters."""
-    for p in (
-        list(model.goal_encoder.parameters())
-        + list(model.vq.parameters())
-        + (list(model.action_encoder.parameters()) if model.ae else [])
-    ):
-        p.requires_grad_(False)
-    return [p for p in model.parameters() if p.requires_grad]
-
-
-def enhancement_step(
-    model: SkillModel, opt, params: list, data: EpisodeData, index: tuple, batch: int, args, gen, amp
-) -> torch.Tensor:
-    """One decoder-only step on windows sampled uniformly per skill class (Algorithm 1, bottom).
-
-    index = build_skill_index(...) on the device; args needs no_resampling, vq_alpha, grad_clip.
-    """
-    sorted_ep, sorted_t, _, counts, offsets = index
-    if args.no_resampling:  # Table 2 ablation: windows uniform over the data
-        pos = torch.randint(0, len(sorted_ep), (batch,), generator=gen, device=sorted_ep.device)
-    else:
-        pos = sample_uniform_per_class(counts, offsets, batch, gen)
-    obs_w, act_w = data.windows(sorted_ep[pos], sorted_t[pos], model.H)
-    with amp:
-        pred = model(obs_w, act_w, args.vq_alpha)[0]
-        mse = action_mse(pred, act_w).mean()
-    opt.zero_grad(set_to_none=True)
-    mse.backward()
-    torch.nn.utils.clip_grad_norm_(params, args.grad_clip)
-    opt.step()
-    return mse.detach()
-
-
-def skill_distribution_outputs(
-    labels: torch.Tensor,
-    task_of_ep: torch.Tensor,
-    tasks: list[str],
-    M: int,
-    out_dir: str,
-    name: str,
-    writer=None,
-    step: int = 0,
-) -> dict:
-    """Task x skill usage table (paper Figure 7): JSON + heatmap PNG (+ TensorBoard figure)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    counts = np.zeros((len(tasks), M), np.int64)
-    lab = labels.numpy()
-    for i in range(len(tasks)):
-        counts[i] = np.bincount(lab[task_of_ep.cpu().numpy() == i].ravel(), minlength=M)[:M]
-    frac = counts / np.maximum(counts.sum(1, keepdims=True), 1)
-    table = {"tasks": tasks, "n_skills": M, "counts": counts.tolist(), "fraction": frac.round(5).tolist()}
-    write_json(table, os.path.join(out_dir, f"{name}.json"))
-    fig, ax = plt.subplots(figsize=(0.45 * M + 2.5, 0.3 * len(tasks) + 1.5))
-    im = ax.imshow(frac, cmap="viridis", aspect="auto", vmin=0)
-    ax.set_xticks(range(M))
-    ax.set_yticks(range(len(tasks)), [t.removesuffix("-v3") for t in tasks], fontsize=7)
-    ax.set_xlabel("skill")
-    ax.set_title(name.replace("_", " "))
-    fig.colorbar(im, ax=ax, label="fraction of task's windows")
-    fig.tight_layout()
-    fig.savefig(os.path.join(out_dir, f"{name}.png.tmp.png"), dpi=120)
-    os.replace(os.path.join(out_dir, f"{name}.png.tmp.png"), os.path.join(out_dir, f"{name}.png"))
-    if writer is not None:
-        writer.add_figure(f"charts/{name}", fig, step)
-    plt.close(fig)
-    return table
 
 
 def run_extraction(
@@ -648,6 +494,254 @@ def run_extraction(
         )
 
 
+# ----------------------------------------------------------------------------------------------
+# Labelling: every window gets its skill from the frozen encoder and codebook (Sec. 3.1, 3.2)
+# ----------------------------------------------------------------------------------------------
+@torch.no_grad()
+def label_skills(
+    model: SkillModel,
+    obs: torch.Tensor,
+    actions: torch.Tensor,
+    starts: torch.Tensor,
+    normalized: bool = False,
+    chunk: int = 8192,
+    embeddings: bool = False,
+):
+    """The skill of every window s_{t:t+H}, a_{t:t+H-1} with t in `starts` (Sec. 3.1 and 3.2).
+
+    obs [E, 501, S] (raw unless normalized=True), actions [E, 500, A], starts [W] ->
+    (skill index [E, W] (-1 for continuous skills), skill embedding [E, W, D] if `embeddings` else None).
+    Frozen G and codebook; the code is chosen by `SkillModel.skill_input` + `quantize`, the same fp32
+    path as in training, so labels and training batches agree for the same window.
+    """
+    model.eval()
+    dev = model.obs_mean.device
+    H = model.H
+    idx_out, emb_out = [], []
+    per_chunk = max(1, chunk // len(starts))
+    for e0 in range(0, obs.shape[0], per_chunk):
+        o = obs[e0 : e0 + per_chunk].to(dev)
+        o = o if normalized else model.normalize(o)
+        a = actions[e0 : e0 + o.shape[0]].to(dev)
+        E, W = o.shape[0], len(starts)
+        ar = torch.arange(H + 1, device=dev)
+        t = starts.to(dev)[:, None] + ar  # [W, H+1]
+        ow = o[:, t].reshape(E * W, H + 1, -1)  # [E*W, H+1, S]
+        aw = a[:, t[:, :-1]].reshape(E * W, H, -1)  # [E*W, H, A]
+        emb, idx, _ = model.quantize(model.skill_input(ow, aw), 0.0)
+        idx_out.append(idx.view(E, W).cpu())
+        if embeddings:
+            emb_out.append(emb.float().view(E, W, -1).cpu())
+    return torch.cat(idx_out), (torch.cat(emb_out) if embeddings else None)
+
+
+def build_skill_index(labels: torch.Tensor, starts: torch.Tensor):
+    """Window list sorted by skill class, for uniform-per-class sampling (Sec. 3.1 "resampling")."""
+    E, W = labels.shape
+    ep = torch.arange(E).repeat_interleave(W)
+    t = starts.repeat(E)
+    lab = labels.flatten()
+    order = torch.argsort(lab, stable=True)
+    classes, counts = torch.unique(lab, return_counts=True)
+    offsets = torch.cumsum(counts, 0) - counts
+    return ep[order], t[order], classes, counts, offsets
+
+
+def label_all_windows(model: SkillModel, data: EpisodeData, args, writer):
+    """Label every window (stride 1) of the data with its skill, frozen G and codebook (Sec. 3.1/3.2), and
+    index the windows by skill for enhancement's class-uniform sampling. Writes the task x skill
+    distribution. -> (index, eval_sets): eval_sets holds up to 256 fixed windows per code for per-skill MSE."""
+    starts = torch.arange(0, EPISODE_LEN - model.H + 1)
+    labels, _ = label_skills(model, data.obs, data.act, starts, normalized=True)  # [E, W]
+    index = tuple(x.to(data.device) for x in build_skill_index(labels, starts))
+    sorted_ep, sorted_t, classes, counts, offsets = index
+    skill_distribution_outputs(
+        labels.clamp_min(0),
+        data.task_of_ep,
+        data.tasks,
+        args.n_skills,
+        args.output_dir,
+        "skill_distribution",
+        writer,
+        args.extract_iters,
+    )
+    print(
+        f"codes in use over the data: {len(classes)} of {args.n_skills}; windows per code: "
+        f"{dict(zip(classes.tolist(), counts.tolist()))}"
+    )
+    eval_gen = torch.Generator(device=data.device)
+    eval_gen.manual_seed(12345)
+    eval_sets = {}
+    for c, n, o in zip(classes.tolist(), counts.tolist(), offsets.tolist()):
+        pos = o + torch.randperm(n, generator=eval_gen, device=data.device)[:256]
+        eval_sets[c] = (sorted_ep[pos], sorted_t[pos])
+    return index, eval_sets
+
+
+# ----------------------------------------------------------------------------------------------
+# Skill enhancement (Algorithm 1, bottom): the decoder on batches uniform over skill classes
+# ----------------------------------------------------------------------------------------------
+def freeze_encoder_and_codebook(model: SkillModel) -> list:
+    """Enhancement (and fine-tuning) train the decoder alone; returns its parameters."""
+    for p in (
+        list(model.goal_encoder.parameters())
+        + list(model.vq.parameters())
+        + (list(model.action_encoder.parameters()) if model.ae else [])
+    ):
+        p.requires_grad_(False)
+    return [p for p in model.parameters() if p.requires_grad]
+
+
+def sample_uniform_per_class(
+    counts: torch.Tensor, offsets: torch.Tensor, batch: int, gen: torch.Generator
+) -> torch.Tensor:
+    """Positions in the class-sorted window list: class uniform, then a window uniform within it."""
+    c = torch.randint(0, len(counts), (batch,), generator=gen, device=counts.device)
+    return offsets[c] + (torch.rand(batch, generator=gen, device=counts.device) * counts[c]).long()
+
+
+def enhancement_step(
+    model: SkillModel, opt, params: list, data: EpisodeData, index: tuple, batch: int, args, gen, amp
+) -> torch.Tensor:
+    """One decoder-only step on windows sampled uniformly per skill class (Algorithm 1, bottom).
+
+    index = build_skill_index(...) on the device; args needs no_resampling, vq_alpha, grad_clip.
+    """
+    sorted_ep, sorted_t, _, counts, offsets = index
+    if args.no_resampling:  # Table 2 ablation: windows uniform over the data
+        pos = torch.randint(0, len(sorted_ep), (batch,), generator=gen, device=sorted_ep.device)
+    else:
+        pos = sample_uniform_per_class(counts, offsets, batch, gen)
+    obs_w, act_w = data.windows(sorted_ep[pos], sorted_t[pos], model.H)
+    with amp:
+        pred = model(obs_w, act_w, args.vq_alpha)[0]
+        mse = action_mse(pred, act_w).mean()
+    opt.zero_grad(set_to_none=True)
+    mse.backward()
+    torch.nn.utils.clip_grad_norm_(params, args.grad_clip)
+    opt.step()
+    return mse.detach()
+
+
+def run_enhancement(
+    model: SkillModel,
+    data: EpisodeData,
+    index,
+    eval_sets,
+    args,
+    gen,
+    amp,
+    writer,
+    start: int = 0,
+    opt_state=None,
+    save=None,
+):
+    """Skill enhancement (Algorithm 1, bottom): G and the codebook frozen, the decoder alone retrained on
+    batches drawn uniformly over skill classes (resampling; `--no-resampling`: uniformly over windows),
+    the same batch size as extraction. -> the decoder's optimiser (for the checkpoint)."""
+    dec_params = freeze_encoder_and_codebook(model)
+    opt_e = torch.optim.AdamW(dec_params, lr=args.lr, weight_decay=args.weight_decay)
+    if opt_state is not None:
+        opt_e.load_state_dict(opt_state)
+    batch = len(data.tasks) * args.batch_per_task
+    first, total_iters = max(start, args.extract_iters), args.extract_iters + args.enhance_iters
+    model.train()
+    t0, bar = time.time(), progress(range(first, total_iters), desc="enhance")
+    for step in bar:
+        mse = enhancement_step(model, opt_e, dec_params, data, index, batch, args, gen, amp)
+        if step % args.log_every == 0 or step == total_iters - 1:
+            check_finite(mse, "enhancement (action MSE)", step)
+            sps = (step + 1 - first) / (time.time() - t0)
+            writer.add_scalar("losses/enhance_action_mse", mse.item(), step)
+            writer.add_scalar("charts/iters_per_second", sps, step)
+            bar.set_postfix(mse=f"{mse.item():.4f}", it_s=f"{sps:.1f}")
+        if step % (args.log_every * 10) == 0 or step == total_iters - 1:
+            for k, v in per_skill_mse(model, data, eval_sets, amp).items():
+                writer.add_scalar(f"skills/mse_skill_{k:02d}", v, step)
+        if (step + 1) % args.save_every == 0 and save is not None:
+            check_finite(mse, "enhancement (action MSE)", step)
+            save(step + 1, opt_e)
+    if total_iters > first:
+        el = time.time() - t0
+        print(
+            f"enhancement: {total_iters - first} iterations in {el:.0f}s ({el / (total_iters - first):.3f} s/iteration)"
+        )
+    return opt_e
+
+
+# ----------------------------------------------------------------------------------------------
+# Diagnostics: per-skill action MSE, the task x skill distribution
+# ----------------------------------------------------------------------------------------------
+def per_skill_mse(model: SkillModel, data: EpisodeData, eval_sets: dict, amp) -> dict:
+    """Decoder action MSE on a fixed sample of windows of each skill class (dropout off)."""
+    model.eval()
+    out = {}
+    with torch.no_grad(), amp:
+        for k, (ep, t) in eval_sets.items():
+            o, a = data.windows(ep, t, model.H)
+            out[k] = float(action_mse(model(o, a, 0.0)[0], a).mean())
+    model.train()
+    return out
+
+
+def skill_distribution_outputs(
+    labels: torch.Tensor,
+    task_of_ep: torch.Tensor,
+    tasks: list[str],
+    M: int,
+    out_dir: str,
+    name: str,
+    writer=None,
+    step: int = 0,
+) -> dict:
+    """Task x skill usage table (paper Figure 7): JSON + heatmap PNG (+ TensorBoard figure)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    counts = np.zeros((len(tasks), M), np.int64)
+    lab = labels.numpy()
+    for i in range(len(tasks)):
+        counts[i] = np.bincount(lab[task_of_ep.cpu().numpy() == i].ravel(), minlength=M)[:M]
+    frac = counts / np.maximum(counts.sum(1, keepdims=True), 1)
+    table = {"tasks": tasks, "n_skills": M, "counts": counts.tolist(), "fraction": frac.round(5).tolist()}
+    write_json(table, os.path.join(out_dir, f"{name}.json"))
+    fig, ax = plt.subplots(figsize=(0.45 * M + 2.5, 0.3 * len(tasks) + 1.5))
+    im = ax.imshow(frac, cmap="viridis", aspect="auto", vmin=0)
+    ax.set_xticks(range(M))
+    ax.set_yticks(range(len(tasks)), [t.removesuffix("-v3") for t in tasks], fontsize=7)
+    ax.set_xlabel("skill")
+    ax.set_title(name.replace("_", " "))
+    fig.colorbar(im, ax=ax, label="fraction of task's windows")
+    fig.tight_layout()
+    atomic_write(os.path.join(out_dir, f"{name}.png"), lambda f: fig.savefig(f, format="png", dpi=120))
+    if writer is not None:
+        writer.add_figure(f"charts/{name}", fig, step)
+    plt.close(fig)
+    return table
+
+
+def print_skill_table(stats: dict) -> None:
+    print("\n| skill | windows | MSE after extraction | MSE after enhancement |\n|---|---|---|---|")
+    for k in sorted(map(int, stats["windows_per_code"])):
+        w, x, e = (
+            stats[key][str(k)]
+            for key in ("windows_per_code", "mse_per_skill_after_extraction", "mse_per_skill_after_enhancement")
+        )
+        print(f"| {k} | {w} | {x:.4f} | {e:.4f} |")
+
+
+# ----------------------------------------------------------------------------------------------
+# Checkpoints and the run
+# ----------------------------------------------------------------------------------------------
+def load_skill_model(path: str, device="cpu") -> tuple[SkillModel, dict]:
+    ck = load_checkpoint(path, "skill_model")
+    model = build_from_checkpoint(SkillModel, ck, path)
+    model.to(device).eval()
+    return model, ck
+
+
 def model_args_from(args: Args, obs_dim: int) -> dict:
     return dict(
         obs_dim=obs_dim,
@@ -713,6 +807,42 @@ def check_args(args: Args) -> None:
         raise GoSkillError(f"--horizon {args.horizon}: expected 1..{EPISODE_LEN - 1}")
 
 
+def resume(path: str, model, model_args: dict, tasks: list, fingerprint: dict, opt, sched, gen, args):
+    """--resume: load `skills_last.pt` into the model, optimiser, scheduler and RNGs after checking that it is
+    this run's (model args, tasks, data) and that its step lies on this run's schedule (never rewound).
+    -> (step, stats, checkpoint)."""
+    ck = load_checkpoint(path, "skill_model")
+    if ck["model_args"] != model_args or ck["tasks"] != tasks:
+        diff = sorted(k for k in model_args if ck["model_args"].get(k) != model_args[k]) or ["tasks"]
+        raise CheckpointError(f"{path}: field 'model_args' differs from this run's args in {', '.join(diff)}")
+    model.load_state_dict(ck["model"])
+    if ck.get("data_fingerprint") != fingerprint:
+        raise CheckpointError(
+            f"{path}: field 'data_fingerprint': the checkpoint was trained on other data "
+            f"(files, --tasks or --data-quality differ); resume with the same data"
+        )
+    total_iters = args.extract_iters + args.enhance_iters
+    done_extract = ck["args"]["extract_iters"] if ck["stage"] == "enhance" else int(ck["step"])
+    if (
+        int(ck["step"]) > total_iters
+        or (ck["stage"] == "enhance" and done_extract != args.extract_iters)
+        or done_extract > args.extract_iters
+    ):
+        raise CheckpointError(
+            f"{path}: field 'step': {ck['step']} ({ck['stage']}, after "
+            f"{done_extract} extraction iterations) is past or off this run's schedule "
+            f"(--extract-iters {args.extract_iters}, --enhance-iters {args.enhance_iters}); "
+            f"a checkpoint is never rewound"
+        )
+    if ck["stage"] == "extract":  # an "enhance" checkpoint holds the decoder-only optimiser (run_enhancement)
+        opt.load_state_dict(ck["optimizer"])
+        sched.load_state_dict(ck["scheduler"])
+    restore_generator(gen, ck["generator"], path)
+    torch.set_rng_state(ck["torch_rng"])  # dropout's stream (CPU; see docs: bit-exact resume is a CPU guarantee)
+    print(f"resumed from {path} at iteration {ck['step']}")
+    return int(ck["step"]), ck.get("stats", {}), ck
+
+
 def main(args: Args) -> None:
     check_args(args)
     tasks = resolve_tasks(args.tasks)
@@ -729,42 +859,12 @@ def main(args: Args) -> None:
     model_args = model_args_from(args, data.obs.shape[-1])
     model = SkillModel(**model_args).to(device)
     model.set_normalization(mean, std, act_std)
-    H, total_iters = args.horizon, args.extract_iters + args.enhance_iters
+    total_iters = args.extract_iters + args.enhance_iters
 
     opt, sched = make_optimizer(model, args)
-    start, stats = 0, {}
+    start, stats, ck = 0, {}, None
     if args.resume:
-        ck = load_checkpoint(paths["_last"], "skill_model")
-        if ck["model_args"] != model_args or ck["tasks"] != tasks:
-            diff = sorted(k for k in model_args if ck["model_args"].get(k) != model_args[k]) or ["tasks"]
-            raise CheckpointError(
-                f"{paths['_last']}: field 'model_args' differs from this run's args in {', '.join(diff)}"
-            )
-        model.load_state_dict(ck["model"])
-        if ck.get("data_fingerprint") != fingerprint:
-            raise CheckpointError(
-                f"{paths['_last']}: field 'data_fingerprint': the checkpoint was trained on other data "
-                f"(files, --tasks or --data-quality differ); resume with the same data"
-            )
-        done_extract = ck["args"]["extract_iters"] if ck["stage"] == "enhance" else int(ck["step"])
-        if (
-            int(ck["step"]) > total_iters
-            or (ck["stage"] == "enhance" and done_extract != args.extract_iters)
-            or done_extract > args.extract_iters
-        ):
-            raise CheckpointError(
-                f"{paths['_last']}: field 'step': {ck['step']} ({ck['stage']}, after "
-                f"{done_extract} extraction iterations) is past or off this run's schedule "
-                f"(--extract-iters {args.extract_iters}, --enhance-iters {args.enhance_iters}); "
-                f"a checkpoint is never rewound"
-            )
-        start, stats = int(ck["step"]), ck.get("stats", {})
-        if ck["stage"] == "extract":  # an "enhance" checkpoint holds the decoder-only optimiser (below)
-            opt.load_state_dict(ck["optimizer"])
-            sched.load_state_dict(ck["scheduler"])
-        restore_generator(gen, ck["generator"], paths["_last"])
-        torch.set_rng_state(ck["torch_rng"])  # dropout's stream (CPU; see docs: bit-exact resume is a CPU guarantee)
-        print(f"resumed from {paths['_last']} at iteration {start}")
+        start, stats, ck = resume(paths["_last"], model, model_args, tasks, fingerprint, opt, sched, gen, args)
 
     run_name = f"{args.exp_name}__{args.seed}__{int(time.time())}"
     skill_set = ck["skill_set_id"] if start else uuid.uuid4().hex  # names this encoder + codebook; kept across --resume
@@ -813,31 +913,9 @@ def main(args: Args) -> None:
     )
 
     # -------- label every window (stride 1) with its skill: frozen G and codebook --------
-    starts = torch.arange(0, EPISODE_LEN - H + 1)
-    labels, _ = label_skills(model, data.obs, data.act, starts, normalized=True)  # [E, W]
-    index = tuple(x.to(device) for x in build_skill_index(labels, starts))
-    sorted_ep, sorted_t, classes, counts, offsets = index
-    skill_distribution_outputs(
-        labels.clamp_min(0),
-        data.task_of_ep,
-        tasks,
-        args.n_skills,
-        args.output_dir,
-        "skill_distribution",
-        writer,
-        args.extract_iters,
-    )
-    print(
-        f"codes in use over the data: {len(classes)} of {args.n_skills}; windows per code: "
-        f"{dict(zip(classes.tolist(), counts.tolist()))}"
-    )
-    eval_gen = torch.Generator(device=device)
-    eval_gen.manual_seed(12345)
-    eval_sets = {}
-    for c, n, o in zip(classes.tolist(), counts.tolist(), offsets.tolist()):
-        pos = o + torch.randperm(n, generator=eval_gen, device=device)[:256]
-        eval_sets[c] = (sorted_ep[pos], sorted_t[pos])
+    index, eval_sets = label_all_windows(model, data, args, writer)
     if start <= args.extract_iters:
+        classes, counts = index[2], index[3]
         stats = {
             "codes_in_use": len(classes),
             "windows_per_code": dict(zip(map(str, classes.tolist()), counts.tolist())),
@@ -849,34 +927,19 @@ def main(args: Args) -> None:
         print(f"wrote {paths['_extract']} (train_policy.py can start now)")
 
     # -------- skill enhancement: decoder only, batches uniform over skill classes (Algorithm 1, bottom) --------
-    dec_params = freeze_encoder_and_codebook(model)
-    opt_e = torch.optim.AdamW(dec_params, lr=args.lr, weight_decay=args.weight_decay)
-    if start and ck["stage"] == "enhance":
-        opt_e.load_state_dict(ck["optimizer"])
-    batch = len(tasks) * args.batch_per_task  # same batch size as extraction
-    model.train()
-    t0 = time.time()
-    bar = progress(range(max(start, args.extract_iters), total_iters), desc="enhance")
-    for step in bar:
-        mse = enhancement_step(model, opt_e, dec_params, data, index, batch, args, gen, amp)
-        if step % args.log_every == 0 or step == total_iters - 1:
-            check_finite(mse, "enhancement (action MSE)", step)
-            sps = (step + 1 - max(start, args.extract_iters)) / (time.time() - t0)
-            writer.add_scalar("losses/enhance_action_mse", mse.item(), step)
-            writer.add_scalar("charts/iters_per_second", sps, step)
-            bar.set_postfix(mse=f"{mse.item():.4f}", it_s=f"{sps:.1f}")
-        if step % (args.log_every * 10) == 0 or step == total_iters - 1:
-            for k, v in per_skill_mse(model, data, eval_sets, amp).items():
-                writer.add_scalar(f"skills/mse_skill_{k:02d}", v, step)
-        if (step + 1) % args.save_every == 0:
-            check_finite(mse, "enhancement (action MSE)", step)
-            save_atomic(checkpoint(step + 1, "enhance", opt_e), paths["_last"])
-    if total_iters > max(start, args.extract_iters):
-        el = time.time() - t0
-        print(
-            f"enhancement: {total_iters - max(start, args.extract_iters)} iterations in {el:.0f}s "
-            f"({el / max(1, total_iters - max(start, args.extract_iters)):.3f} s/iteration)"
-        )
+    opt_e = run_enhancement(
+        model,
+        data,
+        index,
+        eval_sets,
+        args,
+        gen,
+        amp,
+        writer,
+        start,
+        opt_state=ck["optimizer"] if start and ck["stage"] == "enhance" else None,
+        save=lambda step, opt_e: save_atomic(checkpoint(step, "enhance", opt_e), paths["_last"]),
+    )
 
     stats["mse_per_skill_after_enhancement"] = {
         str(k): v for k, v in per_skill_mse(model, data, eval_sets, amp).items()
@@ -889,12 +952,7 @@ def main(args: Args) -> None:
     save_atomic(final, paths[""])
     save_atomic(final, paths["_last"])
     write_json(stats, os.path.join(args.output_dir, "skill_stats.json"))
-    print("\n| skill | windows | MSE after extraction | MSE after enhancement |\n|---|---|---|---|")
-    for k in sorted(map(int, stats["windows_per_code"])):
-        print(
-            f"| {k} | {stats['windows_per_code'][str(k)]} | {stats['mse_per_skill_after_extraction'][str(k)]:.4f} | "
-            f"{stats['mse_per_skill_after_enhancement'][str(k)]:.4f} |"
-        )
+    print_skill_table(stats)
     print(f"wrote {paths['']}")
     report_peak_memory(device)
     writer.close()

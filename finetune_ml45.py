@@ -42,7 +42,20 @@ import extract_skills as es
 import train_policy as tp
 from collect_sac import resolve_tasks
 from evaluate import SeqAgent, evaluate_and_write, run_episodes, summarize
-from goskill_utils import EPISODE_LEN, GoSkillError, cli, ensure_writable, load_datasets, make_writer, require_counts
+from goskill_utils import (
+    EPISODE_LEN,
+    CheckpointError,
+    GoSkillError,
+    cli,
+    ensure_writable,
+    load_datasets,
+    make_writer,
+    require,
+    require_counts,
+    save_atomic,
+    setup,
+    write_json,
+)
 
 
 @dataclass
@@ -103,29 +116,28 @@ def expert_slice(d: dict, fraction: float) -> dict:
     return {key: (v[n - k :] if isinstance(v, np.ndarray) else v) for key, v in d.items()}
 
 
-def main(args: Args) -> None:
-    tasks = resolve_tasks(args.tasks)
-    if not 0 < args.expert_fraction <= 1:
-        raise GoSkillError(f"--expert-fraction {args.expert_fraction}: expected a value in (0, 1]")
+def check_args(args: Args) -> None:
+    """Every flag in range before any work: one line naming the flag, the value and what is allowed."""
+    require(0 < args.expert_fraction <= 1, "--expert-fraction", args.expert_fraction, "a value in (0, 1]")
     require_counts(
         ("--iters", args.iters),
         ("--eval-every", args.eval_every),
         ("--episodes-per-task", args.episodes_per_task),
         ("--envs-per-task", args.envs_per_task),
     )
-    if args.scratch_extract_iters is not None and args.scratch_extract_iters < 0:
-        raise GoSkillError(f"--scratch-extract-iters {args.scratch_extract_iters}: expected >= 0")
-    ensure_writable(args.output_dir, "runs")
-    device, amp, gen = es.setup(args)
-    skill_model, sck = es.load_skill_model(args.skill_checkpoint, device)
-    policy, pck = tp.load_policy(args.policy_checkpoint, device)
+    if args.scratch_extract_iters is not None:
+        require_counts(("--scratch-extract-iters", args.scratch_extract_iters), minimum=0)
+
+
+def check_inputs(args: Args, tasks: list[str], sck: dict, pck: dict, data: dict) -> None:
+    """The two pre-trained checkpoints and the held-out data fit together, or one line says what does not."""
     if pck["policy"] != "go-skill":
-        raise es.CheckpointError(
+        raise CheckpointError(
             f"{args.policy_checkpoint}: field 'policy': expected 'go-skill', found "
             f"{pck['policy']!r} (this stage fine-tunes the skill decoder and the skill policy)"
         )
     if pck["skill_set_id"] != sck["skill_set_id"]:
-        raise es.CheckpointError(
+        raise CheckpointError(
             f"{args.policy_checkpoint}: field 'skill_set_id': expected {sck['skill_set_id']} "
             f"(the skills of {args.skill_checkpoint}), found {pck['skill_set_id']}"
         )
@@ -135,14 +147,23 @@ def main(args: Args) -> None:
         if not args.allow_pretrain_overlap:
             raise GoSkillError(msg + " (pass --allow-pretrain-overlap to fine-tune anyway)")
         print(f"warning: {msg}")
-
-    data = {t: expert_slice(d, args.expert_fraction) for t, d in load_datasets(args.data_dir, tasks).items()}
     obs_dim = data[tasks[0]]["observations"].shape[-1]
     if sck["model_args"]["obs_dim"] != obs_dim:
-        raise es.CheckpointError(
+        raise CheckpointError(
             f"{args.skill_checkpoint}: field 'model_args.obs_dim': expected {obs_dim} "
             f"(the data), found {sck['model_args']['obs_dim']}"
         )
+
+
+def main(args: Args) -> None:
+    check_args(args)
+    tasks = resolve_tasks(args.tasks)
+    ensure_writable(args.output_dir, "runs")
+    device, amp, gen = setup(args)
+    skill_model, sck = es.load_skill_model(args.skill_checkpoint, device)
+    policy, pck = tp.load_policy(args.policy_checkpoint, device)
+    data = {t: expert_slice(d, args.expert_fraction) for t, d in load_datasets(args.data_dir, tasks).items()}
+    check_inputs(args, tasks, sck, pck, data)
     benchmark_seed = data[tasks[0]]["metadata"]["benchmark_seed"]
     sizes = ", ".join(f"{t} {d['rewards'].shape[0]} ep" for t, d in data.items())
     print(
@@ -268,8 +289,8 @@ def main(args: Args) -> None:
     print(f"fine-tuning: {args.iters} iterations in {el:.0f}s ({el / max(1, args.iters):.3f} s/iteration)")
 
     os.makedirs(args.output_dir, exist_ok=True)
-    es.save_atomic(skill_ck(args.iters), os.path.join(args.output_dir, "skills.pt"))
-    es.save_atomic(policy_ck(args.iters), os.path.join(args.output_dir, "policy.pt"))
+    save_atomic(skill_ck(args.iters), os.path.join(args.output_dir, "skills.pt"))
+    save_atomic(policy_ck(args.iters), os.path.join(args.output_dir, "policy.pt"))
     agent = SeqAgent(policy.eval(), policy_ck(args.iters), skill_model.eval(), None, device, args.seed)
     res = evaluate_and_write(
         agent,
@@ -294,7 +315,7 @@ def main(args: Args) -> None:
             "tasks": res["tasks"],
         }
     )
-    es.write_json(
+    write_json(
         {"from_scratch": args.from_scratch, "curve": curve, "args": asdict(args)},
         os.path.join(args.output_dir, "curve.json"),
     )
