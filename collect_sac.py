@@ -272,18 +272,27 @@ def resolve_tasks(spec: str) -> list[str]:
     return list(dict.fromkeys(names))
 
 
-def make_task_env(task: str, benchmark_seed: int):
+def make_task_env(task: str, benchmark_seed: int, render_size: int | None = None):
     """One goal-observable MetaWorld env for `task` and its 50 goals (`env.set_task(goals[g])`).
 
     `metaworld.MT1(task, seed=benchmark_seed)` draws the same 50 goals for a task whatever other
     tasks a run uses (an `MT50(seed=...)` would draw them in sequence over all 50 tasks). Used by
     every stage, including the evaluation of ML45's held-out tasks (goal visible, facts.md).
+    render_size: the env also renders `render_size`^2 RGB frames from the "corner" camera (`render_frame`).
     """
     import metaworld
 
     benchmark = metaworld.MT1(task, seed=benchmark_seed)
-    env = benchmark.train_classes[task]()
+    kw = {} if render_size is None else dict(render_mode="rgb_array", width=render_size, height=render_size)
+    env = benchmark.train_classes[task](**kw, **({"camera_name": "corner"} if render_size else {}))
     return env, list(benchmark.train_tasks)
+
+
+def render_frame(env) -> np.ndarray:
+    """An RGB frame [size, size, 3] uint8 of an env made with `render_size`; rendering only reads the simulator
+    state, so an episode's numbers are the same with and without it (tested). MetaWorld's named cameras render
+    upside down: flipped here."""
+    return np.ascontiguousarray(np.flipud(env.render()))
 
 
 def task_seed(seed: int, task: str, stream: str = "data") -> int:

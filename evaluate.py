@@ -36,7 +36,7 @@ from typing import Literal
 import numpy as np
 import torch
 
-from collect_sac import GoalSampler, make_task_env, resolve_tasks, task_seed
+from collect_sac import GoalSampler, make_task_env, render_frame, resolve_tasks, task_seed
 from extract_skills import load_skill_model, skill_distribution_outputs
 from goskill_utils import (
     EPISODE_LEN,
@@ -46,6 +46,7 @@ from goskill_utils import (
     cli,
     ensure_writable,
     pick_device,
+    require,
     require_counts,
     write_json,
     write_text,
@@ -85,6 +86,16 @@ class Args:
     """instead of evaluating: combine these results.json files (one per training seed) into mean +- std"""
     plot: list[str] = field(default_factory=list)
     """instead of evaluating: bar chart (like Figure 5) of `<quality>/<method>/results.json` files -> comparison.png"""
+    capture_video: bool = False
+    """also record the first --video-episodes evaluation episodes of each task to <output-dir>/videos/ (GIF, or
+    MP4 with imageio-ffmpeg), every frame labelled with the task, step, active skill and return, plus a strip of
+    8 frames (PNG). The numbers do not change. Headless: MUJOCO_GL=egl (default) or osmesa (libosmesa6)"""
+    video_episodes: int = 1
+    """--capture-video: episodes recorded per task (at most --envs-per-task)"""
+    video_size: int = 240
+    """--capture-video: frame width and height in pixels (software rendering: ~0.2 s per 240^2 frame)"""
+    video_every: int = 5
+    """--capture-video: render every this many env steps (500 / 5 = 100 frames per episode)"""
 
 
 # ----------------------------------------------------------------------------------------------
@@ -195,6 +206,84 @@ class ScriptedAgent:
 
 
 # ----------------------------------------------------------------------------------------------
+# Videos (--capture-video): the evaluated episodes themselves, rendered while they run
+# ----------------------------------------------------------------------------------------------
+def check_rendering() -> None:
+    """MuJoCo needs an OpenGL backend to render; headless, EGL is tried unless MUJOCO_GL says otherwise."""
+    if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
+        os.environ["MUJOCO_GL"] = "egl"
+    try:
+        env, goals = make_task_env("reach-v3", 0, render_size=16)
+        env.set_task(goals[0])
+        env.reset()
+        render_frame(env)
+        env.close()
+    except Exception as e:
+        first = (str(e).splitlines() or [""])[0][:100]
+        raise GoSkillError(
+            f"--capture-video: MuJoCo cannot render with MUJOCO_GL={os.environ.get('MUJOCO_GL')} "
+            f"({type(e).__name__}: {first}); headless machines: install libosmesa6 (apt-get install libosmesa6) "
+            f"and set MUJOCO_GL=osmesa, or MUJOCO_GL=egl with an EGL driver"
+        ) from None
+
+
+class VideoRecorder:
+    """Frames of the first `episodes` evaluation episodes of each task, taken every `every` steps from the same
+    envs that are evaluated (rendering only reads the simulator state). Each frame: a band with the task, step,
+    active skill and return so far, and a border in the skill's colour, so a change of skill shows at a glance."""
+
+    def __init__(self, out_dir: str, episodes: int, size: int, every: int):
+        import matplotlib
+
+        self.dir, self.episodes, self.size, self.every = os.path.join(out_dir, "videos"), episodes, size, every
+        self.colors = [tuple(int(255 * c) for c in matplotlib.colormaps["tab20"](i)[:3]) for i in range(20)]
+        self.frames: dict[tuple[str, int], list] = {}
+
+    def add(self, task: str, episode: int, env, step: int, skill: int | None, ret: float, success: bool) -> None:
+        from PIL import Image, ImageDraw
+
+        img = Image.fromarray(render_frame(env))
+        draw = ImageDraw.Draw(img)
+        color = (128, 128, 128) if skill is None else self.colors[skill % 20]
+        b = max(3, self.size // 40)
+        draw.rectangle([0, 0, self.size - 1, self.size - 1], outline=color, width=b)
+        text = f"{task.removesuffix('-v3')} t={step}" + ("" if skill is None else f" skill {skill}")
+        draw.rectangle([b, b, self.size - b, b + 24], fill=(0, 0, 0))
+        draw.text((b + 3, b + 1), text, fill=(255, 255, 255))
+        draw.text((b + 3, b + 12), f"return {ret:.0f}" + ("  success" if success else ""), fill=(255, 255, 255))
+        self.frames.setdefault((task, episode), []).append(img)
+
+    def write(self) -> list[str]:
+        """One video per recorded episode and an 8-frame strip (PNG), each written atomically."""
+        import importlib.util
+
+        from PIL import Image
+
+        os.makedirs(self.dir, exist_ok=True)
+        paths = []
+        mp4 = importlib.util.find_spec("imageio_ffmpeg") is not None
+        for (task, ep), frames in self.frames.items():
+            base = os.path.join(self.dir, f"{task}__episode{ep}")
+            if mp4:
+                import imageio.v2 as imageio
+
+                arrays = [np.asarray(x) for x in frames]
+                atomic_write(base + ".mp4", lambda f, a=arrays: imageio.mimwrite(f, a, format="mp4", fps=20))
+                paths.append(base + ".mp4")
+            else:
+                gif = dict(format="GIF", save_all=True, append_images=frames[1:], duration=50, loop=0)
+                atomic_write(base + ".gif", lambda f, first=frames[0], kw=gif: first.save(f, **kw))
+                paths.append(base + ".gif")
+            pick = np.linspace(0, len(frames) - 1, min(8, len(frames))).round().astype(int)
+            strip = Image.new("RGB", (self.size * len(pick), self.size))
+            for i, k in enumerate(pick):
+                strip.paste(frames[k], (i * self.size, 0))
+            atomic_write(base + "_strip.png", lambda f, im=strip: im.save(f, format="PNG"))
+            paths.append(base + "_strip.png")
+        return paths
+
+
+# ----------------------------------------------------------------------------------------------
 # The evaluation loop
 # ----------------------------------------------------------------------------------------------
 def run_episodes(
@@ -206,6 +295,7 @@ def run_episodes(
     seed: int = 1,
     progress: bool = True,
     goals: str = "random",
+    recorder: VideoRecorder | None = None,
 ) -> dict:
     """Random-goal evaluation (or --goals fixed); waves of envs_per_task envs per task.
 
@@ -218,7 +308,8 @@ def run_episodes(
     samplers, env_tasks = [], []
     for t in tasks:
         for i in range(n_env):
-            env, task_goals = make_task_env(t, benchmark_seed)
+            render = recorder.size if recorder is not None and i < recorder.episodes else None
+            env, task_goals = make_task_env(t, benchmark_seed, render_size=render)
             samplers.append(GoalSampler(env, task_goals, goals, task_seed(seed * 1000 + i, t, "eval")))
             env_tasks.append(t)
     out = {t: {"success": [], "returns": [], "rand_vec": [], "usage": []} for t in tasks}
@@ -237,8 +328,14 @@ def run_episodes(
         agent.reset([env_tasks[k] for k in live])
         success, ret = np.zeros(len(live), bool), np.zeros(len(live))
         t0 = time.time()
-        for _ in range(EPISODE_LEN):
+        for step in range(EPISODE_LEN):
             actions = agent.act(obs)
+            if recorder is not None and wave == 0 and step % recorder.every == 0:
+                skill = getattr(agent, "idx", None)  # the skill acting now (GO-Skill), else None
+                for j, k in enumerate(live):
+                    if k % n_env < recorder.episodes:
+                        s_j = None if skill is None else int(skill[j])
+                        recorder.add(env_tasks[k], k % n_env, samplers[k].env, step, s_j, ret[j], success[j])
             rew = np.zeros(len(live))
             for j, k in enumerate(live):
                 obs[j], rew[j], _, _, info = samplers[k].env.step(actions[j])
@@ -265,6 +362,8 @@ def run_episodes(
         for smp in samplers:
             smp.env.step(rng.uniform(-1, 1, 4))
     raw = len(samplers) * EPISODE_LEN / (time.time() - t0)
+    for smp in samplers:
+        smp.env.close()  # frees the render contexts of --capture-video
     return {"tasks": out, "env_steps_per_second": steps / t_loop, "raw_env_steps_per_second": raw}
 
 
@@ -428,9 +527,24 @@ def load_agent(skill_path: str, policy_path: str, device, target_return=None, se
 
 
 def evaluate_and_write(agent, pck: dict, tasks: list[str], args, extra: dict, out_dir: str) -> dict:
+    recorder = None
+    if getattr(args, "capture_video", False):
+        recorder = VideoRecorder(out_dir, args.video_episodes, args.video_size, args.video_every)
+    t_start = time.time()
     raw = run_episodes(
-        agent, tasks, args.episodes_per_task, pck["benchmark_seed"], args.envs_per_task, args.seed, goals=args.goals
+        agent,
+        tasks,
+        args.episodes_per_task,
+        pck["benchmark_seed"],
+        args.envs_per_task,
+        args.seed,
+        goals=args.goals,
+        recorder=recorder,
     )
+    if recorder is not None:
+        for path in recorder.write():
+            print(f"wrote {path}")
+        print(f"evaluation with --capture-video: {time.time() - t_start:.0f}s")
     res = summarize(raw["tasks"])
     res.update(
         extra,
@@ -470,6 +584,16 @@ def main(args: Args) -> None:
         print(markdown_table(res))
         return
     require_counts(("--episodes-per-task", args.episodes_per_task), ("--envs-per-task", args.envs_per_task))
+    if args.capture_video:
+        require_counts(("--video-episodes", args.video_episodes), ("--video-every", args.video_every))
+        require(args.video_size >= 32, "--video-size", args.video_size, "at least 32 pixels")
+        require(
+            args.video_episodes <= min(args.envs_per_task, args.episodes_per_task),
+            "--video-episodes",
+            args.video_episodes,
+            f"at most --envs-per-task {args.envs_per_task} and --episodes-per-task {args.episodes_per_task}",
+        )
+        check_rendering()
     torch.manual_seed(args.seed)
     device = pick_device(args.cuda)
     print(f"device: {device.type}")

@@ -1,0 +1,94 @@
+"""evaluate.py --capture-video: the evaluated episodes rendered, labelled, and the numbers unchanged.
+
+Rendering is headless: MUJOCO_GL=osmesa where libOSMesa is installed (CI installs libosmesa6), else EGL.
+"""
+
+from __future__ import annotations
+
+import ctypes.util
+import json
+import os
+import subprocess
+
+from helpers import TIMEOUT, assert_one_error_line, describe, stage_cmd
+from PIL import Image
+
+GL = "osmesa" if ctypes.util.find_library("OSMesa") else "egl"
+SIZE, EVERY = 48, 50
+
+
+def evaluate(cwd, args, gl=GL) -> subprocess.CompletedProcess:
+    cwd.mkdir(parents=True, exist_ok=True)
+    env = {**os.environ, "MUJOCO_GL": gl}
+    return subprocess.run(
+        stage_cmd("evaluate", args), cwd=cwd, env=env, capture_output=True, text=True, timeout=TIMEOUT
+    )
+
+
+def test_capture_video_records_the_evaluated_episodes(skills_a, policies, tmp_path):
+    common = ["--skill-checkpoint", skills_a.out / "skills.pt", "--policy-checkpoint", policies("go-skill").path,
+              "--tasks", "reach-v3", "--episodes-per-task", "3", "--envs-per-task", "3", "--no-cuda"]  # fmt: skip
+    plain = evaluate(tmp_path / "plain", [*common, "--output-dir", tmp_path / "plain" / "out"])
+    assert plain.returncode == 0, describe(plain)
+    video = evaluate(
+        tmp_path / "video",
+        [
+            *common,
+            "--capture-video",
+            "--video-episodes",
+            "2",
+            "--video-size",
+            SIZE,
+            "--video-every",
+            EVERY,
+            "--output-dir",
+            tmp_path / "video" / "out",
+        ],  # fmt: skip
+    )
+    assert video.returncode == 0, describe(video)
+    # the same episodes, success and returns with and without rendering
+    a, b = (
+        json.loads((tmp_path / r / "out" / "results.json").read_text())["tasks"]["reach-v3"] for r in ("plain", "video")
+    )
+    assert a["returns"] == b["returns"] and a["success"] == b["success"] and a["rand_vec"] == b["rand_vec"]
+
+    folder = tmp_path / "video" / "out" / "videos"
+    files = sorted(p.name for p in folder.iterdir())
+    assert files[0].startswith("reach-v3__episode0.") and files[2].startswith("reach-v3__episode1.")
+    assert files[1] == "reach-v3__episode0_strip.png" and len(files) == 4  # 2 episodes of 3 recorded
+    video_file = folder / files[0]
+    if video_file.suffix == ".gif":
+        with Image.open(video_file) as gif:
+            assert gif.n_frames == 500 // EVERY and gif.size == (SIZE, SIZE)
+            frames = []
+            for i in range(gif.n_frames):
+                gif.seek(i)
+                frames.append(gif.convert("RGB"))
+        assert len({f.tobytes() for f in frames}) > 1  # the scene moves
+    with Image.open(folder / "reach-v3__episode0_strip.png") as strip:
+        assert strip.size == (8 * SIZE, SIZE)
+        pixels = strip.convert("L").getextrema()
+        assert pixels[1] - pixels[0] > 50  # a rendered scene, not a blank image
+
+
+def test_capture_video_without_opengl_is_one_line(skills_a, policies, tmp_path):
+    proc = evaluate(
+        tmp_path,
+        [
+            "--skill-checkpoint",
+            skills_a.out / "skills.pt",
+            "--policy-checkpoint",
+            policies("go-skill").path,
+            "--tasks",
+            "reach-v3",
+            "--episodes-per-task",
+            "1",
+            "--no-cuda",
+            "--capture-video",
+            "--output-dir",
+            tmp_path / "out",
+        ],  # fmt: skip
+        gl="no-such-backend",
+    )
+    assert_one_error_line(proc, "--capture-video", "MUJOCO_GL=no-such-backend", "libosmesa6")
+    assert not (tmp_path / "out" / "results.json").exists()
