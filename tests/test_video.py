@@ -92,3 +92,22 @@ def test_capture_video_without_opengl_is_one_line(skills_a, policies, tmp_path):
     )
     assert_one_error_line(proc, "--capture-video", "MUJOCO_GL=no-such-backend", "libosmesa6")
     assert not (tmp_path / "out" / "results.json").exists()
+
+
+def test_skill_atlas_shows_every_skill_in_use(skills_a, dataset, tmp_path):
+    """scripts/skill_atlas.py: one row per code that labels some window, with the same window counts as the
+    skill model's own statistics (the same frozen labelling), three frames per example."""
+    out = tmp_path / "atlas.png"
+    proc = subprocess.run(
+        stage_cmd("scripts/skill_atlas", ["--skill-checkpoint", skills_a.out / "skills.pt", "--data-dir", dataset,
+                                          "--per-skill", "1", "--size", "32", "--output", out]),  # fmt: skip
+        cwd=tmp_path, env={**os.environ, "MUJOCO_GL": GL}, capture_output=True, text=True, timeout=TIMEOUT,
+    )  # fmt: skip
+    assert proc.returncode == 0, describe(proc)
+    stats = json.loads((skills_a.out / "skill_stats.json").read_text())
+    rows = dict(line.split(":")[0].split()[1:2] + [line.split()[2]] for line in proc.stdout.splitlines()
+                if line.startswith("skill "))  # fmt: skip
+    assert rows == {k: str(n) for k, n in stats["windows_per_code"].items() if n > 0}
+    with Image.open(out) as sheet:
+        assert sheet.size[1] == len(rows) * (32 + 14)  # a row per skill: a 14-pixel caption band + frames
+        assert sheet.size[0] == 90 + 1 * (3 * 32 + 4)
