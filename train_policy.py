@@ -561,6 +561,30 @@ def check_args(args: Args) -> None:
     require(args.grad_clip > 0, "--grad-clip", args.grad_clip, "a norm > 0")
 
 
+def resume(last: str, model, opt, sched, gen, args: Args, tasks: list[str], skill_ck) -> int:
+    """--resume: `policy_last.pt` into the model, optimiser, scheduler and RNGs, after checking that it is this
+    run's (policy, sizes, tasks, skill set) and not past --iters. -> the step to continue from."""
+    ck = load_checkpoint(last, "policy")
+    if ck["model_args"] != model.cfg or ck["tasks"] != tasks or ck["policy"] != args.policy:
+        raise CheckpointError(f"{last}: field 'model_args': differs from this run's args (policy, sizes or tasks)")
+    if ck["skill_set_id"] != (skill_ck["skill_set_id"] if skill_ck else None):
+        raise CheckpointError(
+            f"{last}: field 'skill_set_id': expected {skill_ck['skill_set_id'] if skill_ck else None} "
+            f"(the skills of {args.skill_checkpoint}), found {ck['skill_set_id']}"
+        )
+    if int(ck["step"]) > args.iters:
+        raise CheckpointError(
+            f"{last}: field 'step': {ck['step']} is past --iters {args.iters}; resume with --iters >= {ck['step']}"
+        )
+    model.load_state_dict(ck["model"])
+    opt.load_state_dict(ck["optimizer"])
+    sched.load_state_dict(ck["scheduler"])
+    restore_generator(gen, ck["generator"], last)
+    torch.set_rng_state(ck["torch_rng"])  # dropout's stream
+    print(f"resumed from {last} at iteration {ck['step']}")
+    return int(ck["step"])
+
+
 def main(args: Args) -> None:
     check_args(args)
     tasks = resolve_tasks(args.tasks)
@@ -591,27 +615,7 @@ def main(args: Args) -> None:
         counts = torch.bincount(sampler.targets.flatten(), minlength=skill_model.M)
         print(f"skill labels at decision points: {counts.tolist()}")
 
-    start = 0
-    if args.resume:
-        ck = load_checkpoint(last, "policy")
-        if ck["model_args"] != model.cfg or ck["tasks"] != tasks or ck["policy"] != args.policy:
-            raise CheckpointError(f"{last}: field 'model_args': differs from this run's args (policy, sizes or tasks)")
-        if ck["skill_set_id"] != (skill_ck["skill_set_id"] if skill_ck else None):
-            raise CheckpointError(
-                f"{last}: field 'skill_set_id': expected {skill_ck['skill_set_id'] if skill_ck else None} "
-                f"(the skills of {args.skill_checkpoint}), found {ck['skill_set_id']}"
-            )
-        if int(ck["step"]) > args.iters:
-            raise CheckpointError(
-                f"{last}: field 'step': {ck['step']} is past --iters {args.iters}; resume with --iters >= {ck['step']}"
-            )
-        model.load_state_dict(ck["model"])
-        opt.load_state_dict(ck["optimizer"])
-        sched.load_state_dict(ck["scheduler"])
-        restore_generator(gen, ck["generator"], last)
-        torch.set_rng_state(ck["torch_rng"])  # dropout's stream
-        start = int(ck["step"])
-        print(f"resumed from {last} at iteration {start}")
+    start = resume(last, model, opt, sched, gen, args, tasks, skill_ck) if args.resume else 0
 
     writer = make_writer(args, f"{args.exp_name}__{args.seed}__{int(time.time())}")
     ckpt = lambda step: policy_checkpoint(
