@@ -155,6 +155,49 @@ def check_inputs(args: Args, tasks: list[str], sck: dict, pck: dict, data: dict)
         )
 
 
+def curve_point(step: int, res: dict) -> dict:
+    """One entry of curve.json: the evaluation after `step` fine-tuning iterations."""
+    keys = ("mean_success_rate", "mean_return", "tasks")
+    return {"iteration": step, **{k: res[k] for k in keys}}
+
+
+def pretrained_args(args: Args, sck: dict, pck: dict):
+    """The pre-trained runs' own args (sizes, loss settings, the policy's batch) with this run's lr, seed, data."""
+    this_run = dict(lr=args.lr, seed=args.seed, tasks=args.tasks, data_dir=args.data_dir, data_quality="near-optimal")
+    sargs = dataclasses.replace(es.Args(**sck["args"]), **this_run)
+    pargs = dataclasses.replace(
+        tp.Args(**pck["args"]),
+        **this_run,
+        warmup_steps=args.warmup_steps,
+        batch_per_task=args.batch_per_task or pck["args"]["batch_per_task"],
+    )
+    return sargs, pargs
+
+
+def from_scratch(args: Args, sck: dict, pck: dict, sargs, data: dict, tasks: list[str], device, gen, amp, writer):
+    """--from-scratch: fresh models of the pre-trained sizes, normalised on the held-out data, and skills extracted
+    there for --scratch-extract-iters (default 30 % of --iters). -> (skill model, policy, obs mean, obs std)."""
+    torch.manual_seed(args.seed)
+    skill_model = es.SkillModel(**sck["model_args"]).to(device)
+    mean, std, act_std = es.pooled_stats(data)
+    skill_model.set_normalization(mean, std, act_std)
+    policy = tp.SeqPolicy(**pck["model_args"]).to(device)
+    n_ex = args.scratch_extract_iters if args.scratch_extract_iters is not None else int(0.3 * args.iters)
+    xargs = dataclasses.replace(
+        sargs,
+        extract_iters=n_ex,
+        kmeans_init_step=min(sargs.kmeans_init_step, n_ex // 3),
+        reseed_every=min(sargs.reseed_every, max(1, n_ex // 5)),
+        warmup_steps=args.warmup_steps,
+        save_every=10**9,
+    )
+    ep_data = es.EpisodeData(data, tasks, mean, std, device)
+    opt, sched = es.make_optimizer(skill_model, xargs)  # xargs: this run's lr and warm-up
+    es.run_extraction(skill_model, ep_data, xargs, opt, sched, gen, amp, writer)
+    print(f"from scratch: extracted skills on the held-out tasks for {n_ex} iterations")
+    return skill_model, policy, mean, std
+
+
 def main(args: Args) -> None:
     check_args(args)
     tasks = resolve_tasks(args.tasks)
@@ -170,38 +213,13 @@ def main(args: Args) -> None:
         f"fine-tuning data: {sizes} (the last {args.expert_fraction:.0%} of each task's episodes in collection order)"
     )
 
-    # the pre-trained models' own args: sizes, loss settings, and the policy's batch
-    this_run = dict(lr=args.lr, seed=args.seed, tasks=args.tasks, data_dir=args.data_dir, data_quality="near-optimal")
-    sargs = dataclasses.replace(es.Args(**sck["args"]), **this_run)
-    pargs = dataclasses.replace(
-        tp.Args(**pck["args"]),
-        **this_run,
-        warmup_steps=args.warmup_steps,
-        batch_per_task=args.batch_per_task or pck["args"]["batch_per_task"],
-    )
+    sargs, pargs = pretrained_args(args, sck, pck)
     mean, std = skill_model.obs_mean.cpu(), skill_model.obs_std.cpu()
     writer = make_writer(args, f"{args.exp_name}__{args.seed}__{int(time.time())}")
     skill_set_id = sck["skill_set_id"]
-    if args.from_scratch:  # same sizes, fresh weights, normalisation from the held-out data
-        torch.manual_seed(args.seed)
-        skill_model = es.SkillModel(**sck["model_args"]).to(device)
-        mean, std, act_std = es.pooled_stats(data)
-        skill_model.set_normalization(mean, std, act_std)
-        policy = tp.SeqPolicy(**pck["model_args"]).to(device)
-        n_ex = args.scratch_extract_iters if args.scratch_extract_iters is not None else int(0.3 * args.iters)
-        xargs = dataclasses.replace(
-            sargs,
-            extract_iters=n_ex,
-            kmeans_init_step=min(sargs.kmeans_init_step, n_ex // 3),
-            reseed_every=min(sargs.reseed_every, max(1, n_ex // 5)),
-            warmup_steps=args.warmup_steps,
-            save_every=10**9,
-        )
-        ep_data = es.EpisodeData(data, tasks, mean, std, device)
-        opt, sched = es.make_optimizer(skill_model, xargs)  # xargs: this run's lr and warm-up
-        es.run_extraction(skill_model, ep_data, xargs, opt, sched, gen, amp, writer)
+    if args.from_scratch:  # the control: the same sizes, fresh weights, skills extracted on the held-out data
+        skill_model, policy, mean, std = from_scratch(args, sck, pck, sargs, data, tasks, device, gen, amp, writer)
         skill_set_id = uuid.uuid4().hex  # a new skill set
-        print(f"from scratch: extracted skills on the held-out tasks for {n_ex} iterations")
 
     # frozen encoder + codebook: label every window for enhancement, every decision point for the policy
     ep_data = es.EpisodeData(data, tasks, mean, std, device)
@@ -267,12 +285,7 @@ def main(args: Args) -> None:
         writer.add_scalar("eval/mean_success_rate", res["mean_success_rate"], step)
         writer.add_scalar("eval/mean_return", res["mean_return"], step)
         print(f"iteration {step}: success {res['mean_success_rate']:.3f} return {res['mean_return']:.1f}")
-        return {
-            "iteration": step,
-            "mean_success_rate": res["mean_success_rate"],
-            "mean_return": res["mean_return"],
-            "tasks": res["tasks"],
-        }
+        return curve_point(step, res)
 
     # side by side (Sec. 3.4): one decoder step with per-skill resampling + one policy step per iteration
     curve, t0 = [evaluate_now(0)], time.time()
@@ -307,14 +320,7 @@ def main(args: Args) -> None:
         },
         args.output_dir,
     )
-    curve.append(
-        {
-            "iteration": args.iters,
-            "mean_success_rate": res["mean_success_rate"],
-            "mean_return": res["mean_return"],
-            "tasks": res["tasks"],
-        }
-    )
+    curve.append(curve_point(args.iters, res))
     write_json(
         {"from_scratch": args.from_scratch, "curve": curve, "args": asdict(args)},
         os.path.join(args.output_dir, "curve.json"),
