@@ -959,7 +959,7 @@ def plot_datasets(data: dict[str, dict], path: str) -> None:
         ax.axis("off")
     fig.supxlabel("episode (collection order); dashed: end of Sub-Optimal", fontsize=8)
     fig.supylabel("return (blue); success, running mean of 10 (orange)", fontsize=8)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0.015, 0.0, 1.0, 1.0))  # room for the shared y label
     atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=110))
     plt.close(fig)
 
