@@ -291,7 +291,11 @@ def make_task_env(task: str, benchmark_seed: int, render_size: int | None = None
 def render_frame(env) -> np.ndarray:
     """An RGB frame [size, size, 3] uint8 of an env made with `render_size`; rendering only reads the simulator
     state, so an episode's numbers are the same with and without it (tested). MetaWorld's named cameras render
-    upside down: flipped here."""
+    upside down: flipped here. Several envs render in turn, each with its own OpenGL context, so the env's own
+    context is made current first (gymnasium does this only for an env with several viewers)."""
+    viewer = env.mujoco_renderer._viewers.get("rgb_array")
+    if viewer is not None:
+        viewer.make_context_current()
     return np.ascontiguousarray(np.flipud(env.render()))
 
 

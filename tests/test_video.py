@@ -9,8 +9,9 @@ import ctypes.util
 import json
 import os
 import subprocess
+import sys
 
-from helpers import TIMEOUT, assert_one_error_line, describe, stage_cmd
+from helpers import REPO, TIMEOUT, assert_one_error_line, describe, stage_cmd
 from PIL import Image
 
 GL = "osmesa" if ctypes.util.find_library("OSMesa") else "egl"
@@ -111,3 +112,28 @@ def test_skill_atlas_shows_every_skill_in_use(skills_a, dataset, tmp_path):
     with Image.open(out) as sheet:
         assert sheet.size[1] == len(rows) * (32 + 14)  # a row per skill: a 14-pixel caption band + frames
         assert sheet.size[0] == 90 + 1 * (3 * 32 + 4)
+
+
+RENDER_IN_TURN = """
+import collect_sac as cs
+envs = []
+for task in ("reach-v3", "window-open-v3"):
+    env, goals = cs.make_task_env(task, 0, render_size=48)
+    env.set_task(goals[0])
+    env.reset()
+    envs.append(env)
+a1 = cs.render_frame(envs[0])
+b = cs.render_frame(envs[1])
+a2 = cs.render_frame(envs[0])
+print("same", bool((a1 == a2).all()), "different", bool((a1 != b).any()))
+"""
+
+
+def test_envs_rendering_in_turn_each_show_their_own_scene(tmp_path):
+    """Two envs with their own GL contexts, rendered A, B, A: A's two frames agree (each env's context is made
+    current before it renders; otherwise A's second frame is drawn in B's context). In a subprocess: MuJoCo
+    picks its GL backend (MUJOCO_GL) when it is first imported."""
+    env = {**os.environ, "MUJOCO_GL": GL, "PYTHONPATH": str(REPO)}
+    proc = subprocess.run([sys.executable, "-c", RENDER_IN_TURN], cwd=tmp_path, env=env, capture_output=True,
+                          text=True, timeout=TIMEOUT)  # fmt: skip
+    assert "same True different True" in proc.stdout, describe(proc)
