@@ -201,7 +201,7 @@ def test_finetune_keeps_the_skill_set_and_trains_on_the_expert_end(finetuned, pr
     assert torch.equal(pft["obs_mean"], pre["obs_mean"]) and torch.equal(ft["obs_mean"], pre["obs_mean"])
 
 
-def test_finetune_writes_results_and_curve(finetuned):
+def test_finetune_writes_results_and_curve(finetuned, pretrained, heldout, tmp_path):
     res = json.loads((finetuned.out / "results.json").read_text())
     assert set(res["tasks"]) == {HELDOUT}
     v = res["tasks"][HELDOUT]
@@ -219,9 +219,17 @@ def test_finetune_writes_results_and_curve(finetuned):
     assert [c["iteration"] for c in curve["curve"]] == [0, 10, 20]
     for c in curve["curve"]:
         assert 0 <= c["mean_success_rate"] <= 1 and math.isfinite(c["mean_return"]) and set(c["tasks"]) == {HELDOUT}
-    assert curve["curve"][-1]["mean_return"] == pytest.approx(res["mean_return"])
     for it in (0, 10):
         assert f"iteration {it}: success" in finetuned.proc.stdout
+    # a curve point is the evaluation of the model of that iteration: a longer run (30 iterations, the same seed,
+    # so the same first 20 steps) has at iteration 20 exactly the result with which this 20-iteration run ended
+    longer = finetune(tmp_path, pretrained.skill, pretrained.policy, heldout, with_flag(FT_TINY, "--iters", "30"))
+    long_curve = json.loads((longer.out / "curve.json").read_text())["curve"]
+    assert [c["iteration"] for c in long_curve] == [0, 10, 20, 30]
+    assert res["mean_return"] != curve["curve"][0]["mean_return"]  # the comparison below can tell models apart
+    assert long_curve[2]["tasks"][HELDOUT]["returns"] == pytest.approx(v["returns"], rel=1e-4)
+    assert long_curve[2]["tasks"][HELDOUT]["success"] == v["success"]
+    assert long_curve[1]["mean_return"] == pytest.approx(curve["curve"][1]["mean_return"], rel=1e-4)
     no_tmp_files(finetuned.out)
 
 
@@ -264,6 +272,22 @@ def test_from_scratch_trains_a_new_skill_set(scratch, pretrained, heldout):
     assert psc["skill_set_id"] == sc["skill_set_id"]
     assert any(not torch.equal(v, sc["model"][k]) for k, v in pre["model"].items() if k.startswith("goal_encoder."))
     assert not torch.equal(pre["model"]["vq.codebook"], sc["model"]["vq.codebook"])
+    # the skills were extracted, not left at their initialisation: the goal encoder and the codebook (frozen in
+    # the side-by-side phase) moved away from the fresh init of the same seed, and the codebook was fitted to
+    # the held-out data (k-means): its codes lie among the held-out goal embeddings
+    torch.manual_seed(1)  # --seed 1: the init of --from-scratch
+    fresh = es.SkillModel(**sc["model_args"]).state_dict()
+    for k in fresh:
+        if k.startswith(("goal_encoder.", "vq.")):
+            assert not torch.allclose(fresh[k], sc["model"][k]), f"{k} is still at its fresh initialisation"
+    model, _ = es.load_skill_model(str(scratch.out / "skills.pt"))
+    d = expert_end(heldout)
+    obs_n = model.normalize(torch.as_tensor(d["observations"]))
+    with torch.no_grad():
+        z = model.goal_encoder(obs_n[:, H_DEFAULT:] - obs_n[:, :-H_DEFAULT]).flatten(0, 1)
+        near = torch.cdist(model.vq.codebook, z).min(1).values.median()
+        fresh_near = torch.cdist(fresh["vq.codebook"], z).min(1).values.median()
+    assert near < 0.5 * fresh_near, (near, fresh_near)
     # normalisation from the held-out (expert-end) data, not the pre-training data
     mean, std, _ = es.pooled_stats({HELDOUT: expert_end(heldout)})
     assert torch.allclose(sc["obs_mean"], mean, atol=1e-4) and torch.allclose(sc["obs_std"], std, rtol=1e-4)

@@ -475,22 +475,93 @@ def test_enhancement_keeps_encoder_and_codebook_and_one_skill_set(skills_a):
     assert any(not torch.equal(v, fin["model"][k]) for k, v in ext["model"].items() if k.startswith("decoder."))
 
 
-def test_load_skill_model_rebuilds_the_trained_model(skills_a, dataset):
+def test_load_skill_model_labels_the_data_as_the_training_run_did(skills_a, dataset):
+    """The loaded skills.pt labels every window of the data exactly as the trained model did inside its own run
+    (skill_stats.json's windows per code, counted in the training process before saving). A loader that lost the
+    normalisation, the goal encoder or the codebook labels differently: the controls below show each of them."""
     model, ck = es.load_skill_model(str(skills_a.out / "skills.pt"))
     assert not model.training
-    for k, v in ck["model"].items():
-        assert torch.equal(model.state_dict()[k], v), k
-    manual = es.SkillModel(**ck["model_args"])
-    manual.load_state_dict(ck["model"])
-    manual.eval()
-    d = gu.load_datasets(str(dataset), TASKS)
-    obs = model.normalize(torch.as_tensor(d["push-v3"]["observations"][:2, 100:111]))
-    act = torch.as_tensor(d["push-v3"]["actions"][:2, 100:110])
-    with torch.no_grad():
-        a, i, _, _ = model(obs, act, 0.25)
-        b, j, _, _ = manual(obs, act, 0.25)
-    assert torch.equal(i, j) and torch.allclose(a, b, atol=1e-6)
-    assert torch.equal(model.obs_mean, ck["obs_mean"]) and torch.equal(model.obs_std, ck["obs_std"])
+    stats = json.loads((skills_a.out / "skill_stats.json").read_text())
+    d = gu.load_datasets(str(dataset), ck["tasks"], ck["data_quality"])
+    obs = torch.cat([torch.as_tensor(d[t]["observations"]) for t in ck["tasks"]])
+    act = torch.cat([torch.as_tensor(d[t]["actions"]) for t in ck["tasks"]])
+    starts = torch.arange(0, gu.EPISODE_LEN - model.H + 1)
+
+    def windows_per_code(m) -> dict:
+        labels, _ = es.label_skills(m, obs, act, starts)  # raw observations: normalised by the model's stats
+        counts = torch.bincount(labels.flatten(), minlength=m.M)
+        return {str(k): int(n) for k, n in enumerate(counts.tolist()) if n}
+
+    assert len(stats["windows_per_code"]) > 1
+    assert windows_per_code(model) == stats["windows_per_code"]
+    broken = {  # what a loader could get wrong, one at a time
+        "no normalisation": lambda m: (m.obs_mean.zero_(), m.obs_std.fill_(1.0)),
+        "fresh goal encoder": lambda m: [p.normal_(0, 0.3) for p in m.goal_encoder.parameters()],
+        "fresh codebook": lambda m: m.vq.codebook.normal_(),
+    }
+    for name, damage in broken.items():
+        other, _ = es.load_skill_model(str(skills_a.out / "skills.pt"))
+        torch.manual_seed(0)
+        with torch.no_grad():
+            damage(other)
+        assert windows_per_code(other) != stats["windows_per_code"], f"the check cannot see a loader with {name}"
+
+
+def test_window_sampler_and_labels_agree_with_the_training_step():
+    """EpisodeData on hand-built episodes (values encode episode, step and dimension): windows hold the
+    right rows, sample_per_task draws equally from every task inside the valid starts; the code the training
+    forward picks for a window (fp32 and under bf16 autocast) is label_skills' label for it; the class index
+    built from the labels hands out only windows of the sampled class."""
+    L, H = gu.EPISODE_LEN, 6
+    counts = {"reach-v3": 2, "push-v3": 3}  # unequal episode counts
+    rng = np.random.default_rng(0)
+    data, e0 = {}, 0
+    for t, n in counts.items():
+        ep = np.arange(e0, e0 + n)[:, None, None]
+        steps = np.arange(L + 1)[None, :, None]
+        obs = 1000.0 * ep + steps + np.arange(OBS_DIM)[None, None] / 100  # obs[e, t, s] = 1000 e + t + s / 100
+        noise = rng.normal(size=obs.shape) * 1e-3
+        data[t] = {
+            "observations": (obs + noise).astype(np.float32),
+            "actions": (ep + steps[:, :-1] / 1000 + np.arange(ACT_DIM)[None, None] / 10).astype(np.float32),
+        }
+        e0 += n
+    tasks = list(counts)
+    ed = es.EpisodeData(data, tasks, torch.zeros(OBS_DIM), torch.ones(OBS_DIM), "cpu")
+    gen = torch.Generator().manual_seed(3)
+    ep, t = ed.sample_per_task(400, H, gen)
+    assert ep.shape == t.shape == (800,)
+    assert ep[:400].max() < 2 <= ep[400:].min() and ep[400:].max() == 4  # task 0: episodes 0-1, task 1: 2-4
+    assert t.min() >= 0 and t.max() == L - H  # the last window ends at the final observation
+    o, a = ed.windows(ep, t, H)
+    assert o.shape == (800, H + 1, OBS_DIM) and a.shape == (800, H, ACT_DIM)
+    j = torch.arange(H + 1)
+    want_o = 1000.0 * ep[:, None] + t[:, None] + j  # dimension 0
+    assert torch.allclose(o[..., 0].double(), want_o.double(), atol=0.05)
+    want_a = ep[:, None] + (t[:, None] + j[:-1]) / 1000
+    assert torch.allclose(a[..., 0].double(), want_a.double(), atol=1e-4)
+
+    # labels vs the training step's codes on random-valued episodes of the same layout
+    for t_name in tasks:
+        data[t_name]["observations"] = rng.normal(size=data[t_name]["observations"].shape).astype(np.float32)
+    ed = es.EpisodeData(data, tasks, torch.zeros(OBS_DIM), torch.ones(OBS_DIM), "cpu")
+    model = tiny_model(horizon=H, dropout=0.0)
+    with torch.no_grad():  # codes at goal embeddings of the data (as k-means puts them): many codes in use
+        model.vq.codebook.copy_(model.skill_input(*ed.windows(*ed.sample_per_task(4, H, gen), H)))
+    starts = torch.arange(0, L - H + 1)
+    labels, _ = es.label_skills(model, ed.obs, ed.act, starts, normalized=True)  # [E, W]
+    ep, t = ed.sample_per_task(256, H, gen)
+    model.train()
+    for amp in (contextlib.nullcontext(), torch.autocast("cpu", dtype=torch.bfloat16)):
+        with torch.no_grad(), amp:
+            idx = model(*ed.windows(ep, t, H), 0.25)[1]
+        assert torch.equal(idx, labels[ep, t]), f"{(idx != labels[ep, t]).sum()} of {len(idx)} windows differ"
+    assert len(labels[ep, t].unique()) >= 6
+    sorted_ep, sorted_t, classes, class_counts, offsets = es.build_skill_index(labels, starts)
+    pos = es.sample_uniform_per_class(class_counts, offsets, 2000, gen)
+    cls = classes[torch.searchsorted(offsets, pos, right=True) - 1]  # the class whose block holds pos
+    assert torch.equal(labels[sorted_ep[pos], sorted_t[pos]], cls)
+    assert set(cls.tolist()) == set(classes.tolist())
 
 
 def test_label_skills_indices_and_embeddings(skills_a, dataset):
