@@ -732,7 +732,8 @@ class SACCheckpoint:
             os.rmdir(self.dir)
 
 
-def collect_sac(task: str, args: Args, position: int = 0) -> tuple[dict, dict]:
+def sac_setup(task: str, args: Args):
+    """Seeds, float precision and device of one task's SAC run. -> (seed, device)."""
     import torch
 
     seed = task_seed(args.seed, task)
@@ -745,8 +746,59 @@ def collect_sac(task: str, args: Args, position: int = 0) -> tuple[dict, dict]:
     torch.set_float32_matmul_precision(args.matmul_precision)
     device = pick_device(args.cuda, f"[{task}] ")
     print(f"[{task}] SAC device: {device.type}")
-    rng = np.random.default_rng(seed)  # the warm-up's uniform actions
+    return seed, device
 
+
+def rng_states(rng: np.random.Generator, samplers: dict) -> dict:
+    """The warm-up's action stream and the envs' position streams, as the agent checkpoint stores them."""
+    out = {"numpy_rng": json.dumps(rng.bit_generator.state)}
+    for key, smp in samplers.items():
+        out[f"{key}_rng"], out[f"{key}_episode"] = json.dumps(smp.env.np_random.bit_generator.state), smp.episode
+    return out
+
+
+def resume_sac(task: str, args: Args, ckpt: SACCheckpoint, agent: SAC, d: dict, rng, samplers: dict) -> int:
+    """--resume: agent, data so far and every random stream from the last checkpoint. -> the step to go on at."""
+    if not args.resume:
+        return 0
+    if not os.path.exists(ckpt.agent_path):  # a job array's first start passes --resume too
+        print(f"[{task}] --resume: no checkpoint at {ckpt.agent_path}; starting fresh")
+        return 0
+    start, states = ckpt.restore(agent, d, args)
+    rng.bit_generator.state = json.loads(states["numpy_rng"])
+    for key, smp in samplers.items():
+        smp.env.np_random.bit_generator.state = json.loads(states[f"{key}_rng"])
+        smp.episode = int(states[f"{key}_episode"])
+    print(f"[{task}] resumed at step {start}")
+    return start
+
+
+def evaluate_policy(agent: SAC, sampler: GoalSampler, episodes: int) -> tuple[float, float]:
+    """The deterministic policy (tanh of the mean) on `episodes` fresh positions: (success rate, mean return)."""
+    succ, rets = [], []
+    for _ in range(episodes):
+        o, _ = sampler.reset()
+        s, ret = False, 0.0
+        for _ in range(EPISODE_LEN):
+            o, r, _, _, info = sampler.env.step(agent.act_deterministic(o))
+            s, ret = s or info["success"] > 0, ret + r
+        succ.append(s)
+        rets.append(ret)
+    return float(np.mean(succ)), float(np.mean(rets))
+
+
+def log_update(writer, losses: dict, agent: SAC, step: int) -> None:
+    """CleanRL's SAC scalars (every 100 steps)."""
+    writer.add_scalar("losses/qf_loss", losses["qf_loss"].item() / 2.0, step)
+    writer.add_scalar("losses/qf1_values", losses["qf_values"].mean().item(), step)
+    writer.add_scalar("losses/actor_loss", losses["actor_loss"].item(), step)
+    writer.add_scalar("losses/alpha", agent.alpha.item(), step)
+
+
+def collect_sac(task: str, args: Args, position: int = 0) -> tuple[dict, dict]:
+    """One SAC run on one task (CleanRL's sac_continuous_action loop); every transition is stored. -> (data, meta)."""
+    seed, device = sac_setup(task, args)
+    rng = np.random.default_rng(seed)  # the warm-up's uniform actions
     n_ep = -(-args.total_timesteps // EPISODE_LEN)  # whole episodes
     total = n_ep * EPISODE_LEN
     env, goals = make_task_env(task, args.benchmark_seed)
@@ -758,46 +810,14 @@ def collect_sac(task: str, args: Args, position: int = 0) -> tuple[dict, dict]:
     d = empty_episodes(n_ep, len(env._last_rand_vec))
     agent = SAC(args, device)
     ckpt = SACCheckpoint(args.data_dir, task)
-
-    def rng_states() -> dict:
-        out = {"numpy_rng": json.dumps(rng.bit_generator.state)}
-        for key, smp in samplers.items():  # the envs' position streams
-            out[f"{key}_rng"], out[f"{key}_episode"] = json.dumps(smp.env.np_random.bit_generator.state), smp.episode
-        return out
-
-    start = 0
-    if args.resume and not os.path.exists(ckpt.agent_path):  # a job array's first start passes --resume too
-        print(f"[{task}] --resume: no checkpoint at {ckpt.agent_path}; starting fresh")
-    elif args.resume:
-        start, states = ckpt.restore(agent, d, args)
-        rng.bit_generator.state = json.loads(states["numpy_rng"])
-        for key, smp in samplers.items():
-            smp.env.np_random.bit_generator.state = json.loads(states[f"{key}_rng"])
-            smp.episode = int(states[f"{key}_episode"])
-        print(f"[{task}] resumed at step {start}")
+    start = resume_sac(task, args, ckpt, agent, d, rng, samplers)
     saved_episodes = start // EPISODE_LEN
-
     replay = Replay(d, device)
-
-    def evaluate_policy() -> tuple[float, float]:
-        smp, succ, rets = samplers["eval_env"], [], []
-        for _ in range(args.eval_episodes):
-            o, _ = smp.reset()
-            s, ret = False, 0.0
-            for _ in range(EPISODE_LEN):
-                o, r, _, _, info = eval_env.step(agent.act_deterministic(o))
-                s, ret = s or info["success"] > 0, ret + r
-            succ.append(s)
-            rets.append(ret)
-        return float(np.mean(succ)), float(np.mean(rets))
-
     writer = make_writer(args, f"{task}__{args.exp_name}__{args.seed}")
-    t0 = time.time()
+    t0 = t_learn = time.time()  # t_learn: when the gradient updates start (for the steps/s with updates)
     bar = progress(total=total, initial=start, desc=task, position=position, leave=False, mininterval=1.0)
-    t_learn = t0  # when the gradient updates start (for the steps/s with updates)
     for global_step in range(start, total):
         ep, t = divmod(global_step, EPISODE_LEN)
-        row = ep * (EPISODE_LEN + 1) + t
         if global_step == args.learning_starts:
             t_learn = time.time()
         if t == 0:
@@ -806,7 +826,7 @@ def collect_sac(task: str, args: Args, position: int = 0) -> tuple[dict, dict]:
         if global_step < args.learning_starts:
             action = rng.uniform(-1.0, 1.0, ACT_DIM).astype(np.float32)  # stored == executed
         else:
-            action = agent.act(replay.observation(row))
+            action = agent.act(replay.observation(ep * (EPISODE_LEN + 1) + t))
         obs, rew, term, trunc, info = env.step(action)
         d["observations"][ep, t + 1] = obs
         d["actions"][ep, t], d["rewards"][ep, t] = action, rew
@@ -815,10 +835,7 @@ def collect_sac(task: str, args: Args, position: int = 0) -> tuple[dict, dict]:
         if global_step >= args.learning_starts:
             losses = agent.update(*replay.sample(global_step + 1, args.batch_size), global_step)
             if global_step % 100 == 0:
-                writer.add_scalar("losses/qf_loss", losses["qf_loss"].item() / 2.0, global_step)
-                writer.add_scalar("losses/qf1_values", losses["qf_values"].mean().item(), global_step)
-                writer.add_scalar("losses/actor_loss", losses["actor_loss"].item(), global_step)
-                writer.add_scalar("losses/alpha", agent.alpha.item(), global_step)
+                log_update(writer, losses, agent, global_step)
 
         step = global_step + 1
         if t == EPISODE_LEN - 1:
@@ -828,23 +845,20 @@ def collect_sac(task: str, args: Args, position: int = 0) -> tuple[dict, dict]:
             writer.add_scalar("charts/SPS", sps, step)
             bar.set_postfix(sps=f"{sps:.0f}", ret=f"{d['rewards'][ep].sum():.0f}")
         if step % args.eval_every == 0 or step == total:
-            sr, ret = evaluate_policy()
+            sr, ret = evaluate_policy(agent, samplers["eval_env"], args.eval_episodes)
             writer.add_scalar("charts/eval_success_rate", sr, step)
             writer.add_scalar("charts/eval_return", ret, step)
-            print(
-                f"[{task}] step {step}: eval success {sr:.2f} return {ret:.0f} "
-                f"({(step - start) / (time.time() - t0):.1f} steps/s)",
-                flush=True,
-            )
+            sps = (step - start) / (time.time() - t0)
+            print(f"[{task}] step {step}: eval success {sr:.2f} return {ret:.0f} ({sps:.1f} steps/s)", flush=True)
         if step % EPISODE_LEN == 0 and step % args.checkpoint_every == 0 and step < total:
-            saved_episodes = ckpt.save(agent, d, step, saved_episodes, rng_states(), args)
+            saved_episodes = ckpt.save(agent, d, step, saved_episodes, rng_states(rng, samplers), args)
         if step % 100 == 0:
             bar.update(100)
         if args.stop_after is not None and step - start >= args.stop_after:
             bar.close()
             raise Interrupted(
                 f"{task}: stopped after {step - start} steps (--stop-after); "
-                f"--resume continues from the last checkpoint"
+                "--resume continues from the last checkpoint"
             )
     bar.close()
     now = time.time()

@@ -843,6 +843,55 @@ def resume(path: str, model, model_args: dict, tasks: list, fingerprint: dict, o
     return int(ck["step"]), ck.get("stats", {}), ck
 
 
+@dataclass
+class SkillRun:
+    """What every checkpoint of one extract_skills.py run records besides the weights and optimiser state."""
+
+    args: Args
+    tasks: list
+    model_args: dict
+    mean: torch.Tensor
+    std: torch.Tensor
+    benchmark_seed: int
+    fingerprint: dict
+    skill_set_id: str  # names this goal encoder + codebook; kept across --resume, checked by train_policy.py
+    gen: torch.Generator
+    stats: dict
+
+    def checkpoint(self, model: SkillModel, step: int, stage: str, optimizer, scheduler=None) -> dict:
+        return {
+            "format_version": CKPT_VERSION,
+            "kind": "skill_model",
+            "stage": stage,
+            "model_args": self.model_args,
+            "model": model.state_dict(),
+            "obs_mean": self.mean,
+            "obs_std": self.std,
+            "tasks": self.tasks,
+            "benchmark_seed": self.benchmark_seed,
+            "data_quality": self.args.data_quality,
+            "args": asdict(self.args),
+            "skill_set_id": self.skill_set_id,
+            "step": step,
+            "optimizer": optimizer.state_dict(),
+            "data_fingerprint": self.fingerprint,
+            "scheduler": scheduler.state_dict() if scheduler else None,
+            "generator": self.gen.get_state(),
+            "torch_rng": torch.get_rng_state(),
+            "stats": self.stats,
+        }
+
+
+def extraction_stats(model: SkillModel, data: EpisodeData, index: tuple, eval_sets: dict, amp) -> dict:
+    """skill_stats.json after extraction: the codes in use, windows per code, per-skill decoder MSE."""
+    classes, counts = index[2], index[3]
+    return {
+        "codes_in_use": len(classes),
+        "windows_per_code": dict(zip(map(str, classes.tolist()), counts.tolist())),
+        "mse_per_skill_after_extraction": {str(k): v for k, v in per_skill_mse(model, data, eval_sets, amp).items()},
+    }
+
+
 def main(args: Args) -> None:
     check_args(args)
     tasks = resolve_tasks(args.tasks)
@@ -852,107 +901,51 @@ def main(args: Args) -> None:
     ensure_writable(args.output_dir, "runs")
     device, amp, gen = setup(args)
     data_np = load_datasets(args.data_dir, tasks, args.data_quality)
-    benchmark_seed = data_np[tasks[0]]["metadata"]["benchmark_seed"]
     fingerprint = data_fingerprint(data_np, args.data_quality)
     mean, std, act_std = pooled_stats(data_np)
     data = EpisodeData(data_np, tasks, mean, std, device)
     model_args = model_args_from(args, data.obs.shape[-1])
     model = SkillModel(**model_args).to(device)
     model.set_normalization(mean, std, act_std)
-    total_iters = args.extract_iters + args.enhance_iters
-
     opt, sched = make_optimizer(model, args)
     start, stats, ck = 0, {}, None
     if args.resume:
         start, stats, ck = resume(paths["_last"], model, model_args, tasks, fingerprint, opt, sched, gen, args)
-
-    run_name = f"{args.exp_name}__{args.seed}__{int(time.time())}"
-    skill_set = ck["skill_set_id"] if start else uuid.uuid4().hex  # names this encoder + codebook; kept across --resume
-    writer = make_writer(args, run_name)
+    benchmark_seed = data_np[tasks[0]]["metadata"]["benchmark_seed"]
+    skill_set_id = ck["skill_set_id"] if start else uuid.uuid4().hex
+    run = SkillRun(args, tasks, model_args, mean, std, benchmark_seed, fingerprint, skill_set_id, gen, stats)
+    writer = make_writer(args, f"{args.exp_name}__{args.seed}__{int(time.time())}")
     n_params = sum(p.numel() for p in model.parameters())
     print(
-        f"skill model: {n_params / 1e6:.2f}M parameters, {len(tasks)} tasks, {data.obs.shape[0]} episodes, "
-        f"device {device}"
+        f"skill model: {n_params / 1e6:.2f}M parameters, {len(tasks)} tasks, {len(data.obs)} episodes, device {device}"
     )
 
-    def checkpoint(step: int, stage: str, optimizer, scheduler=None) -> dict:
-        return {
-            "format_version": CKPT_VERSION,
-            "kind": "skill_model",
-            "stage": stage,
-            "model_args": model_args,
-            "model": model.state_dict(),
-            "obs_mean": mean,
-            "obs_std": std,
-            "tasks": tasks,
-            "benchmark_seed": benchmark_seed,
-            "data_quality": args.data_quality,
-            "args": asdict(args),
-            "skill_set_id": skill_set,
-            "step": step,
-            "optimizer": optimizer.state_dict(),
-            "data_fingerprint": fingerprint,
-            "scheduler": scheduler.state_dict() if scheduler else None,
-            "generator": gen.get_state(),
-            "torch_rng": torch.get_rng_state(),
-            "stats": stats,
-        }
-
-    # -------- skill extraction: G, codebook and decoder trained together (Algorithm 1, top) --------
-    run_extraction(
-        model,
-        data,
-        args,
-        opt,
-        sched,
-        gen,
-        amp,
-        writer,
-        start,
-        save=lambda step: save_atomic(checkpoint(step, "extract", opt, sched), paths["_last"]),
-    )
-
-    # -------- label every window (stride 1) with its skill: frozen G and codebook --------
+    # skill extraction: G, codebook and decoder trained together (Algorithm 1, top)
+    save = lambda step: save_atomic(run.checkpoint(model, step, "extract", opt, sched), paths["_last"])
+    run_extraction(model, data, args, opt, sched, gen, amp, writer, start, save)
+    # label every window (stride 1) with its skill: frozen G and codebook
     index, eval_sets = label_all_windows(model, data, args, writer)
     if start <= args.extract_iters:
-        classes, counts = index[2], index[3]
-        stats = {
-            "codes_in_use": len(classes),
-            "windows_per_code": dict(zip(map(str, classes.tolist()), counts.tolist())),
-            "mse_per_skill_after_extraction": {
-                str(k): v for k, v in per_skill_mse(model, data, eval_sets, amp).items()
-            },
-        }
-        save_atomic(checkpoint(args.extract_iters, "extract", opt, sched), paths["_extract"])
+        run.stats = extraction_stats(model, data, index, eval_sets, amp)
+        save_atomic(run.checkpoint(model, args.extract_iters, "extract", opt, sched), paths["_extract"])
         print(f"wrote {paths['_extract']} (train_policy.py can start now)")
 
-    # -------- skill enhancement: decoder only, batches uniform over skill classes (Algorithm 1, bottom) --------
-    opt_e = run_enhancement(
-        model,
-        data,
-        index,
-        eval_sets,
-        args,
-        gen,
-        amp,
-        writer,
-        start,
-        opt_state=ck["optimizer"] if start and ck["stage"] == "enhance" else None,
-        save=lambda step, opt_e: save_atomic(checkpoint(step, "enhance", opt_e), paths["_last"]),
-    )
+    # skill enhancement: decoder only, batches uniform over skill classes (Algorithm 1, bottom)
+    opt_state = ck["optimizer"] if start and ck["stage"] == "enhance" else None
+    save = lambda step, opt_e: save_atomic(run.checkpoint(model, step, "enhance", opt_e), paths["_last"])
+    opt_e = run_enhancement(model, data, index, eval_sets, args, gen, amp, writer, start, opt_state, save)
 
-    stats["mse_per_skill_after_enhancement"] = {
-        str(k): v for k, v in per_skill_mse(model, data, eval_sets, amp).items()
-    }
-    final = (
-        checkpoint(total_iters, "enhance", opt_e)
-        if args.enhance_iters
-        else checkpoint(total_iters, "extract", opt, sched)
-    )
+    mse = per_skill_mse(model, data, eval_sets, amp)
+    run.stats["mse_per_skill_after_enhancement"] = {str(k): v for k, v in mse.items()}
+    total_iters = args.extract_iters + args.enhance_iters
+    if args.enhance_iters:
+        final = run.checkpoint(model, total_iters, "enhance", opt_e)
+    else:
+        final = run.checkpoint(model, total_iters, "extract", opt, sched)
     save_atomic(final, paths[""])
     save_atomic(final, paths["_last"])
-    write_json(stats, os.path.join(args.output_dir, "skill_stats.json"))
-    print_skill_table(stats)
+    write_json(run.stats, os.path.join(args.output_dir, "skill_stats.json"))
+    print_skill_table(run.stats)
     print(f"wrote {paths['']}")
     report_peak_memory(device)
     writer.close()

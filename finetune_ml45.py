@@ -198,6 +198,154 @@ def from_scratch(args: Args, sck: dict, pck: dict, sargs, data: dict, tasks: lis
     return skill_model, policy, mean, std
 
 
+@dataclass
+class FineTuneRun:
+    """The pair being fine-tuned and what its checkpoints and evaluations record."""
+
+    args: Args
+    tasks: list
+    skill_model: es.SkillModel
+    policy: tp.SeqPolicy
+    sck: dict  # the pre-trained skill checkpoint: its fields are kept in the fine-tuned one
+    sargs: es.Args
+    pargs: tp.Args
+    mean: torch.Tensor
+    std: torch.Tensor
+    skill_set_id: str
+    benchmark_seed: int
+    device: torch.device
+    writer: object
+    prompts: dict = None
+    opt_d: torch.optim.Optimizer = None  # the decoder's
+    opt_p: torch.optim.Optimizer = None  # the policy's, with its warm-up schedule sched_p
+    sched_p: object = None
+
+    def policy_checkpoint(self, step: int) -> dict:
+        return tp.policy_checkpoint(
+            self.policy,
+            self.opt_p,
+            self.sched_p,
+            self.pargs,
+            self.tasks,
+            self.prompts,
+            self.prompts["target_return"],
+            self.mean,
+            self.std,
+            self.skill_model.H,
+            {"skill_set_id": self.skill_set_id},
+            self.benchmark_seed,
+            step,
+            {"finetune_args": asdict(self.args), "pretrained_policy": self.args.policy_checkpoint},
+        )
+
+    def skill_checkpoint(self, step: int) -> dict:
+        return {
+            **self.sck,
+            "model_args": self.skill_model.cfg,
+            "model": self.skill_model.state_dict(),
+            "obs_mean": self.mean,
+            "obs_std": self.std,
+            "tasks": self.tasks,
+            "benchmark_seed": self.benchmark_seed,
+            "stage": "enhance",
+            "skill_set_id": self.skill_set_id,
+            "args": asdict(self.sargs),
+            "data_quality": "near-optimal",
+            "step": step,
+            "optimizer": self.opt_d.state_dict(),
+            "finetune_args": asdict(self.args),
+            "pretrained_skills": self.args.skill_checkpoint,
+        }
+
+    def agent(self, step: int) -> SeqAgent:
+        """The deployed pair of this iteration (evaluation mode; the caller switches back to training)."""
+        ck = self.policy_checkpoint(step)
+        return SeqAgent(self.policy.eval(), ck, self.skill_model.eval(), None, self.device, self.args.seed)
+
+    def evaluate(self, step: int) -> dict:
+        """One point of the curve: evaluate.py's protocol on the held-out tasks, logged and printed."""
+        a = self.args
+        raw = run_episodes(
+            self.agent(step),
+            self.tasks,
+            a.episodes_per_task,
+            self.benchmark_seed,
+            a.envs_per_task,
+            a.seed,
+            goals=a.goals,
+        )
+        res = summarize(raw["tasks"])
+        self.policy.train(), self.skill_model.train()
+        self.writer.add_scalar("eval/mean_success_rate", res["mean_success_rate"], step)
+        self.writer.add_scalar("eval/mean_return", res["mean_return"], step)
+        print(f"iteration {step}: success {res['mean_success_rate']:.3f} return {res['mean_return']:.1f}")
+        return curve_point(step, res)
+
+
+def prepare_training(run: FineTuneRun, data: dict, pck: dict):
+    """Frozen encoder + codebook: label every window for enhancement and every decision point for the policy,
+    build the held-out prompts, and the two optimisers. -> (episode data, skill index, decoder params, sampler)."""
+    model, pargs, device = run.skill_model, run.pargs, run.device
+    ep_data = es.EpisodeData(data, run.tasks, run.mean, run.std, device)
+    starts = torch.arange(0, EPISODE_LEN - model.H + 1)
+    labels, _ = es.label_skills(model, ep_data.obs, ep_data.act, starts, normalized=True)
+    index = tuple(x.to(device) for x in es.build_skill_index(labels, starts))
+    print(f"skills in the held-out data: {dict(zip(index[2].tolist(), index[3].tolist()))}")
+    dec_params = es.freeze_encoder_and_codebook(model)
+    run.opt_d = torch.optim.AdamW(dec_params, lr=run.args.lr, weight_decay=run.sargs.weight_decay)
+    seqs = {
+        t: tp.build_sequences(pck["policy"], data[t], model, run.mean, run.std, pargs.return_scale, model.H)
+        for t in run.tasks
+    }
+    token_table = tp.token_table_of(model)
+    run.prompts = tp.make_prompts(seqs, pargs.prompt_len, pargs.prompt_top_episodes, token_table)
+    sampler = tp.SequenceSampler(seqs, run.prompts, pargs.context_len, pargs.augment, device, token_table)
+    run.opt_p, run.sched_p = es.make_optimizer(run.policy, pargs)
+    return ep_data, index, dec_params, sampler
+
+
+def finetune_side_by_side(run: FineTuneRun, ep_data, index, dec_params, sampler, gen, amp) -> list:
+    """Sec. 3.4: each iteration one decoder step with per-skill resampling (enhancement_step) and one policy
+    step; evaluated at 0 and every --eval-every. -> the curve so far (the final point is added by the caller)."""
+    args, model, policy = run.args, run.skill_model, run.policy
+    dec_batch = len(run.tasks) * 2 * run.pargs.batch_per_task
+    curve, t0 = [run.evaluate(0)], time.time()
+    model.train(), policy.train()
+    for it in range(1, args.iters + 1):
+        mse = es.enhancement_step(model, run.opt_d, dec_params, ep_data, index, dec_batch, run.sargs, gen, amp)
+        loss = tp.policy_step(policy, run.opt_p, run.sched_p, sampler, run.pargs, gen, amp)[0]
+        if it % 50 == 0 or it == 1:
+            run.writer.add_scalar("losses/decoder_action_mse", mse.item(), it)
+            run.writer.add_scalar("losses/policy_loss", loss.item(), it)
+        if it % args.eval_every == 0 and it < args.iters:
+            curve.append(run.evaluate(it))
+    el = time.time() - t0
+    print(f"fine-tuning: {args.iters} iterations in {el:.0f}s ({el / max(1, args.iters):.3f} s/iteration)")
+    return curve
+
+
+def write_outputs(run: FineTuneRun, curve: list) -> None:
+    """skills.pt, policy.pt, the final evaluation (results.json|md, as evaluate.py writes it) and curve.json."""
+    args, out = run.args, run.args.output_dir
+    os.makedirs(out, exist_ok=True)
+    paths = {name: os.path.join(out, f"{name}.pt") for name in ("skills", "policy")}
+    save_atomic(run.skill_checkpoint(args.iters), paths["skills"])
+    save_atomic(run.policy_checkpoint(args.iters), paths["policy"])
+    info = {
+        "skill_checkpoint": paths["skills"],
+        "policy_checkpoint": paths["policy"],
+        "from_scratch": args.from_scratch,
+        "pretrained_skill_checkpoint": args.skill_checkpoint,
+        "pretrained_policy_checkpoint": args.policy_checkpoint,
+        "iters": args.iters,
+    }
+    res = evaluate_and_write(run.agent(args.iters), run.policy_checkpoint(args.iters), run.tasks, args, info, out)
+    curve.append(curve_point(args.iters, res))
+    write_json(
+        {"from_scratch": args.from_scratch, "curve": curve, "args": asdict(args)}, os.path.join(out, "curve.json")
+    )
+
+
 def main(args: Args) -> None:
     check_args(args)
     tasks = resolve_tasks(args.tasks)
@@ -207,7 +355,6 @@ def main(args: Args) -> None:
     policy, pck = tp.load_policy(args.policy_checkpoint, device)
     data = {t: expert_slice(d, args.expert_fraction) for t, d in load_datasets(args.data_dir, tasks).items()}
     check_inputs(args, tasks, sck, pck, data)
-    benchmark_seed = data[tasks[0]]["metadata"]["benchmark_seed"]
     sizes = ", ".join(f"{t} {d['rewards'].shape[0]} ep" for t, d in data.items())
     print(
         f"fine-tuning data: {sizes} (the last {args.expert_fraction:.0%} of each task's episodes in collection order)"
@@ -220,111 +367,13 @@ def main(args: Args) -> None:
     if args.from_scratch:  # the control: the same sizes, fresh weights, skills extracted on the held-out data
         skill_model, policy, mean, std = from_scratch(args, sck, pck, sargs, data, tasks, device, gen, amp, writer)
         skill_set_id = uuid.uuid4().hex  # a new skill set
-
-    # frozen encoder + codebook: label every window for enhancement, every decision point for the policy
-    ep_data = es.EpisodeData(data, tasks, mean, std, device)
-    H = skill_model.H
-    starts = torch.arange(0, EPISODE_LEN - H + 1)
-    labels, _ = es.label_skills(skill_model, ep_data.obs, ep_data.act, starts, normalized=True)
-    index = tuple(x.to(device) for x in es.build_skill_index(labels, starts))
-    print(f"skills in the held-out data: {dict(zip(index[2].tolist(), index[3].tolist()))}")
-    dec_params = es.freeze_encoder_and_codebook(skill_model)
-    opt_d = torch.optim.AdamW(dec_params, lr=args.lr, weight_decay=sargs.weight_decay)
-    seqs = {t: tp.build_sequences(pck["policy"], data[t], skill_model, mean, std, pargs.return_scale, H) for t in tasks}
-    token_table = tp.token_table_of(skill_model)
-    prompts = tp.make_prompts(seqs, pargs.prompt_len, pargs.prompt_top_episodes, token_table)
-    sampler = tp.SequenceSampler(seqs, prompts, pargs.context_len, pargs.augment, device, token_table)
-    opt_p, sched_p = es.make_optimizer(policy, pargs)
-    dec_batch = len(tasks) * 2 * pargs.batch_per_task
-
-    def policy_ck(step):
-        return tp.policy_checkpoint(
-            policy,
-            opt_p,
-            sched_p,
-            pargs,
-            tasks,
-            prompts,
-            prompts["target_return"],
-            mean,
-            std,
-            H,
-            {"skill_set_id": skill_set_id},
-            benchmark_seed,
-            step,
-            {"finetune_args": asdict(args), "pretrained_policy": args.policy_checkpoint},
-        )
-
-    def skill_ck(step):
-        return {
-            **sck,
-            "model_args": skill_model.cfg,
-            "model": skill_model.state_dict(),
-            "obs_mean": mean,
-            "obs_std": std,
-            "tasks": tasks,
-            "benchmark_seed": benchmark_seed,
-            "stage": "enhance",
-            "skill_set_id": skill_set_id,
-            "args": asdict(sargs),
-            "data_quality": "near-optimal",
-            "step": step,
-            "optimizer": opt_d.state_dict(),
-            "finetune_args": asdict(args),
-            "pretrained_skills": args.skill_checkpoint,
-        }
-
-    def evaluate_now(step):
-        agent = SeqAgent(policy.eval(), policy_ck(step), skill_model.eval(), None, device, args.seed)
-        res = summarize(
-            run_episodes(
-                agent, tasks, args.episodes_per_task, benchmark_seed, args.envs_per_task, args.seed, goals=args.goals
-            )["tasks"]
-        )
-        policy.train(), skill_model.train()
-        writer.add_scalar("eval/mean_success_rate", res["mean_success_rate"], step)
-        writer.add_scalar("eval/mean_return", res["mean_return"], step)
-        print(f"iteration {step}: success {res['mean_success_rate']:.3f} return {res['mean_return']:.1f}")
-        return curve_point(step, res)
-
-    # side by side (Sec. 3.4): one decoder step with per-skill resampling + one policy step per iteration
-    curve, t0 = [evaluate_now(0)], time.time()
-    skill_model.train(), policy.train()
-    for it in range(1, args.iters + 1):
-        mse = es.enhancement_step(skill_model, opt_d, dec_params, ep_data, index, dec_batch, sargs, gen, amp)
-        loss = tp.policy_step(policy, opt_p, sched_p, sampler, pargs, gen, amp)[0]
-        if it % 50 == 0 or it == 1:
-            writer.add_scalar("losses/decoder_action_mse", mse.item(), it)
-            writer.add_scalar("losses/policy_loss", loss.item(), it)
-        if it % args.eval_every == 0 and it < args.iters:
-            curve.append(evaluate_now(it))
-    el = time.time() - t0
-    print(f"fine-tuning: {args.iters} iterations in {el:.0f}s ({el / max(1, args.iters):.3f} s/iteration)")
-
-    os.makedirs(args.output_dir, exist_ok=True)
-    save_atomic(skill_ck(args.iters), os.path.join(args.output_dir, "skills.pt"))
-    save_atomic(policy_ck(args.iters), os.path.join(args.output_dir, "policy.pt"))
-    agent = SeqAgent(policy.eval(), policy_ck(args.iters), skill_model.eval(), None, device, args.seed)
-    res = evaluate_and_write(
-        agent,
-        policy_ck(args.iters),
-        tasks,
-        args,
-        {
-            "skill_checkpoint": os.path.join(args.output_dir, "skills.pt"),
-            "policy_checkpoint": os.path.join(args.output_dir, "policy.pt"),
-            "from_scratch": args.from_scratch,
-            "pretrained_skill_checkpoint": args.skill_checkpoint,
-            "pretrained_policy_checkpoint": args.policy_checkpoint,
-            "iters": args.iters,
-        },
-        args.output_dir,
+    benchmark_seed = data[tasks[0]]["metadata"]["benchmark_seed"]
+    run = FineTuneRun(
+        args, tasks, skill_model, policy, sck, sargs, pargs, mean, std, skill_set_id, benchmark_seed, device, writer
     )
-    curve.append(curve_point(args.iters, res))
-    write_json(
-        {"from_scratch": args.from_scratch, "curve": curve, "args": asdict(args)},
-        os.path.join(args.output_dir, "curve.json"),
-    )
+    ep_data, index, dec_params, sampler = prepare_training(run, data, pck)
+    curve = finetune_side_by_side(run, ep_data, index, dec_params, sampler, gen, amp)
+    write_outputs(run, curve)
     writer.close()
 
 
