@@ -59,6 +59,7 @@ from goskill_utils import (
     pick_device,
     progress,
     quality_split,
+    read_torch_file,
     require,
     require_counts,
     save_npz_atomic,
@@ -679,14 +680,8 @@ class SACCheckpoint:
         """Load the agent and the data up to its step into `agent` and `d`; return (step, RNG states)."""
         import torch
 
-        try:  # to the CPU: RNG states must stay CPU ByteTensors; load_state_dict moves the rest to the device
-            ck = torch.load(self.agent_path, map_location="cpu", weights_only=True)
-        except Exception as e:  # truncated or not a torch file
-            raise DatasetError(
-                f"{self.agent_path}: unreadable SAC checkpoint ({type(e).__name__}: "
-                f"{(str(e).splitlines() or ['empty or truncated file'])[0][:120]}); delete it to "
-                f"start the task afresh"
-            ) from None
+        # to the CPU: RNG states must stay CPU ByteTensors; load_state_dict moves the rest to the device
+        ck = read_torch_file(self.agent_path, DatasetError, "SAC checkpoint", "; delete it to start the task afresh")
         if not isinstance(ck, dict) or ck.get("sac_ckpt_version") != SAC_CKPT_VERSION:
             found = ck.get("sac_ckpt_version") if isinstance(ck, dict) else type(ck).__name__
             raise DatasetError(

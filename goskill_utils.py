@@ -27,7 +27,6 @@ import torch
 
 FORMAT_VERSION = 2  # bump when the .npz schema changes; the loader refuses other versions
 # v2: random-goal setting (a fresh object/goal position per episode) and `rand_vec` per episode
-# v2: random-goal setting (a fresh object/goal position per episode) and `rand_vec` per episode
 EPISODE_LEN = 500  # MetaWorld's max_path_length: step 500 returns truncated=True
 OBS_DIM = 39  # 18 current + 18 previous hand/object features + 3 goal
 ACT_DIM = 4
@@ -334,6 +333,15 @@ def dataset_summary(d: dict) -> dict:
 # ----------------------------------------------------------------------------------------------
 # Checkpoints
 # ----------------------------------------------------------------------------------------------
+def read_torch_file(path: str, error: type = CheckpointError, what: str = "checkpoint", hint: str = ""):
+    """torch.load(weights_only=True) to the CPU; a truncated or foreign file is one line naming it."""
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # truncated or not a torch file
+        first = (str(e).splitlines() or ["empty or truncated file"])[0][:120]
+        raise error(f"{path}: unreadable {what} ({type(e).__name__}: {first}){hint}") from None
+
+
 def load_checkpoint(path: str, kind: str) -> dict:
     """torch.load(weights_only=True) to the CPU, with one-line errors naming the file and the field.
 
@@ -342,11 +350,7 @@ def load_checkpoint(path: str, kind: str) -> dict:
     """
     if not os.path.exists(path):
         raise CheckpointError(f"{path}: checkpoint not found")
-    try:
-        ck = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # truncated or not a torch file
-        first = (str(e).splitlines() or ["empty or truncated file"])[0][:120]
-        raise CheckpointError(f"{path}: unreadable checkpoint ({type(e).__name__}: {first})") from None
+    ck = read_torch_file(path)
     if not isinstance(ck, dict) or ck.get("format_version") != CKPT_VERSION:
         found = ck.get("format_version") if isinstance(ck, dict) else type(ck).__name__
         raise CheckpointError(f"{path}: field 'format_version': expected {CKPT_VERSION}, found {found}")

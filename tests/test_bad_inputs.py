@@ -231,3 +231,50 @@ def test_plain_npy_under_a_dataset_name_is_one_line(tmp_path):
         np.save(f, np.zeros(3))
     with pytest.raises(gu.DatasetError, match=r"reach-v3\.npz: not an \.npz archive"):
         gu.load_task_dataset(str(path))
+
+
+# ----------------------------------------------------------------------------------------------
+# every checkpoint loader refuses the other kind: a skill model where a policy belongs and back
+# ----------------------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "case",
+    [
+        "evaluate-skill-is-policy",
+        "evaluate-policy-is-skill",
+        "train-policy-skill-is-policy",
+        "finetune-policy-is-skill",
+    ],
+)
+def test_every_loader_refuses_the_other_checkpoint_kind(case, skills_a, policies, dataset, tmp_path):
+    skill, policy = skills_a.out / "skills.pt", policies("go-skill").path
+    out = tmp_path / "out"
+    stage, args, bad, expected = {
+        "evaluate-skill-is-policy": (
+            "evaluate",
+            ["--skill-checkpoint", policy, "--policy-checkpoint", policy],
+            policy,
+            "skill_model",
+        ),
+        "evaluate-policy-is-skill": (
+            "evaluate",
+            ["--skill-checkpoint", skill, "--policy-checkpoint", skill],
+            skill,
+            "policy",
+        ),
+        "train-policy-skill-is-policy": (
+            "train_policy",
+            [*POLICY, "--data-dir", dataset, "--skill-checkpoint", policy],
+            policy,
+            "skill_model",
+        ),
+        "finetune-policy-is-skill": (
+            "finetune_ml45",
+            ["--skill-checkpoint", skill, "--policy-checkpoint", skill, "--data-dir", dataset, "--tasks", "reach"],
+            skill,
+            "policy",
+        ),
+    }[case]
+    proc = run_stage(stage, [*args, "--output-dir", out, "--no-cuda"], tmp_path, check=False)
+    assert_one_error_line(proc, str(bad), "field 'kind'", f"expected '{expected}'")
+    assert not out.exists() or not any(out.iterdir())
+    no_tmp_files(out)

@@ -26,7 +26,18 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-from helpers import ACT_DIM, OBS_DIM, TASKS, assert_one_error_line, no_tmp_files, run_stage
+from helpers import (
+    ACT_DIM,
+    EPISODES,
+    OBS_DIM,
+    POLICY_ARGS,
+    TASKS,
+    TINY,
+    assert_one_error_line,
+    no_tmp_files,
+    run_stage,
+    with_flag,
+)
 from helpers import H_DEFAULT as H  # the skill horizon of the shared skill runs
 from helpers import M_DEFAULT as M  # their number of skills
 
@@ -410,6 +421,70 @@ def test_scripted_expert_scores_in_the_evaluation_loop():
 
     for e in range(2):
         np.testing.assert_array_equal(fixed["tasks"][tasks[0]]["rand_vec"][e], pickle.loads(goals[e].data)["rand_vec"])
+
+
+def test_multi_wave_evaluation_runs_every_episode_on_its_own_stream():
+    """5 episodes per task on 2 envs: 3 waves, the last one partial. Env i's episodes are the next draws of its own
+    position stream: with 1 env (3 waves of 1) env 0's positions and the scripted expert's returns are the same."""
+    tasks = ["reach-v3", "drawer-close-v3"]
+    two = ev.run_episodes(ev.ScriptedAgent(), tasks, 5, 0, envs_per_task=2, seed=1, progress=False)
+    one = ev.run_episodes(ev.ScriptedAgent(), tasks, 3, 0, envs_per_task=1, seed=1, progress=False)
+    for t in tasks:
+        r2, r1 = two["tasks"][t], one["tasks"][t]
+        assert len(r2["returns"]) == len(r2["success"]) == len(r2["rand_vec"]) == 5
+        assert len({tuple(v) for v in r2["rand_vec"]}) == 5  # a fresh position for every episode
+        # episode order: wave-major, env i = episode % 2; env 0 ran episodes 0, 2, 4
+        assert [r2["rand_vec"][e] for e in (0, 2, 4)] == r1["rand_vec"]
+        np.testing.assert_allclose([r2["returns"][e] for e in (0, 2, 4)], r1["returns"], rtol=1e-6)
+        assert min(r2["returns"]) > 1000  # every episode ran all its steps with the expert
+    res = ev.summarize(two["tasks"])
+    assert res["tasks"]["reach-v3"]["episodes"] == 5
+
+
+def test_target_return_overrides_the_prompt_target():
+    """--target-return replaces each task's best-episode return as the first return-to-go token (Prompt-DT)."""
+    policy, pck, skill = tiny_agent_parts("go-skill", 4)
+    scale = pck["return_scale"]
+    default, fixed = ev.SeqAgent(policy, pck, skill), ev.SeqAgent(policy, pck, skill, target_return=1234.0)
+    for agent in (default, fixed):
+        agent.reset(TASKS)
+    want = torch.tensor([pck["target_returns"][t] for t in TASKS]) / scale
+    assert torch.allclose(default.rtg, want) and not torch.allclose(want, torch.full_like(want, 1234.0 / scale))
+    assert torch.allclose(fixed.rtg, torch.full((len(TASKS),), 1234.0 / scale))
+    obs, _ = random_rollout(1, len(TASKS), seed=2)
+    fixed.act(obs[0])
+    assert torch.allclose(fixed.hist["rtg"][0], torch.full((len(TASKS),), 1234.0 / scale))  # what the policy saw
+
+
+def test_sub_optimal_split_goes_through_the_training_stages(dataset, tmp_path):
+    """--data-quality sub-optimal: the skill model and the policy see the first half of every task's episodes in
+    collection order; the policy's target return is the best return of that half, not of all the data."""
+    skills, pol = tmp_path / "skills", tmp_path / "policy"
+    sub = ["--data-quality", "sub-optimal", "--data-dir", dataset]
+    proc = run_stage(
+        "extract_skills",
+        [*TINY, "--extract-iters", "30", "--enhance-iters", "5", *sub, "--output-dir", skills],
+        tmp_path,
+    )
+    assert f"{len(TASKS)} tasks, {len(TASKS) * EPISODES // 2} episodes" in proc.stdout, proc.stdout
+    sck = torch.load(skills / "skills.pt", weights_only=True)
+    assert sck["data_quality"] == "sub-optimal"
+    args = with_flag(POLICY_ARGS["go-skill"], "--iters", "10")
+    run_stage(
+        "train_policy", [*args, *sub, "--skill-checkpoint", skills / "skills_extract.pt", "--output-dir", pol], tmp_path
+    )
+    pck = torch.load(pol / "policy.pt", weights_only=True)
+    assert pck["data_quality"] == "sub-optimal"
+    full = gu.load_datasets(str(dataset), TASKS)
+    for i, t in enumerate(TASKS):
+        order = np.argsort(full[t]["collection_order"])
+        first, second = order[: EPISODES // 2], order[EPISODES // 2 :]
+        returns = full[t]["rewards"].sum(1)
+        assert pck["target_returns"][t] == pytest.approx(float(returns[first].max()), rel=1e-5)
+        # the prompts are tails of first-half episodes only: their last state is s_{L-H} of one of those
+        s_end = (torch.as_tensor(full[t]["observations"][:, gu.EPISODE_LEN - H]) - pck["obs_mean"]) / pck["obs_std"]
+        from_episode = [int(torch.cdist(p[-1:], s_end).argmin()) for p in pck["prompts"]["states"][i]]
+        assert set(from_episode) == set(first.tolist()) and not set(from_episode) & set(second.tolist())
 
 
 # ----------------------------------------------------------------------------------------------

@@ -5,6 +5,8 @@ episode, the MH baselines' per-task heads, and the bf16 training path that a GPU
 
 from __future__ import annotations
 
+import contextlib
+
 import numpy as np
 import pytest
 import torch
@@ -260,6 +262,110 @@ def test_one_training_step_of_every_stage_under_bf16(kind):
     loss, pred, target, mask = tp.policy_step(policy, opt_p, sched_p, sampler, pargs, gen, amp)
     assert torch.isfinite(loss)
     assert any(not torch.equal(a, b) for a, b in zip(before, policy.parameters()))
+
+
+# ----------------------------------------------------------------------------------------------
+# k-means initialisation, dead-code re-seeding and --focal-gamma in the training steps
+# ----------------------------------------------------------------------------------------------
+def extraction_args(**kw):
+    from types import SimpleNamespace
+
+    base = dict(
+        lr=1e-3,
+        weight_decay=0.0,
+        warmup_steps=1,
+        grad_clip=1.0,
+        n_skills=8,
+        vq_alpha=0.25,
+        extract_iters=4,
+        kmeans_init_step=0,
+        reseed_every=2,
+        log_every=1,
+        save_every=100,
+        batch_per_task=16,
+        no_resampling=False,
+        focal_gamma=2.0,
+        return_scale=100.0,
+    )
+    return SimpleNamespace(**{**base, **kw})
+
+
+class RecordingWriter:
+    def __init__(self):
+        self.scalars = {}
+
+    def add_scalar(self, tag, value, step):
+        self.scalars.setdefault(tag, []).append((step, float(value)))
+
+
+def test_kmeans_finds_separated_clusters():
+    g = torch.Generator().manual_seed(0)
+    centres = torch.tensor([[0.0, 0.0], [10.0, 0.0], [0.0, 10.0], [10.0, 10.0]])
+    x = torch.cat([c + 0.1 * torch.randn(60, 2, generator=g) for c in centres])
+    found = es.kmeans(x, 4, 10, torch.Generator().manual_seed(1))
+    d = torch.cdist(centres, found)
+    assert (d.min(1).values < 0.05).all(), found  # every cluster found, at its mean
+    assert sorted(d.argmin(1).tolist()) == [0, 1, 2, 3]  # one centre each
+
+
+@pytest.mark.parametrize("reseed_every", [2, 10**6])
+def test_dead_codes_are_reseeded_with_goal_embeddings(reseed_every, monkeypatch):
+    """A code that no window picks (put far away right after k-means) is moved onto a goal embedding of the
+    batch after --reseed-every steps; the control (no re-seeding in the run) leaves it where it was."""
+    raw, model, mean, std = random_tasks_and_model()
+    data = es.EpisodeData(raw, ["a", "b"], mean, std, "cpu")
+    real = es.kmeans
+
+    def kmeans_with_a_dead_code(x, k, iters, gen):
+        centres = real(x, k, iters, gen)
+        centres[0] = 1e3  # no goal embedding is near it
+        return centres
+
+    monkeypatch.setattr(es, "kmeans", kmeans_with_a_dead_code)
+    args = extraction_args(reseed_every=reseed_every)
+    opt, sched = es.make_optimizer(model, args)
+    writer = RecordingWriter()
+    es.run_extraction(model, data, args, opt, sched, torch.Generator().manual_seed(0), contextlib.nullcontext(), writer)
+    code0 = model.vq.codebook.detach()[0]
+    with torch.no_grad():
+        o, a = data.windows(*data.sample_per_task(64, H, torch.Generator().manual_seed(5)), H)
+        z = model.skill_input(o, a)
+    if reseed_every == 2:
+        assert writer.scalars["charts/codes_reseeded"][0] == (1, 1.0)  # one dead code, at the first re-seed
+        assert torch.cdist(code0[None], z).min() < 0.5 * torch.cdist(torch.full_like(code0, 1e3)[None], z).min()
+        assert code0.abs().max() < 10
+    else:
+        assert "charts/codes_reseeded" not in writer.scalars
+        assert torch.allclose(code0, torch.full_like(code0, 1e3), rtol=1e-3)
+
+
+def test_focal_gamma_reaches_the_policy_loss():
+    """policy_step's loss is Eq. 9 with the args' gamma on the batch it drew (gamma 0: cross-entropy)."""
+    raw, model, mean, std = random_tasks_and_model()
+    seqs = {t: tp.build_sequences("go-skill", raw[t], model, mean, std, 100.0, H) for t in ("a", "b")}
+    table = tp.token_table_of(model)
+    sampler = tp.SequenceSampler(seqs, tp.make_prompts(seqs, K_STAR, TOP, table), K, True, "cpu", table)
+    losses = {}
+    for gamma in (0.0, 2.0, 5.0):
+        args = extraction_args(
+            focal_gamma=gamma, policy="go-skill", n_layers=1, n_heads=2, d_model=16, dropout=0.0, context_len=K
+        )
+        args.prompt_len, args.batch_per_task = K_STAR, 8
+        torch.manual_seed(0)
+        policy = tp.build_policy(args, model, OBS_DIM, (seqs["a"]["rtg"].shape[1] - 1) // seqs["a"]["stride"] + 1, 2)
+        opt, sched = es.make_optimizer(policy, args)
+        policy.eval()  # the same logits before and inside the step (no dropout anyway)
+        hist, prompt, target, mask, task = sampler.sample(8, torch.Generator().manual_seed(7))
+        with torch.no_grad():
+            logits = policy(hist, prompt, task)
+        p = torch.softmax(logits.float(), -1).gather(-1, target[..., None])[..., 0]
+        want = ((-((1 - p) ** gamma) * p.log()) * mask).sum() / mask.sum()
+        loss = tp.policy_step(
+            policy, opt, sched, sampler, args, torch.Generator().manual_seed(7), contextlib.nullcontext()
+        )[0]
+        assert loss.item() == pytest.approx(want.item(), rel=1e-5), gamma
+        losses[gamma] = loss.item()
+    assert losses[0.0] > losses[2.0] > losses[5.0]  # the gamma of the args, not a fixed one
 
 
 # ----------------------------------------------------------------------------------------------
