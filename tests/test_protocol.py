@@ -170,6 +170,30 @@ def random_tasks_and_model():
     return raw, model, mean, std
 
 
+def extraction_args(**kw):
+    """The Args fields the training steps read, tiny; overrides as keywords."""
+    from types import SimpleNamespace
+
+    base = dict(
+        lr=1e-3,
+        weight_decay=0.0,
+        warmup_steps=1,
+        grad_clip=1.0,
+        n_skills=8,
+        vq_alpha=0.25,
+        extract_iters=4,
+        kmeans_init_step=0,
+        reseed_every=2,
+        log_every=1,
+        save_every=100,
+        batch_per_task=16,
+        no_resampling=False,
+        focal_gamma=2.0,
+        return_scale=100.0,
+    )
+    return SimpleNamespace(**{**base, **kw})
+
+
 def test_code_choice_is_fp32_under_bf16_autocast_and_matches_label_skills():
     model = tiny_skill_model()
     g = torch.Generator().manual_seed(0)
@@ -200,23 +224,7 @@ def test_one_training_step_of_every_stage_under_bf16(kind):
     amp = torch.autocast("cpu", dtype=torch.bfloat16)
     gen = torch.Generator().manual_seed(0)
     raw, model, mean, std = random_tasks_and_model()
-    args = SimpleNamespace(
-        lr=1e-3,
-        weight_decay=0.0,
-        warmup_steps=1,
-        grad_clip=1.0,
-        n_skills=8,
-        vq_alpha=0.25,
-        extract_iters=3,
-        kmeans_init_step=1,
-        reseed_every=1,
-        log_every=1,
-        save_every=100,
-        batch_per_task=4,
-        no_resampling=False,
-        focal_gamma=2.0,
-        return_scale=100.0,
-    )
+    args = extraction_args(extract_iters=3, kmeans_init_step=1, reseed_every=1, batch_per_task=4)
     if kind == "go-skill":
         data = es.EpisodeData(raw, ["a", "b"], mean, std, "cpu")
         opt, sched = es.make_optimizer(model, args)
@@ -267,29 +275,6 @@ def test_one_training_step_of_every_stage_under_bf16(kind):
 # ----------------------------------------------------------------------------------------------
 # k-means initialisation, dead-code re-seeding and --focal-gamma in the training steps
 # ----------------------------------------------------------------------------------------------
-def extraction_args(**kw):
-    from types import SimpleNamespace
-
-    base = dict(
-        lr=1e-3,
-        weight_decay=0.0,
-        warmup_steps=1,
-        grad_clip=1.0,
-        n_skills=8,
-        vq_alpha=0.25,
-        extract_iters=4,
-        kmeans_init_step=0,
-        reseed_every=2,
-        log_every=1,
-        save_every=100,
-        batch_per_task=16,
-        no_resampling=False,
-        focal_gamma=2.0,
-        return_scale=100.0,
-    )
-    return SimpleNamespace(**{**base, **kw})
-
-
 class RecordingWriter:
     def __init__(self):
         self.scalars = {}
@@ -394,21 +379,12 @@ def test_training_steps_make_no_host_syncs(monkeypatch):
     gen = torch.Generator().manual_seed(0)
     raw, model, mean, std = random_tasks_and_model()
     data = es.EpisodeData(raw, ["a", "b"], mean, std, "cpu")
-    args = SimpleNamespace(
-        lr=1e-3,
-        weight_decay=0.0,
-        warmup_steps=1,
-        grad_clip=1.0,
-        n_skills=8,
-        vq_alpha=0.25,
+    args = extraction_args(
         extract_iters=8,
-        kmeans_init_step=0,
         reseed_every=10**6,
         log_every=10**6,
         save_every=10**6,
         batch_per_task=4,
-        no_resampling=False,
-        focal_gamma=2.0,
         policy="go-skill",
         n_layers=1,
         n_heads=2,
