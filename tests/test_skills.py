@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import shutil
 from types import SimpleNamespace
@@ -30,6 +31,7 @@ from helpers import (
     H_DEFAULT,
     M_DEFAULT,
     OBS_DIM,
+    POLICY_TINY,
     TASKS,
     TINY,
     assert_one_error_line,
@@ -361,46 +363,55 @@ def test_action_encoder_needs_no_reached_goal_one_error_line(tmp_path):
 
 @pytest.mark.parametrize(
     "flags",
-    [["--action-encoder", "--no-reached-goal"], ["--continuous-skills"]],
-    ids=["action-encoder", "continuous-skills"],
+    [["--action-encoder", "--no-reached-goal"], ["--continuous-skills"], ["--no-reached-goal"], ["--multi-head"]],
+    ids=["action-encoder", "continuous-skills", "no-reached-goal", "multi-head"],
 )
 def test_ablation_end_to_end(flags, dataset, tmp_path):
+    """Each skill-model ablation (Table 1) through the user's three commands: extract_skills.py with the flag,
+    train_policy.py on its skills, evaluate.py deploying the pair (a skill every H steps, the ablated decoder)."""
     out = tmp_path / "out"
-    proc = run_stage(
-        "extract_skills",
-        [
-            *TINY,
-            *flags,
-            "--extract-iters",
-            "30",
-            "--enhance-iters",
-            "20",
-            "--log-every",
-            "10",
-            "--data-dir",
-            dataset,
-            "--output-dir",
-            out,
-        ],
-        tmp_path,
-        check=False,
-    )
-    assert proc.returncode == 0, describe(proc)
+    skill_args = [*TINY, *flags, "--extract-iters", "30", "--enhance-iters", "20", "--log-every", "10"]
+    run_stage("extract_skills", [*skill_args, "--data-dir", dataset, "--output-dir", out], tmp_path)
     model, ck = es.load_skill_model(str(out / "skills.pt"))
     assert ck["step"] == 50
-    if "--continuous-skills" in flags:
-        assert ck["model_args"]["continuous_skills"] and not model.use_vq
-    else:
-        assert ck["model_args"]["action_encoder"] and ck["model_args"]["no_reached_goal"] and model.ae
+    cfg = ck["model_args"]
+    assert (cfg["continuous_skills"], cfg["action_encoder"], cfg["no_reached_goal"], cfg["multi_head"]) == (
+        "--continuous-skills" in flags,
+        "--action-encoder" in flags,
+        "--no-reached-goal" in flags,
+        "--multi-head" in flags,
+    )
+    assert model.use_vq != ("--continuous-skills" in flags) and model.use_rg != ("--no-reached-goal" in flags)
+    if "--multi-head" in flags:
+        assert model.action_head.out_features == M_DEFAULT * ACT_DIM  # one action head per skill
     d = gu.load_datasets(str(dataset), TASKS)
     obs = torch.as_tensor(d["reach-v3"]["observations"][:1])
     idx, emb = es.label_skills(
         model, obs, torch.as_tensor(d["reach-v3"]["actions"][:1]), torch.arange(0, 491, 10), embeddings=True
     )
-    assert torch.isfinite(emb).all() and emb.shape == (1, 50, ck["model_args"]["skill_dim"])
-    if "--continuous-skills" in flags:
-        assert (idx == -1).all()
+    assert torch.isfinite(emb).all() and emb.shape == (1, 50, cfg["skill_dim"])
+    assert (idx == -1).all() == ("--continuous-skills" in flags)
     assert (out / "skill_distribution.json").exists()
+
+    policy = [*POLICY_TINY, "--policy", "go-skill", "--iters", "10", "--batch-per-task", "4"]
+    run_stage(
+        "train_policy",
+        [*policy, "--data-dir", dataset, "--skill-checkpoint", out / "skills_extract.pt", "--output-dir", out],
+        tmp_path,
+    )
+    pck = torch.load(out / "policy.pt", weights_only=True)
+    assert pck["model_args"]["output"] == ("skill_embedding" if "--continuous-skills" in flags else "skill_index")
+    res_dir = tmp_path / "results"
+    eval_args = ["--episodes-per-task", "1", "--envs-per-task", "1", "--no-cuda", "--output-dir", res_dir]
+    proc = run_stage(
+        "evaluate",
+        ["--skill-checkpoint", out / "skills.pt", "--policy-checkpoint", out / "policy.pt", *eval_args],
+        tmp_path,
+    )
+    res = json.loads((res_dir / "results.json").read_text())
+    assert sorted(res["tasks"]) == sorted(TASKS), proc.stdout
+    for v in res["tasks"].values():
+        assert v["episodes"] == 1 and math.isfinite(v["mean_return"])
     no_tmp_files(out)
 
 
