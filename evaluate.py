@@ -453,7 +453,8 @@ def read_results(p: str) -> dict:
 def plot_comparison(paths: list[str], out_png: str) -> None:
     """Bars with error bars of mean success rate and return (paper Figure 5). Each file's label is
     its folder path: `<quality>/<method>/results.json` (aggregated with --aggregate, or one seed).
-    Writes `comparison.png` and the same numbers as a table, `comparison.md`, next to it."""
+    Writes `comparison.png` and the same numbers as a table, `comparison.md`, next to it, and the success
+    rate of every task, `comparison_tasks.md`."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -486,6 +487,7 @@ def plot_comparison(paths: list[str], out_png: str) -> None:
     table = comparison_table(groups)
     write_text(table + "\n", os.path.join(os.path.dirname(out_png), "comparison.md"))
     print(table)
+    write_text(per_task_table(groups) + "\n", os.path.join(os.path.dirname(out_png), "comparison_tasks.md"))
 
 
 def comparison_table(groups: dict) -> str:
@@ -507,6 +509,20 @@ def comparison_table(groups: dict) -> str:
                 f"{r['mean_return']:.0f} ± {r.get('mean_return_std', 0.0):.0f}",
             ]
         lines.append(f"| {m} | " + " | ".join(cells) + f" | {'/'.join(map(str, sorted(seeds)))} |")
+    return "\n".join(lines)
+
+
+def per_task_table(groups: dict) -> str:
+    """Success rate per task (rows) for every data quality and method (columns), mean +- std over seeds."""
+    columns = [(q, m) for q in groups for m in sorted(groups[q])]
+    tasks = list(dict.fromkeys(t for q, m in columns for t in groups[q][m]["tasks"]))
+    lines = ["| task | " + " | ".join(f"{m} {q}" for q, m in columns) + " |", "|---" * (len(columns) + 1) + "|"]
+    for t in tasks:
+        cells = []
+        for q, m in columns:
+            v = groups[q][m]["tasks"].get(t)
+            cells.append("" if v is None else f"{v['success_rate']:.2f} ± {v.get('success_rate_std', 0.0):.2f}")
+        lines.append(f"| {t} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 

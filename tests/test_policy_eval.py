@@ -690,6 +690,9 @@ def test_plot_writes_chart_and_table(tmp_path):
     assert set(rows) == {"go-skill", "mtdt"}
     assert "0.700 ± 0.050 | 3000 ± 120 | 0.600 ± 0.000 | 2500 ± 0" in rows["go-skill"]
     assert "0.400 ± 0.100 | 2000 ± 300 |  |  | 3" in rows["mtdt"]  # no sub-optimal run: empty cells
+    per_task = (out / "comparison_tasks.md").read_text().splitlines()
+    assert per_task[0] == "| task | go-skill near-optimal | mtdt near-optimal | go-skill sub-optimal |"
+    assert per_task[2] == "| reach-v3 | 0.70 ± 0.00 | 0.40 ± 0.00 | 0.60 ± 0.00 |"
     # a file that is not a results.json: one GoSkillError line naming it
     (tmp_path / "bad.json").write_text("[1, 2]")
     with pytest.raises(gu.GoSkillError, match="bad.json: key 'tasks'"):
