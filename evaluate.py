@@ -106,15 +106,15 @@ class SeqAgent:
     decoder acts in between. DT baselines: H = 1 and the policy's output is the action."""
 
     def __init__(
-        self, policy, pck: dict, skill_model=None, target_return: float | None = None, device="cpu", seed: int = 1
+        self, policy, policy_ck: dict, skill_model=None, target_return: float | None = None, device="cpu", seed: int = 1
     ):
         self.policy, self.skill, self.device = policy, skill_model, device
         self.prompt_gen = torch.Generator().manual_seed(seed)  # which top episode prompts each evaluation episode
-        self.H = pck["horizon"] if pck["policy"] == "go-skill" else 1
-        self.K, self.scale = policy.K, pck["return_scale"]
-        self.mean, self.std = pck["obs_mean"].to(device), pck["obs_std"].to(device)
-        self.task_index = {t: i for i, t in enumerate(pck["tasks"])}
-        self.prompts, self.targets = pck["prompts"], pck["target_returns"]
+        self.H = policy_ck["horizon"] if policy_ck["policy"] == "go-skill" else 1
+        self.K, self.scale = policy.K, policy_ck["return_scale"]
+        self.mean, self.std = policy_ck["obs_mean"].to(device), policy_ck["obs_std"].to(device)
+        self.task_index = {t: i for i, t in enumerate(policy_ck["tasks"])}
+        self.prompts, self.targets = policy_ck["prompts"], policy_ck["target_returns"]
         self.target_return = target_return
         self.policy_calls = 0  # number of batched policy forwards (tests: exactly one per H steps)
 
@@ -528,21 +528,21 @@ def per_task_table(groups: dict) -> str:
 
 def load_agent(skill_path: str, policy_path: str, device, target_return=None, seed: int = 1) -> tuple[SeqAgent, dict]:
     """Rebuild the deployable agent from the two checkpoints (used by finetune_ml45.py too)."""
-    policy, pck = load_policy(policy_path, device)
+    policy, policy_ck = load_policy(policy_path, device)
     skill_model = None
-    if pck["policy"] == "go-skill":
-        skill_model, sck = load_skill_model(skill_path, device)
-        if sck["skill_set_id"] != pck["skill_set_id"]:
+    if policy_ck["policy"] == "go-skill":
+        skill_model, skill_ck = load_skill_model(skill_path, device)
+        if skill_ck["skill_set_id"] != policy_ck["skill_set_id"]:
             raise CheckpointError(
-                f"{policy_path}: field 'skill_set_id': expected {sck['skill_set_id']} (the skill set "
-                f"of {skill_path}), found {pck['skill_set_id']}: trained on another skill checkpoint"
+                f"{policy_path}: field 'skill_set_id': expected {skill_ck['skill_set_id']} (the skill set "
+                f"of {skill_path}), found {policy_ck['skill_set_id']}: trained on another skill checkpoint"
             )
-        if sck.get("stage") != "enhance":
-            print(f"warning: {skill_path} is the skill model before enhancement (stage {sck.get('stage')!r})")
-    return SeqAgent(policy, pck, skill_model, target_return, device, seed), pck
+        if skill_ck.get("stage") != "enhance":
+            print(f"warning: {skill_path} is the skill model before enhancement (stage {skill_ck.get('stage')!r})")
+    return SeqAgent(policy, policy_ck, skill_model, target_return, device, seed), policy_ck
 
 
-def evaluate_and_write(agent, pck: dict, tasks: list[str], args, extra: dict, out_dir: str) -> dict:
+def evaluate_and_write(agent, policy_ck: dict, tasks: list[str], args, extra: dict, out_dir: str) -> dict:
     recorder = None
     if getattr(args, "capture_video", False):
         recorder = VideoRecorder(out_dir, args.video_episodes, args.video_size, args.video_every)
@@ -551,7 +551,7 @@ def evaluate_and_write(agent, pck: dict, tasks: list[str], args, extra: dict, ou
         agent,
         tasks,
         args.episodes_per_task,
-        pck["benchmark_seed"],
+        policy_ck["benchmark_seed"],
         args.envs_per_task,
         args.seed,
         goals=args.goals,
@@ -565,8 +565,8 @@ def evaluate_and_write(agent, pck: dict, tasks: list[str], args, extra: dict, ou
     res.update(
         extra,
         seed=args.seed,
-        benchmark_seed=pck["benchmark_seed"],
-        policy=pck["policy"],
+        benchmark_seed=policy_ck["benchmark_seed"],
+        policy=policy_ck["policy"],
         goals=args.goals,
         env_steps_per_second=raw["env_steps_per_second"],
         raw_env_steps_per_second=raw["raw_env_steps_per_second"],
@@ -613,16 +613,16 @@ def main(args: Args) -> None:
     torch.manual_seed(args.seed)
     device = pick_device(args.cuda)
     print(f"device: {device.type}")
-    agent, pck = load_agent(args.skill_checkpoint, args.policy_checkpoint, device, args.target_return, args.seed)
-    tasks = resolve_tasks(args.tasks) if args.tasks else pck["tasks"]
+    agent, policy_ck = load_agent(args.skill_checkpoint, args.policy_checkpoint, device, args.target_return, args.seed)
+    tasks = resolve_tasks(args.tasks) if args.tasks else policy_ck["tasks"]
     agent.reset(tasks)  # fails early, with one line, on a task the policy has no prompt for
     evaluate_and_write(
         agent,
-        pck,
+        policy_ck,
         tasks,
         args,
         {
-            "skill_checkpoint": args.skill_checkpoint if pck["policy"] == "go-skill" else None,
+            "skill_checkpoint": args.skill_checkpoint if policy_ck["policy"] == "go-skill" else None,
             "policy_checkpoint": args.policy_checkpoint,
         },
         args.output_dir,

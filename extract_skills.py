@@ -271,7 +271,7 @@ class SkillModel(nn.Module):
             multi_head=multi_head,
         )
         self.H, self.M, self.act_dim = horizon, n_skills, act_dim
-        self.use_rg, self.use_vq, self.ae, self.mh = (
+        self.use_rg, self.use_vq, self.use_action_encoder, self.multi_head = (
             not no_reached_goal,
             not continuous_skills,
             action_encoder,
@@ -308,7 +308,7 @@ class SkillModel(nn.Module):
         same code for the same window (under bf16 a window near a code boundary could flip).
         """
         with torch.autocast(obs_n.device.type, enabled=False):
-            if self.ae:
+            if self.use_action_encoder:
                 return self.action_encoder((act.float() / self.act_std).flatten(1))  # [B, H*A] -> [B, D]
             return self.goal_encoder(obs_n[:, -1].float() - obs_n[:, 0].float())
 
@@ -339,7 +339,7 @@ class SkillModel(nn.Module):
         x = self.decoder(torch.cat([self.embed_skill(skill)[:, None], steps], 1))  # [B, 1+T*k, d]
         state_pos = 1 + torch.arange(T, device=x.device) * self.tokens_per_step + (1 if self.use_rg else 0)
         out = self.action_head(x[:, state_pos])  # [B, T, A] or [B, T, M*A]
-        if self.mh:  # MH-GO-Skill: the head of the window's skill
+        if self.multi_head:  # MH-GO-Skill: the head of the window's skill
             out = out.view(B, T, self.M, self.act_dim)[torch.arange(B, device=x.device), :, skill_idx]
         return torch.tanh(out)
 
@@ -586,7 +586,7 @@ def freeze_encoder_and_codebook(model: SkillModel) -> list:
     for p in (
         list(model.goal_encoder.parameters())
         + list(model.vq.parameters())
-        + (list(model.action_encoder.parameters()) if model.ae else [])
+        + (list(model.action_encoder.parameters()) if model.use_action_encoder else [])
     ):
         p.requires_grad_(False)
     return [p for p in model.parameters() if p.requires_grad]

@@ -129,29 +129,29 @@ def check_args(args: Args) -> None:
         require_counts(("--scratch-extract-iters", args.scratch_extract_iters), minimum=0)
 
 
-def check_inputs(args: Args, tasks: list[str], sck: dict, pck: dict, data: dict) -> None:
+def check_inputs(args: Args, tasks: list[str], skill_ck: dict, policy_ck: dict, data: dict) -> None:
     """The two pre-trained checkpoints and the held-out data fit together, or one line says what does not."""
-    if pck["policy"] != "go-skill":
+    if policy_ck["policy"] != "go-skill":
         raise CheckpointError(
             f"{args.policy_checkpoint}: field 'policy': expected 'go-skill', found "
-            f"{pck['policy']!r} (this stage fine-tunes the skill decoder and the skill policy)"
+            f"{policy_ck['policy']!r} (this stage fine-tunes the skill decoder and the skill policy)"
         )
-    if pck["skill_set_id"] != sck["skill_set_id"]:
+    if policy_ck["skill_set_id"] != skill_ck["skill_set_id"]:
         raise CheckpointError(
-            f"{args.policy_checkpoint}: field 'skill_set_id': expected {sck['skill_set_id']} "
-            f"(the skills of {args.skill_checkpoint}), found {pck['skill_set_id']}"
+            f"{args.policy_checkpoint}: field 'skill_set_id': expected {skill_ck['skill_set_id']} "
+            f"(the skills of {args.skill_checkpoint}), found {policy_ck['skill_set_id']}"
         )
-    overlap = sorted(set(tasks) & (set(sck["tasks"]) | set(pck["tasks"])))
+    overlap = sorted(set(tasks) & (set(skill_ck["tasks"]) | set(policy_ck["tasks"])))
     if overlap:
         msg = f"{args.policy_checkpoint}: field 'tasks': held-out task(s) {', '.join(overlap)} were in pre-training"
         if not args.allow_pretrain_overlap:
             raise GoSkillError(msg + " (pass --allow-pretrain-overlap to fine-tune anyway)")
         print(f"warning: {msg}")
     obs_dim = data[tasks[0]]["observations"].shape[-1]
-    if sck["model_args"]["obs_dim"] != obs_dim:
+    if skill_ck["model_args"]["obs_dim"] != obs_dim:
         raise CheckpointError(
             f"{args.skill_checkpoint}: field 'model_args.obs_dim': expected {obs_dim} "
-            f"(the data), found {sck['model_args']['obs_dim']}"
+            f"(the data), found {skill_ck['model_args']['obs_dim']}"
         )
 
 
@@ -161,39 +161,41 @@ def curve_point(step: int, res: dict) -> dict:
     return {"iteration": step, **{k: res[k] for k in keys}}
 
 
-def pretrained_args(args: Args, sck: dict, pck: dict):
+def pretrained_args(args: Args, skill_ck: dict, policy_ck: dict):
     """The pre-trained runs' own args (sizes, loss settings, the policy's batch) with this run's lr, seed, data."""
     this_run = dict(lr=args.lr, seed=args.seed, tasks=args.tasks, data_dir=args.data_dir, data_quality="near-optimal")
-    sargs = dataclasses.replace(es.Args(**sck["args"]), **this_run)
-    pargs = dataclasses.replace(
-        tp.Args(**pck["args"]),
+    skill_args = dataclasses.replace(es.Args(**skill_ck["args"]), **this_run)
+    policy_args = dataclasses.replace(
+        tp.Args(**policy_ck["args"]),
         **this_run,
         warmup_steps=args.warmup_steps,
-        batch_per_task=args.batch_per_task or pck["args"]["batch_per_task"],
+        batch_per_task=args.batch_per_task or policy_ck["args"]["batch_per_task"],
     )
-    return sargs, pargs
+    return skill_args, policy_args
 
 
-def from_scratch(args: Args, sck: dict, pck: dict, sargs, data: dict, tasks: list[str], device, gen, amp, writer):
+def from_scratch(
+    args: Args, skill_ck: dict, policy_ck: dict, skill_args, data: dict, tasks: list[str], device, gen, amp, writer
+):
     """--from-scratch: fresh models of the pre-trained sizes, normalised on the held-out data, and skills extracted
     there for --scratch-extract-iters (default 30 % of --iters). -> (skill model, policy, obs mean, obs std)."""
     torch.manual_seed(args.seed)
-    skill_model = es.SkillModel(**sck["model_args"]).to(device)
+    skill_model = es.SkillModel(**skill_ck["model_args"]).to(device)
     mean, std, act_std = es.pooled_stats(data)
     skill_model.set_normalization(mean, std, act_std)
-    policy = tp.SeqPolicy(**pck["model_args"]).to(device)
+    policy = tp.SeqPolicy(**policy_ck["model_args"]).to(device)
     n_ex = args.scratch_extract_iters if args.scratch_extract_iters is not None else int(0.3 * args.iters)
-    xargs = dataclasses.replace(
-        sargs,
+    extract_args = dataclasses.replace(
+        skill_args,
         extract_iters=n_ex,
-        kmeans_init_step=min(sargs.kmeans_init_step, n_ex // 3),
-        reseed_every=min(sargs.reseed_every, max(1, n_ex // 5)),
+        kmeans_init_step=min(skill_args.kmeans_init_step, n_ex // 3),
+        reseed_every=min(skill_args.reseed_every, max(1, n_ex // 5)),
         warmup_steps=args.warmup_steps,
         save_every=10**9,
     )
     ep_data = es.EpisodeData(data, tasks, mean, std, device)
-    opt, sched = es.make_optimizer(skill_model, xargs)  # xargs: this run's lr and warm-up
-    es.run_extraction(skill_model, ep_data, xargs, opt, sched, gen, amp, writer)
+    opt, sched = es.make_optimizer(skill_model, extract_args)  # extract_args: this run's lr and warm-up
+    es.run_extraction(skill_model, ep_data, extract_args, opt, sched, gen, amp, writer)
     print(f"from scratch: extracted skills on the held-out tasks for {n_ex} iterations")
     return skill_model, policy, mean, std
 
@@ -206,9 +208,9 @@ class FineTuneRun:
     tasks: list
     skill_model: es.SkillModel
     policy: tp.SeqPolicy
-    sck: dict  # the pre-trained skill checkpoint: its fields are kept in the fine-tuned one
-    sargs: es.Args
-    pargs: tp.Args
+    skill_ck: dict  # the pre-trained skill checkpoint: its fields are kept in the fine-tuned one
+    skill_args: es.Args
+    policy_args: tp.Args
     mean: torch.Tensor
     std: torch.Tensor
     skill_set_id: str
@@ -225,7 +227,7 @@ class FineTuneRun:
             self.policy,
             self.opt_p,
             self.sched_p,
-            self.pargs,
+            self.policy_args,
             self.tasks,
             self.prompts,
             self.prompts["target_return"],
@@ -240,7 +242,7 @@ class FineTuneRun:
 
     def skill_checkpoint(self, step: int) -> dict:
         return {
-            **self.sck,
+            **self.skill_ck,
             "model_args": self.skill_model.cfg,
             "model": self.skill_model.state_dict(),
             "obs_mean": self.mean,
@@ -249,7 +251,7 @@ class FineTuneRun:
             "benchmark_seed": self.benchmark_seed,
             "stage": "enhance",
             "skill_set_id": self.skill_set_id,
-            "args": asdict(self.sargs),
+            "args": asdict(self.skill_args),
             "data_quality": "near-optimal",
             "step": step,
             "optimizer": self.opt_d.state_dict(),
@@ -282,25 +284,25 @@ class FineTuneRun:
         return curve_point(step, res)
 
 
-def prepare_training(run: FineTuneRun, data: dict, pck: dict):
+def prepare_training(run: FineTuneRun, data: dict, policy_ck: dict):
     """Frozen encoder + codebook: label every window for enhancement and every decision point for the policy,
     build the held-out prompts, and the two optimisers. -> (episode data, skill index, decoder params, sampler)."""
-    model, pargs, device = run.skill_model, run.pargs, run.device
+    model, policy_args, device = run.skill_model, run.policy_args, run.device
     ep_data = es.EpisodeData(data, run.tasks, run.mean, run.std, device)
     starts = torch.arange(0, EPISODE_LEN - model.H + 1)
     labels, _ = es.label_skills(model, ep_data.obs, ep_data.act, starts, normalized=True)
     index = tuple(x.to(device) for x in es.build_skill_index(labels, starts))
     print(f"skills in the held-out data: {dict(zip(index[2].tolist(), index[3].tolist()))}")
     dec_params = es.freeze_encoder_and_codebook(model)
-    run.opt_d = torch.optim.AdamW(dec_params, lr=run.args.lr, weight_decay=run.sargs.weight_decay)
+    run.opt_d = torch.optim.AdamW(dec_params, lr=run.args.lr, weight_decay=run.skill_args.weight_decay)
     seqs = {
-        t: tp.build_sequences(pck["policy"], data[t], model, run.mean, run.std, pargs.return_scale, model.H)
+        t: tp.build_sequences(policy_ck["policy"], data[t], model, run.mean, run.std, policy_args.return_scale, model.H)
         for t in run.tasks
     }
     token_table = tp.token_table_of(model)
-    run.prompts = tp.make_prompts(seqs, pargs.prompt_len, pargs.prompt_top_episodes, token_table)
-    sampler = tp.SequenceSampler(seqs, run.prompts, pargs.context_len, pargs.augment, device, token_table)
-    run.opt_p, run.sched_p = es.make_optimizer(run.policy, pargs)
+    run.prompts = tp.make_prompts(seqs, policy_args.prompt_len, policy_args.prompt_top_episodes, token_table)
+    sampler = tp.SequenceSampler(seqs, run.prompts, policy_args.context_len, policy_args.augment, device, token_table)
+    run.opt_p, run.sched_p = es.make_optimizer(run.policy, policy_args)
     return ep_data, index, dec_params, sampler
 
 
@@ -308,12 +310,12 @@ def finetune_side_by_side(run: FineTuneRun, ep_data, index, dec_params, sampler,
     """Sec. 3.4: each iteration one decoder step with per-skill resampling (enhancement_step) and one policy
     step; evaluated at 0 and every --eval-every. -> the curve so far (the final point is added by the caller)."""
     args, model, policy = run.args, run.skill_model, run.policy
-    dec_batch = len(run.tasks) * 2 * run.pargs.batch_per_task
+    dec_batch = len(run.tasks) * 2 * run.policy_args.batch_per_task
     curve, t0 = [run.evaluate(0)], time.time()
     model.train(), policy.train()
     for it in range(1, args.iters + 1):
-        mse = es.enhancement_step(model, run.opt_d, dec_params, ep_data, index, dec_batch, run.sargs, gen, amp)
-        loss = tp.policy_step(policy, run.opt_p, run.sched_p, sampler, run.pargs, gen, amp)[0]
+        mse = es.enhancement_step(model, run.opt_d, dec_params, ep_data, index, dec_batch, run.skill_args, gen, amp)
+        loss = tp.policy_step(policy, run.opt_p, run.sched_p, sampler, run.policy_args, gen, amp)[0]
         if it % 50 == 0 or it == 1:
             run.writer.add_scalar("losses/decoder_action_mse", mse.item(), it)
             run.writer.add_scalar("losses/policy_loss", loss.item(), it)
@@ -351,27 +353,41 @@ def main(args: Args) -> None:
     tasks = resolve_tasks(args.tasks)
     ensure_writable(args.output_dir, "runs")
     device, amp, gen = setup(args)
-    skill_model, sck = es.load_skill_model(args.skill_checkpoint, device)
-    policy, pck = tp.load_policy(args.policy_checkpoint, device)
+    skill_model, skill_ck = es.load_skill_model(args.skill_checkpoint, device)
+    policy, policy_ck = tp.load_policy(args.policy_checkpoint, device)
     data = {t: expert_slice(d, args.expert_fraction) for t, d in load_datasets(args.data_dir, tasks).items()}
-    check_inputs(args, tasks, sck, pck, data)
+    check_inputs(args, tasks, skill_ck, policy_ck, data)
     sizes = ", ".join(f"{t} {d['rewards'].shape[0]} ep" for t, d in data.items())
     print(
         f"fine-tuning data: {sizes} (the last {args.expert_fraction:.0%} of each task's episodes in collection order)"
     )
 
-    sargs, pargs = pretrained_args(args, sck, pck)
+    skill_args, policy_args = pretrained_args(args, skill_ck, policy_ck)
     mean, std = skill_model.obs_mean.cpu(), skill_model.obs_std.cpu()
     writer = make_writer(args, f"{args.exp_name}__{args.seed}__{int(time.time())}")
-    skill_set_id = sck["skill_set_id"]
+    skill_set_id = skill_ck["skill_set_id"]
     if args.from_scratch:  # the control: the same sizes, fresh weights, skills extracted on the held-out data
-        skill_model, policy, mean, std = from_scratch(args, sck, pck, sargs, data, tasks, device, gen, amp, writer)
+        skill_model, policy, mean, std = from_scratch(
+            args, skill_ck, policy_ck, skill_args, data, tasks, device, gen, amp, writer
+        )
         skill_set_id = uuid.uuid4().hex  # a new skill set
     benchmark_seed = data[tasks[0]]["metadata"]["benchmark_seed"]
     run = FineTuneRun(
-        args, tasks, skill_model, policy, sck, sargs, pargs, mean, std, skill_set_id, benchmark_seed, device, writer
+        args,
+        tasks,
+        skill_model,
+        policy,
+        skill_ck,
+        skill_args,
+        policy_args,
+        mean,
+        std,
+        skill_set_id,
+        benchmark_seed,
+        device,
+        writer,
     )
-    ep_data, index, dec_params, sampler = prepare_training(run, data, pck)
+    ep_data, index, dec_params, sampler = prepare_training(run, data, policy_ck)
     curve = finetune_side_by_side(run, ep_data, index, dec_params, sampler, gen, amp)
     write_outputs(run, curve)
     writer.close()
