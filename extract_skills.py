@@ -547,13 +547,19 @@ def build_skill_index(labels: torch.Tensor, starts: torch.Tensor):
     return ep[order], t[order], classes, counts, offsets
 
 
+def index_windows_by_skill(model: SkillModel, data: EpisodeData):
+    """Every window (stride 1) labelled with its skill by the frozen G and codebook (Sec. 3.1/3.2), and the
+    windows indexed by skill on the data's device (build_skill_index). -> (labels [E, W], index)."""
+    starts = torch.arange(0, EPISODE_LEN - model.H + 1)
+    labels, _ = label_skills(model, data.obs, data.act, starts, normalized=True)  # [E, W]
+    return labels, tuple(x.to(data.device) for x in build_skill_index(labels, starts))
+
+
 def label_all_windows(model: SkillModel, data: EpisodeData, args, writer):
     """Label every window (stride 1) of the data with its skill, frozen G and codebook (Sec. 3.1/3.2), and
     index the windows by skill for enhancement's class-uniform sampling. Writes the task x skill
     distribution. -> (index, eval_sets): eval_sets holds up to 256 fixed windows per code for per-skill MSE."""
-    starts = torch.arange(0, EPISODE_LEN - model.H + 1)
-    labels, _ = label_skills(model, data.obs, data.act, starts, normalized=True)  # [E, W]
-    index = tuple(x.to(data.device) for x in build_skill_index(labels, starts))
+    labels, index = index_windows_by_skill(model, data)
     sorted_ep, sorted_t, classes, counts, offsets = index
     skill_distribution_outputs(
         labels.clamp_min(0),

@@ -43,7 +43,6 @@ import train_policy as tp
 from collect_sac import resolve_tasks
 from evaluate import SeqAgent, evaluate_and_write, run_episodes, summarize
 from goskill_utils import (
-    EPISODE_LEN,
     CheckpointError,
     GoSkillError,
     cli,
@@ -259,16 +258,15 @@ class FineTuneRun:
             "pretrained_skills": self.args.skill_checkpoint,
         }
 
-    def agent(self, step: int) -> SeqAgent:
-        """The deployed pair of this iteration (evaluation mode; the caller switches back to training)."""
-        ck = self.policy_checkpoint(step)
-        return SeqAgent(self.policy.eval(), ck, self.skill_model.eval(), None, self.device, self.args.seed)
+    def agent(self, policy_ck: dict) -> SeqAgent:
+        """The deployed pair (evaluation mode; the caller switches back to training); policy_ck: policy_checkpoint."""
+        return SeqAgent(self.policy.eval(), policy_ck, self.skill_model.eval(), None, self.device, self.args.seed)
 
     def evaluate(self, step: int) -> dict:
         """One point of the curve: evaluate.py's protocol on the held-out tasks, logged and printed."""
         a = self.args
         raw = run_episodes(
-            self.agent(step),
+            self.agent(self.policy_checkpoint(step)),
             self.tasks,
             a.episodes_per_task,
             self.benchmark_seed,
@@ -289,9 +287,7 @@ def prepare_training(run: FineTuneRun, data: dict, policy_ck: dict):
     build the held-out prompts, and the two optimisers. -> (episode data, skill index, decoder params, sampler)."""
     model, policy_args, device = run.skill_model, run.policy_args, run.device
     ep_data = es.EpisodeData(data, run.tasks, run.mean, run.std, device)
-    starts = torch.arange(0, EPISODE_LEN - model.H + 1)
-    labels, _ = es.label_skills(model, ep_data.obs, ep_data.act, starts, normalized=True)
-    index = tuple(x.to(device) for x in es.build_skill_index(labels, starts))
+    _, index = es.index_windows_by_skill(model, ep_data)
     print(f"skills in the held-out data: {dict(zip(index[2].tolist(), index[3].tolist()))}")
     dec_params = es.freeze_encoder_and_codebook(model)
     run.opt_d = torch.optim.AdamW(dec_params, lr=run.args.lr, weight_decay=run.skill_args.weight_decay)
@@ -331,8 +327,9 @@ def write_outputs(run: FineTuneRun, curve: list) -> None:
     args, out = run.args, run.args.output_dir
     os.makedirs(out, exist_ok=True)
     paths = {name: os.path.join(out, f"{name}.pt") for name in ("skills", "policy")}
+    policy_ck = run.policy_checkpoint(args.iters)
     save_atomic(run.skill_checkpoint(args.iters), paths["skills"])
-    save_atomic(run.policy_checkpoint(args.iters), paths["policy"])
+    save_atomic(policy_ck, paths["policy"])
     info = {
         "skill_checkpoint": paths["skills"],
         "policy_checkpoint": paths["policy"],
@@ -341,7 +338,7 @@ def write_outputs(run: FineTuneRun, curve: list) -> None:
         "pretrained_policy_checkpoint": args.policy_checkpoint,
         "iters": args.iters,
     }
-    res = evaluate_and_write(run.agent(args.iters), run.policy_checkpoint(args.iters), run.tasks, args, info, out)
+    res = evaluate_and_write(run.agent(policy_ck), policy_ck, run.tasks, args, info, out)
     curve.append(curve_point(args.iters, res))
     write_json(
         {"from_scratch": args.from_scratch, "curve": curve, "args": asdict(args)}, os.path.join(out, "curve.json")
