@@ -36,6 +36,7 @@ from helpers import (
     assert_one_error_line,
     no_tmp_files,
     run_stage,
+    stage_cmd,
     with_flag,
 )
 from helpers import H_DEFAULT as H  # the skill horizon of the shared skill runs
@@ -697,3 +698,35 @@ def test_plot_writes_chart_and_table(tmp_path):
     (tmp_path / "bad.json").write_text("[1, 2]")
     with pytest.raises(gu.GoSkillError, match="bad.json: key 'tasks'"):
         ev.main(tyro.cli(ev.Args, args=["--plot", str(tmp_path / "bad.json"), "--output-dir", str(out)]))
+
+
+def test_oracle_skills_drive_the_decoder_with_the_data_labels(skills_a, policies, dataset, tmp_path):
+    """scripts/oracle_skills.py: on the data's own positions (the latest successful episodes), the oracle
+    agent acts with exactly the data's window labels at T = 0, H, 2H, ..., makes no policy call, and the
+    unmodified agent runs beside it on the same positions."""
+    proc = subprocess.run(
+        stage_cmd("scripts/oracle_skills", ["--skill-checkpoint", skills_a.out / "skills.pt",
+                                            "--policy-checkpoint", policies("go-skill").path, "--data-dir", dataset,
+                                            "--episodes-per-task", "2", "--output-dir", tmp_path / "out"]),  # fmt: skip
+        cwd=tmp_path, capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    res = json.loads((tmp_path / "out" / "oracle_skills.json").read_text())
+    model, _ = es.load_skill_model(str(skills_a.out / "skills.pt"))
+    assert res["tasks"], "no task replayed"
+    for task, r in res["tasks"].items():
+        d = gu.load_task_dataset(str(dataset / f"{task}.npz"))
+        succeeded = np.flatnonzero(d["success"].any(1))
+        assert r["episode_index"] == sorted(succeeded[::-1][:2].tolist())  # the latest successful episodes
+        eps = r["episode_index"]
+        np.testing.assert_array_equal(np.array(r["rand_vec"]), d["rand_vec"][eps])
+        assert r["data_return"] == pytest.approx(float(d["rewards"][eps].sum(1).mean()), rel=1e-6)
+        starts = torch.arange(0, 500, model.H)
+        want = es.label_skills(model, torch.as_tensor(d["observations"][eps]), torch.as_tensor(d["actions"][eps]),
+                               starts)[0]  # fmt: skip
+        assert r["oracle_labels"] == want.tolist()
+        assert r["oracle_skills"] == r["oracle_labels"]  # the decoder acted with the data's skills
+        assert np.array(r["policy_skills"]).shape == (len(eps), 500 // model.H)  # the policy chose its own
+        for k in ("oracle_success", "policy_success"):
+            assert 0.0 <= r[k] <= 1.0
+    assert (tmp_path / "out" / "oracle_skills.md").read_text().count("\n") == len(res["tasks"]) + 3
