@@ -102,8 +102,26 @@ class Args:
     """dropout in the decoder"""
     encoder_hidden: int = 256
     """hidden width of the goal-encoder MLP"""
-    vq_alpha: float = 0.25
-    """alpha of Eq. 3 (commitment weight); the paper gives no value, 0.25 is VQ-VAE's"""
+    codebook: Literal["ema", "grad"] = "ema"
+    """ema: the official codebook, codes are exponential moving averages of the goals assigned to them (decay
+    --ema-decay), the encoder pulled by a commitment term alone; grad: Eq. 3 as written, codes trained by the
+    gradient of ||sg[z] - e||^2"""
+    ema_decay: float = 0.8
+    """--codebook ema: decay of the moving averages (official: 0.8)"""
+    vq_alpha: float | None = None
+    """alpha of Eq. 3, the commitment weight. Default: 1.0 on a per-dimension mean for --codebook ema (official,
+    with the action loss also a per-dimension mean); 0.25 on the squared L2 summed over dims for grad (VQ-VAE's)"""
+    decoder_embedding: Literal["shared", "separate"] = "shared"
+    """shared: one linear embedding for the skill and the reached goals z_{t,h}, which live in the same goal
+    space (official); separate: one each"""
+    decoder_input_ln: bool = True
+    """LayerNorm over the decoder's input tokens (official); --no-decoder-input-ln: none"""
+    decoder_positions: Literal["timestep", "token"] = "timestep"
+    """timestep: a learned embedding of the step h in the window added to the step's tokens, none on the skill
+    token (official); token: a learned position embedding per token of the 1 + 3H"""
+    init: Literal["gpt2", "torch"] = "gpt2"
+    """gpt2: transformer-block Linear weights N(0, 0.02), biases 0 (official, via HF GPT-2); torch: PyTorch's
+    default initialisation"""
 
     # optimisation
     lr: float = 3e-4
@@ -122,8 +140,10 @@ class Args:
     """skill enhancement iterations"""
     kmeans_init_step: int = 500
     """extraction steps with continuous goals before the codebook is set by k-means on them"""
-    reseed_every: int = 500
-    """re-seed codes unused over this many extraction steps with current goal embeddings"""
+    reseed_every: int = 0
+    """re-seed codes unused over this many extraction steps with current goal embeddings; never within the
+    last this many steps of extraction, so every saved code is one the model trained against. 0: never
+    (official)"""
     log_every: int = 100
     """TensorBoard interval"""
     save_every: int = 5000
@@ -177,17 +197,36 @@ class Block(nn.Module):
 
 
 class CausalTransformer(nn.Module):
-    """Token embeddings [B, L, d] -> causal features [B, L, d]; used by the decoder and the policy."""
+    """Token embeddings [B, L, d] -> causal features [B, L, d]; used by the decoder and the policy.
 
-    def __init__(self, n_layers: int, n_heads: int, d_model: int, dropout: float, max_len: int):
+    positions: add a learned position embedding per token (off for the official decoder, which embeds the
+    window step instead). init "gpt2": the blocks' Linear weights N(0, 0.02), biases 0 (HF GPT-2's
+    `_init_weights`, which the official code builds on); "torch": PyTorch's defaults.
+    """
+
+    def __init__(
+        self,
+        n_layers: int,
+        n_heads: int,
+        d_model: int,
+        dropout: float,
+        max_len: int,
+        positions: bool = True,
+        init: str = "torch",
+    ):
         super().__init__()
-        self.pos = nn.Parameter(torch.zeros(1, max_len, d_model))
+        self.pos = nn.Parameter(torch.zeros(1, max_len, d_model)) if positions else None
         self.drop = nn.Dropout(dropout)
         self.blocks = nn.ModuleList(Block(d_model, n_heads, dropout) for _ in range(n_layers))
         self.ln_f = nn.LayerNorm(d_model)
+        if init == "gpt2":
+            for m in self.blocks.modules():
+                if isinstance(m, nn.Linear):
+                    nn.init.normal_(m.weight, 0.0, 0.02)
+                    nn.init.zeros_(m.bias)
 
     def forward(self, tokens: torch.Tensor) -> torch.Tensor:
-        x = self.drop(tokens + self.pos[:, : tokens.shape[1]])
+        x = self.drop(tokens if self.pos is None else tokens + self.pos[:, : tokens.shape[1]])
         for block in self.blocks:
             x = block(x)
         return self.ln_f(x)
@@ -208,11 +247,22 @@ def mlp(inp: int, hidden: int, out: int) -> nn.Sequential:
 
 
 class VectorQuantizer(nn.Module):
-    """Codebook of M skill embeddings; nearest code by L2 with a straight-through gradient."""
+    """Codebook of M skill embeddings; nearest code by L2 with a straight-through gradient.
 
-    def __init__(self, n_codes: int, dim: int):
+    kind "grad": Eq. 3 as the paper writes it, the codes trained by gradient. kind "ema" (official: the
+    vendored vector-quantize-pytorch, decay 0.8, commitment weight 1): each code is the moving average of the
+    goals assigned to it, count_j <- d count_j + (1-d) n_j, sum_j <- d sum_j + (1-d) sum_{i->j} z_i,
+    e_j = sum_j / count_j (Laplace-smoothed counts), updated in training mode only while `update_ema` is on
+    (freeze_encoder_and_codebook turns it off); the loss is the commitment term alone.
+    """
+
+    def __init__(self, n_codes: int, dim: int, kind: str = "grad", decay: float = 0.8):
         super().__init__()
-        self.codebook = nn.Parameter(torch.randn(n_codes, dim) * 0.1)
+        self.kind, self.decay, self.update_ema = kind, decay, True
+        self.codebook = nn.Parameter(torch.randn(n_codes, dim) * 0.1, requires_grad=kind == "grad")
+        if kind == "ema":
+            self.register_buffer("ema_count", torch.ones(n_codes))
+            self.register_buffer("ema_sum", self.codebook.detach().clone())
 
     def nearest(self, z: torch.Tensor) -> torch.Tensor:
         """Eq. 5: j = argmin_j ||z - e_j||_2, for z [..., D] -> [...]. In fp32 even inside autocast."""
@@ -224,11 +274,37 @@ class VectorQuantizer(nn.Module):
             )
         return d.argmin(-1)
 
+    @torch.no_grad()
+    def set_codes(self, codes: torch.Tensor, counts: torch.Tensor, which: torch.Tensor | None = None) -> None:
+        """Put `codes` [k, D] into the codebook (all codes, or those in `which`); for EMA also its moving
+        averages, as if each code had been assigned `counts` [k] goals per batch."""
+        which = torch.arange(len(self.codebook), device=codes.device) if which is None else which
+        self.codebook[which] = codes.float()
+        if self.kind == "ema":
+            self.ema_count[which] = counts.float()
+            self.ema_sum[which] = codes.float() * counts.float()[:, None]
+
+    @torch.no_grad()
+    def ema_step(self, z: torch.Tensor, idx: torch.Tensor, eps: float = 1e-5) -> None:
+        """One EMA update from the batch's goals z [B, D] (fp32) and their codes idx [B]."""
+        onehot = F.one_hot(idx, len(self.codebook)).float()  # [B, M]
+        self.ema_count.mul_(self.decay).add_(onehot.sum(0), alpha=1 - self.decay)
+        self.ema_sum.mul_(self.decay).add_(onehot.t() @ z, alpha=1 - self.decay)
+        n = self.ema_count.sum()
+        smoothed = (self.ema_count + eps) / (n + len(self.codebook) * eps) * n  # Laplace smoothing (official)
+        self.codebook.copy_(self.ema_sum / smoothed[:, None])
+
     def forward(self, z: torch.Tensor, alpha: float):
         idx = self.nearest(z)
         e = self.codebook[idx]
-        # Eq. 3: L_VQ = ||sg[z] - e||^2 + alpha ||z - sg[e]||^2 (squared L2 over dims, mean over batch)
-        loss = (z.detach() - e).pow(2).sum(-1).mean() + alpha * (z - e.detach()).pow(2).sum(-1).mean()
+        if self.kind == "ema":
+            # official: commitment alone, a mean over batch and dims; the codes move by EMA, not by gradient
+            loss = alpha * (z - e.detach()).float().pow(2).mean()
+            if self.training and self.update_ema:
+                self.ema_step(z.detach().float(), idx)
+        else:
+            # Eq. 3: L_VQ = ||sg[z] - e||^2 + alpha ||z - sg[e]||^2 (squared L2 over dims, mean over batch)
+            loss = (z.detach() - e).pow(2).sum(-1).mean() + alpha * (z - e.detach()).pow(2).sum(-1).mean()
         z_q = z + (e - z).detach()  # straight-through: forward value e, gradient flows to z
         return z_q, idx, loss
 
@@ -252,6 +328,14 @@ class SkillModel(nn.Module):
         continuous_skills: bool,
         action_encoder: bool,
         multi_head: bool,
+        # the parity options; their defaults here are this code's first layout, so that checkpoints written
+        # before they existed rebuild unchanged (Args' defaults are the official choices)
+        codebook: str = "grad",
+        ema_decay: float = 0.8,
+        decoder_embedding: str = "separate",
+        decoder_input_ln: bool = False,
+        decoder_positions: str = "token",
+        init: str = "torch",
     ):
         super().__init__()
         self.cfg = dict(
@@ -269,6 +353,12 @@ class SkillModel(nn.Module):
             continuous_skills=continuous_skills,
             action_encoder=action_encoder,
             multi_head=multi_head,
+            codebook=codebook,
+            ema_decay=ema_decay,
+            decoder_embedding=decoder_embedding,
+            decoder_input_ln=decoder_input_ln,
+            decoder_positions=decoder_positions,
+            init=init,
         )
         self.H, self.M, self.act_dim = horizon, n_skills, act_dim
         self.use_rg, self.use_vq, self.use_action_encoder, self.multi_head = (
@@ -283,11 +373,23 @@ class SkillModel(nn.Module):
         # G: state difference -> z (Eq. 4, 6). AE ablation: a second MLP encodes the actions.
         self.goal_encoder = mlp(obs_dim, encoder_hidden, skill_dim)
         self.action_encoder = mlp(horizon * act_dim, encoder_hidden, skill_dim) if action_encoder else None
-        self.vq = VectorQuantizer(n_skills, skill_dim)
-        self.embed_skill, self.embed_goal = nn.Linear(skill_dim, d_model), nn.Linear(skill_dim, d_model)
+        self.vq = VectorQuantizer(n_skills, skill_dim, codebook, ema_decay)
+        # the skill and the reached goals are both points of the goal space: official, one embedding for both
+        self.embed_skill = nn.Linear(skill_dim, d_model)
+        self.embed_goal = nn.Linear(skill_dim, d_model) if decoder_embedding == "separate" else None
         self.embed_state, self.embed_action = nn.Linear(obs_dim, d_model), nn.Linear(act_dim, d_model)
+        self.embed_step = nn.Embedding(horizon, d_model) if decoder_positions == "timestep" else None
+        self.input_ln = nn.LayerNorm(d_model) if decoder_input_ln else None
         self.tokens_per_step = 3 if self.use_rg else 2
-        self.decoder = CausalTransformer(n_layers, n_heads, d_model, dropout, 1 + self.tokens_per_step * horizon)
+        self.decoder = CausalTransformer(
+            n_layers,
+            n_heads,
+            d_model,
+            dropout,
+            1 + self.tokens_per_step * horizon,
+            positions=decoder_positions == "token",
+            init=init,
+        )
         self.action_head = nn.Linear(d_model, act_dim * (n_skills if multi_head else 1))
 
     @torch.no_grad()
@@ -334,9 +436,12 @@ class SkillModel(nn.Module):
         B, T, _ = states.shape
         per_step = [self.embed_state(states), self.embed_action(actions)]
         if self.use_rg:
-            per_step.insert(0, self.embed_goal(reached))
+            per_step.insert(0, (self.embed_skill if self.embed_goal is None else self.embed_goal)(reached))
+        if self.embed_step is not None:  # official: the window step h on each of the step's tokens
+            per_step = [e + self.embed_step.weight[:T] for e in per_step]
         steps = torch.stack(per_step, 2).reshape(B, T * self.tokens_per_step, -1)  # [B, T*k, d]
-        x = self.decoder(torch.cat([self.embed_skill(skill)[:, None], steps], 1))  # [B, 1+T*k, d]
+        tokens = torch.cat([self.embed_skill(skill)[:, None], steps], 1)  # [B, 1+T*k, d]
+        x = self.decoder(tokens if self.input_ln is None else self.input_ln(tokens))  # [B, 1+T*k, d]
         state_pos = 1 + torch.arange(T, device=x.device) * self.tokens_per_step + (1 if self.use_rg else 0)
         out = self.action_head(x[:, state_pos])  # [B, T, A] or [B, T, M*A]
         if self.multi_head:  # MH-GO-Skill: the head of the window's skill
@@ -426,15 +531,39 @@ def kmeans(x: torch.Tensor, k: int, iters: int, gen: torch.Generator) -> torch.T
     return centres
 
 
+def commitment_weight(args, model: SkillModel) -> float:
+    """alpha of Eq. 3: --vq-alpha, else 1.0 for the EMA codebook (official) and 0.25 for grad (VQ-VAE)."""
+    if args.vq_alpha is not None:
+        return args.vq_alpha
+    return 1.0 if model.vq.kind == "ema" else 0.25
+
+
+def reseed_due(step: int, args) -> bool:
+    """Re-seed dead codes at this extraction step? Every --reseed-every steps after the k-means
+    initialisation, but never in the last --reseed-every steps: a code put in then would be saved without
+    the encoder and decoder ever having trained against it."""
+    since = step + 1 - args.kmeans_init_step
+    return (
+        args.reseed_every > 0
+        and since > 0
+        and since % args.reseed_every == 0
+        and step + args.reseed_every < args.extract_iters
+    )
+
+
 def run_extraction(
     model: SkillModel, data: EpisodeData, args, opt, sched, gen, amp, writer, start: int = 0, save=None
 ) -> None:
     """Skill extraction (Algorithm 1, top): G, codebook and decoder on action MSE + L_VQ, an equal
     batch of windows per task. The codebook is set by k-means on the goal embeddings at
-    --kmeans-init-step (continuous goals reach the decoder before that), and codes unused for
-    --reseed-every steps are re-seeded with current goal embeddings (both: against skill collapse).
+    --kmeans-init-step (continuous goals reach the decoder before that); with --reseed-every, codes unused
+    for that many steps are re-seeded with current goal embeddings (not in the paper or the official code).
     """
     H, device = model.H, data.device
+    alpha = commitment_weight(args, model)
+    # official scales with the EMA codebook: the action loss a mean over action dims, like the commitment term
+    action_scale = 1.0 / model.act_dim if model.vq.kind == "ema" else 1.0
+    batch = len(data.tasks) * args.batch_per_task
     model.train()
     usage = torch.zeros(args.n_skills, device=device)  # code counts since the last re-seed
     t0, bar = time.time(), progress(range(start, args.extract_iters), desc="extract")
@@ -448,14 +577,16 @@ def run_extraction(
                         for i in range(0, len(ep), 4096)
                     ]
                 )
-                model.vq.codebook.copy_(kmeans(z, args.n_skills, 20, gen))
+                centres = kmeans(z, args.n_skills, 20, gen)
+                share = torch.bincount(torch.cdist(z, centres).argmin(1), minlength=args.n_skills) / len(z)
+                model.vq.set_codes(centres, share * batch)  # EMA counts: goals per batch
             usage.zero_()
         quantize = step >= args.kmeans_init_step or not model.use_vq
         obs_w, act_w = data.windows(*data.sample_per_task(args.batch_per_task, H, gen), H)  # [B, H+1, S], [B, H, A]
         with amp:
-            pred, idx, vq_loss, z = model(obs_w, act_w, args.vq_alpha, quantize=quantize)
+            pred, idx, vq_loss, z = model(obs_w, act_w, alpha, quantize=quantize)
             mse = action_mse(pred, act_w).mean()
-            loss = mse + vq_loss
+            loss = action_scale * mse + vq_loss
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), args.grad_clip)
@@ -463,12 +594,11 @@ def run_extraction(
         sched.step()
         if quantize and model.use_vq:
             usage.index_add_(0, idx, torch.ones_like(idx, dtype=usage.dtype))  # bincount would sync on CUDA
-            if (step + 1 - args.kmeans_init_step) % args.reseed_every == 0:
+            if reseed_due(step, args):
                 dead = (usage == 0).nonzero().flatten()
                 if len(dead):  # re-seed dead codes with goal embeddings of the current batch
-                    with torch.no_grad():
-                        pick = torch.randint(0, len(z), (len(dead),), generator=gen, device=device)
-                        model.vq.codebook[dead] = z.detach().float()[pick]
+                    pick = torch.randint(0, len(z), (len(dead),), generator=gen, device=device)
+                    model.vq.set_codes(z.detach().float()[pick], torch.ones(len(dead), device=device), dead)
                     writer.add_scalar("charts/codes_reseeded", len(dead), step)
                 usage.zero_()
         if step % args.log_every == 0 or step == args.extract_iters - 1:
@@ -595,6 +725,7 @@ def freeze_encoder_and_codebook(model: SkillModel) -> list:
         + (list(model.action_encoder.parameters()) if model.use_action_encoder else [])
     ):
         p.requires_grad_(False)
+    model.vq.update_ema = False  # the EMA codebook moves only in extraction
     return [p for p in model.parameters() if p.requires_grad]
 
 
@@ -611,7 +742,7 @@ def enhancement_step(
 ) -> torch.Tensor:
     """One decoder-only step on windows sampled uniformly per skill class (Algorithm 1, bottom).
 
-    index = build_skill_index(...) on the device; args needs no_resampling, vq_alpha, grad_clip.
+    index = build_skill_index(...) on the device; args needs no_resampling, grad_clip.
     """
     sorted_ep, sorted_t, _, counts, offsets = index
     if args.no_resampling:  # Table 2 ablation: windows uniform over the data
@@ -620,7 +751,7 @@ def enhancement_step(
         pos = sample_uniform_per_class(counts, offsets, batch, gen)
     obs_w, act_w = data.windows(sorted_ep[pos], sorted_t[pos], model.H)
     with amp:
-        pred = model(obs_w, act_w, args.vq_alpha)[0]
+        pred = model(obs_w, act_w, 0.0)[0]  # the VQ loss is not used: G and the codebook are frozen
         mse = action_mse(pred, act_w).mean()
     opt.zero_grad(set_to_none=True)
     mse.backward()
@@ -764,6 +895,12 @@ def model_args_from(args: Args, obs_dim: int) -> dict:
         continuous_skills=args.continuous_skills,
         action_encoder=args.action_encoder,
         multi_head=args.multi_head,
+        codebook=args.codebook,
+        ema_decay=args.ema_decay,
+        decoder_embedding=args.decoder_embedding,
+        decoder_input_ln=args.decoder_input_ln,
+        decoder_positions=args.decoder_positions,
+        init=args.init,
     )
 
 
@@ -777,11 +914,15 @@ def check_args(args: Args) -> None:
         ("--skill-dim", args.skill_dim),
         ("--encoder-hidden", args.encoder_hidden),
         ("--batch-per-task", args.batch_per_task),
-        ("--reseed-every", args.reseed_every),
         ("--log-every", args.log_every),
         ("--save-every", args.save_every),
     )
-    require_counts(("--enhance-iters", args.enhance_iters), ("--warmup-steps", args.warmup_steps), minimum=0)
+    require_counts(
+        ("--enhance-iters", args.enhance_iters),
+        ("--warmup-steps", args.warmup_steps),
+        ("--reseed-every", args.reseed_every),
+        minimum=0,
+    )
     require(args.continuous_skills or args.n_skills >= 2, "--n-skills", args.n_skills, "at least 2 skills")
     require(
         args.continuous_skills or 0 <= args.kmeans_init_step < args.extract_iters,
@@ -798,7 +939,8 @@ def check_args(args: Args) -> None:
     )
     require(args.lr > 0, "--lr", args.lr, "a learning rate > 0")
     require(0 <= args.dropout < 1, "--dropout", args.dropout, "a probability in [0, 1)")
-    require(args.vq_alpha >= 0, "--vq-alpha", args.vq_alpha, "a weight >= 0")
+    require(args.vq_alpha is None or args.vq_alpha >= 0, "--vq-alpha", args.vq_alpha, "a weight >= 0")
+    require(0 < args.ema_decay < 1, "--ema-decay", args.ema_decay, "a decay in (0, 1)")
     require(args.grad_clip > 0, "--grad-clip", args.grad_clip, "a norm > 0")
     if args.action_encoder and not args.no_reached_goal:
         raise GoSkillError(

@@ -227,7 +227,7 @@ def load_task_dataset(path: str, quality: str = "near-optimal") -> dict:
     """
     data, meta = _open_npz(path)
     try:
-        out = _validated_arrays(path, data)
+        out = _validated_arrays(path, data, meta)
     finally:
         data.close()
     order = np.argsort(out["collection_order"], kind="stable")
@@ -244,8 +244,13 @@ def quality_split(d: dict, quality: str) -> dict:
     return {k: v[:n] for k, v in d.items() if k != "metadata"}
 
 
-def _validated_arrays(path: str, data) -> dict:
-    """Every key of SCHEMA (and OPTIONAL, if present) checked for dtype, shape, finiteness and range."""
+def _validated_arrays(path: str, data, meta: dict | None = None) -> dict:
+    """Every key of SCHEMA (and OPTIONAL, if present) checked for dtype, shape, finiteness and range.
+
+    A file whose metadata says `positions_stored: false` (data imported from elsewhere,
+    scripts/import_official_data.py) holds NaN in `rand_vec`: allowed there, refused by replays
+    (`require_stored_positions`)."""
+    no_positions = isinstance(meta, dict) and meta.get("positions_stored") is False
     out, n = {}, None
     for key, (dtype, shape) in {**SCHEMA, **{k: v for k, v in OPTIONAL.items() if k in data.files}}.items():
         if key not in data.files:
@@ -262,7 +267,7 @@ def _validated_arrays(path: str, data) -> dict:
         )
         if arr.shape != want:
             raise DatasetError(f"{path}: key '{key}': expected shape {want}, found {arr.shape}")
-        if arr.dtype.kind == "f" and not np.isfinite(arr).all():
+        if arr.dtype.kind == "f" and not np.isfinite(arr).all() and not (key == "rand_vec" and no_positions):
             raise DatasetError(f"{path}: key '{key}': expected finite values, found NaN or inf")
         if arr.dtype == np.float32 and arr.size and np.abs(arr).max() > 1e18:  # its square would overflow float32
             raise DatasetError(
@@ -306,6 +311,19 @@ def load_datasets(
             )
         out[task] = d
     return out
+
+
+def require_stored_positions(data_dir: str, tasks: list[str]) -> None:
+    """For tools that replay data episodes from their stored reset positions (`rand_vec`): one error line
+    naming the first file that has none (metadata `positions_stored: false`, e.g. the authors' data
+    imported by scripts/import_official_data.py). Reads the metadata only."""
+    for task in tasks:
+        path = os.path.join(data_dir, f"{task}.npz")
+        if read_metadata(path).get("positions_stored") is False:
+            raise DatasetError(
+                f"{path}: key 'rand_vec': no stored reset positions (metadata positions_stored: false, "
+                f"imported data); this tool replays episodes from them and needs data from collect_sac.py"
+            )
 
 
 def data_fingerprint(data: dict[str, dict], quality: str) -> dict:

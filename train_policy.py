@@ -12,7 +12,8 @@ Paper: Sec. 3.2, Algorithm 2, Figure 3 (GO-Skill); Sec. 2, Eq. 1-2 (Prompt-DT ba
     with the phase o drawn from 0..H-1 (official `augment: true`; --no-augment: o = 0)
     tokens  [prompt (r*, s*, z*) x K*,  (r_T, s_T, z_T) x K]          (Prompt-DT layout)
     at each state token s_T: logits over the M skills for z'_T       (Eq. 8)
-    loss    focal loss  -(1 - p)^gamma log p                           (Eq. 9)
+    loss    cross-entropy (official code; --policy-loss ce), or the paper's focal loss
+            -(1 - p)^gamma log p (Eq. 9; --policy-loss focal)
 
 `--policy prompt-dt` and `--policy mtdt` are the flat baselines of the paper on the same data and
 code path: the same transformer over (return-to-go, state, action) per env step, action MSE
@@ -112,8 +113,16 @@ class Args:
     """--policy bc: hidden layers of the MLP"""
     return_scale: float = 1000.0
     """return-to-go is divided by this"""
+    policy_loss: Literal["ce", "focal"] = "ce"
+    """GO-Skill's skill classification loss: ce, plain cross-entropy (what the official trainer computes: its
+    config's `focal_loss: true` is read by no code); focal, Eq. 9 with --focal-gamma (the paper's text, Table 2)"""
     focal_gamma: float = 2.0
-    """focusing parameter gamma of Eq. 9; 0 = plain cross-entropy (Table 2)"""
+    """--policy-loss focal: focusing parameter gamma of Eq. 9 (0 = cross-entropy)"""
+    prompt_layernorm: bool = False
+    """the input LayerNorm also covers the prompt tokens; off: the history tokens only (official GO-Skill and
+    Prompt-DT code)"""
+    init: Literal["gpt2", "torch"] = "gpt2"
+    """gpt2: transformer-block Linear weights N(0, 0.02), biases 0 (official, HF GPT-2); torch: PyTorch's default"""
     lr: float = 3e-4
     """AdamW learning rate"""
     weight_decay: float = 1e-4
@@ -235,6 +244,8 @@ class SeqPolicy(nn.Module):
         use_prompt: bool,
         output: str,
         n_task_heads: int = 1,
+        prompt_layernorm: bool = True,  # defaults of this code's first layout: older checkpoints rebuild unchanged
+        init: str = "torch",
     ):
         super().__init__()
         self.cfg = dict(
@@ -251,7 +262,10 @@ class SeqPolicy(nn.Module):
             use_prompt=use_prompt,
             output=output,
             n_task_heads=n_task_heads,
+            prompt_layernorm=prompt_layernorm,
+            init=init,
         )
+        self.prompt_layernorm = prompt_layernorm
         self.use_prompt, self.output, self.K = use_prompt, output, context_len
         self.token_dim, self.max_timestep, self.out_dim, self.n_task_heads = (
             token_dim,
@@ -266,7 +280,7 @@ class SeqPolicy(nn.Module):
             self.prompt_token, self.prompt_time = nn.Linear(token_dim, d_model), nn.Embedding(max_timestep, d_model)
         self.embed_ln = nn.LayerNorm(d_model)
         self.transformer = CausalTransformer(
-            n_layers, n_heads, d_model, dropout, 3 * (context_len + prompt_len * use_prompt)
+            n_layers, n_heads, d_model, dropout, 3 * (context_len + prompt_len * use_prompt), init=init
         )
         self.head = nn.Linear(d_model, out_dim * n_task_heads)
 
@@ -286,8 +300,11 @@ class SeqPolicy(nn.Module):
         if self.use_prompt:
             p = self.embed((self.prompt_rtg, self.prompt_state, self.prompt_token, self.prompt_time), *prompt)
             n_prompt = p.shape[1]
-            x = torch.cat([p, x], 1)
-        h = self.transformer(self.embed_ln(x))
+            # official (GO-Skill's and Prompt-DT's code): the LayerNorm covers the history, not the prompt
+            x = self.embed_ln(torch.cat([p, x], 1)) if self.prompt_layernorm else torch.cat([p, self.embed_ln(x)], 1)
+        else:
+            x = self.embed_ln(x)
+        h = self.transformer(x)
         out = self.head(h[:, n_prompt + 1 :: 3])  # the state tokens of the history: [B, L, out * heads]
         if self.n_task_heads > 1:  # MH baselines: the head of each sequence's task
             B, L = out.shape[:2]
@@ -439,6 +456,8 @@ def build_policy(args, skill_model, obs_dim: int, max_timestep: int, n_tasks: in
         use_prompt,
         output,
         n_task_heads,
+        args.prompt_layernorm,
+        args.init,
     )
 
 
@@ -447,7 +466,8 @@ def policy_step(model, opt, sched, sampler, args, gen, amp):
     hist, prompt, target, mask, task = sampler.sample(args.batch_per_task, gen)
     with amp:
         pred = model(hist, prompt, task)  # [B, K, out]
-        loss = (policy_loss(model, pred, target, args.focal_gamma) * mask).sum() / mask.sum()
+        gamma = args.focal_gamma if args.policy_loss == "focal" else 0.0  # gamma 0: cross-entropy
+        loss = (policy_loss(model, pred, target, gamma) * mask).sum() / mask.sum()
     opt.zero_grad(set_to_none=True)
     loss.backward()
     torch.nn.utils.clip_grad_norm_(model.parameters(), args.grad_clip)

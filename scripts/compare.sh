@@ -1,47 +1,65 @@
 #!/usr/bin/env bash
 # GO-Skill vs Prompt-DT, MTDT, MH-Prompt-DT, MH-MTDT and BC, laptop scale, the paper's protocol: fresh
-# random positions, 50 evaluation episodes per task. The same number of gradient steps for every method
-# (2000): GO-Skill 500 extraction + 500 enhancement + 1000 policy steps; the flat baselines and BC 2000
-# policy steps.
+# random positions, 50 evaluation episodes per task, ITERS iterations per method (default 2000).
+# Iterations are counted the paper's way (App. B, official main_skill_dt.py): GO-Skill spends t_e = 30 % on
+# skill extraction, then each remaining iteration is one policy step plus one decoder (enhancement) step
+# (2000: 600 extraction + 1400 x (policy + decoder)); every flat baseline and BC takes ITERS policy steps.
+# go-skill-equal-steps keeps the strict equal-gradient-step budget beside it (25 % extraction + 25 %
+# enhancement + 50 % policy: 500 + 500 + 1000 at 2000).
 # Usage: PY=.venv/bin/python bash scripts/compare.sh [seeds...]     (default seeds 1 2 3)
 # Settings (environment):
 #   DATA       dataset folder (default data: the quick start's scripted MT10 data, collected if missing;
 #              data/sac-replay for the SAC-Replay data of scripts/sac_replay_mt10.sh)
 #   OUT        where runs go (default bench): checkpoints OUT/ck, logs OUT/logs, results OUT/results
 #   QUALITIES  data splits (default near-optimal; "near-optimal sub-optimal" for both)
-#   METHODS    default "go-skill bc prompt-dt mtdt mh-prompt-dt mh-mtdt"; ablations: no-vq no-resampling
-#              no-rg ae mh no-focal no-augment
+#   ITERS      iterations per method (default 2000)
+#   METHODS    default "go-skill bc prompt-dt mtdt mh-prompt-dt mh-mtdt"; more: go-skill-equal-steps;
+#              ablations (Tables 1, 2): no-vq no-resampling no-rg ae mh focal no-augment;
+#              the parity swaps (docs/implementation.md): legacy (this code's first choices, all at once),
+#              grad-codebook reseed separate-embedding no-input-ln token-positions torch-init prompt-ln
 #   JOBS       one-thread jobs at a time (default 2)
 # A re-run skips finished runs.
 set -euo pipefail
-export OMP_NUM_THREADS=1 PY=${PY:-python} DATA=${DATA:-data} OUT=${OUT:-bench}
+export OMP_NUM_THREADS=1 PY=${PY:-python} DATA=${DATA:-data} OUT=${OUT:-bench} ITERS=${ITERS:-2000}
 seeds=("${@:-1 2 3}")
 QUALITIES=${QUALITIES:-near-optimal}
 METHODS=${METHODS:-go-skill bc prompt-dt mtdt mh-prompt-dt mh-mtdt}
 if [ "$DATA" = data ] && [ ! -f data/reach-v3.npz ]; then
   $PY collect_sac.py --behavior scripted --tasks mt10 --episodes-per-task 50 --num-workers 2
 fi
-export SKILL="--n-layers 2 --d-model 128 --n-heads 4 --encoder-hidden 128 --extract-iters 500 --enhance-iters 500 \
-  --kmeans-init-step 100 --reseed-every 100 --warmup-steps 100"
+export SKILL="--n-layers 2 --d-model 128 --n-heads 4 --encoder-hidden 128 --warmup-steps 100"
 export POLICY="--n-layers 2 --d-model 128 --n-heads 4 --context-len 10 --prompt-len 5 --warmup-steps 100"
+export LEGACY_SKILL="--codebook grad --reseed-every 100 --decoder-embedding separate --no-decoder-input-ln \
+  --decoder-positions token --init torch"
+export LEGACY_POLICY="--policy-loss focal --prompt-layernorm --init torch"
 job() {  # job <quality> <method> <seed>: train and evaluate one run
   local q=$1 m=$2 s=$3 ck=$OUT/ck/$1/$2/s$3 out=$OUT/results/$1/$2/s$3 xs="" xp=""
   local common="--tasks mt10 --data-dir $DATA --data-quality $q --seed $s"
-  case $m in  # the ablations: Table 1 and 2 of the paper, one flag each
+  local ex=$((ITERS * 3 / 10)) both=$((ITERS - ITERS * 3 / 10))  # the paper's t_e = 30 %
+  case $m in  # the ablations (Tables 1 and 2 of the paper) and the parity swaps, one flag each
     no-rg) xs="--no-reached-goal" ;;           no-vq) xs="--continuous-skills" ;;
     ae) xs="--action-encoder --no-reached-goal" ;; no-resampling) xs="--no-resampling" ;;
-    mh) xs="--multi-head" ;;                   no-focal) xp="--focal-gamma 0" ;;
-    no-augment) xp="--no-augment" ;;
+    mh) xs="--multi-head" ;;                   focal) xp="--policy-loss focal" ;;
+    no-augment) xp="--no-augment" ;;           legacy) xs=$LEGACY_SKILL xp=$LEGACY_POLICY ;;
+    grad-codebook) xs="--codebook grad" ;;     reseed) xs="--reseed-every 100" ;;
+    separate-embedding) xs="--decoder-embedding separate" ;; no-input-ln) xs="--no-decoder-input-ln" ;;
+    token-positions) xs="--decoder-positions token" ;; torch-init) xs="--init torch" xp="--init torch" ;;
+    prompt-ln) xp="--prompt-layernorm" ;;
+    go-skill-equal-steps) ex=$((ITERS / 4)) both=$((ITERS / 4)) ;;
   esac
+  local policy_iters=$both
+  [ "$m" = go-skill-equal-steps ] && policy_iters=$((ITERS / 2))
   [ -f "$out/results.json" ] && return 0  # done in an earlier invocation
   mkdir -p "$OUT/logs" && exec > "$OUT/logs/$q-$m-s$s.log" 2>&1
   case $m in
-    prompt-dt|mtdt|mh-prompt-dt|mh-mtdt|bc)  # the same number of gradient steps: 500 + 500 + 1000
-      $PY train_policy.py --policy "$m" $common $POLICY --iters 2000 --output-dir "$ck" &&
+    prompt-dt|mtdt|mh-prompt-dt|mh-mtdt|bc)  # ITERS policy steps
+      $PY train_policy.py --policy "$m" $common $POLICY --iters "$ITERS" --output-dir "$ck" &&
       $PY evaluate.py --seed "$s" --policy-checkpoint "$ck/policy.pt" --output-dir "$out" ;;
-    *)
-      $PY extract_skills.py $common $SKILL $xs --output-dir "$ck" &&
-      $PY train_policy.py $common $POLICY $xp --iters 1000 --skill-checkpoint "$ck/skills_extract.pt" --output-dir "$ck" &&
+    *)  # k-means after 1/6 of extraction (100 of 600 at 2000 iterations)
+      $PY extract_skills.py $common $SKILL $xs --extract-iters "$ex" --enhance-iters "$both" \
+        --kmeans-init-step $((ex / 6)) --output-dir "$ck" &&
+      $PY train_policy.py $common $POLICY $xp --iters "$policy_iters" --skill-checkpoint "$ck/skills_extract.pt" \
+        --output-dir "$ck" &&
       $PY evaluate.py --seed "$s" --skill-checkpoint "$ck/skills.pt" --policy-checkpoint "$ck/policy.pt" --output-dir "$out" ;;
   esac
 }

@@ -13,7 +13,11 @@ from its stored `rand_vec` three ways:
 
 If the oracle succeeds where the policy fails, the skills and the decoder can do the task and the
 high-level policy picks the wrong skills; if the oracle fails too, the decoder (or the skill set) is the
-weak part. Writes <output-dir>/oracle_skills.{json,md}.
+weak part. Caveat: the oracle is confounded by drift. Its skill sequence is the data's, open-loop, so once
+the decoder's states leave the data's, later labels belong to states the agent is not in; an oracle failure
+mixes decoder imprecision with that drift. scripts/decoder_error.py measures the decoder without drift
+(teacher-forced, each window's own code, beside BC on the same states).
+Writes <output-dir>/oracle_skills.{json,md}.
 
 Run:  python scripts/oracle_skills.py --skill-checkpoint checkpoints/skills.pt \\
           --policy-checkpoint checkpoints/policy.pt --data-dir data --episodes-per-task 10
@@ -41,6 +45,7 @@ from goskill_utils import (  # noqa: E402
     ensure_writable,
     load_datasets,
     require_counts,
+    require_stored_positions,
     write_json,
     write_text,
 )
@@ -134,6 +139,7 @@ def main(args: Args) -> None:
         )
     oracle = OracleSkills(agent.policy, policy_ck, agent.skill, seed=args.seed)
     tasks = args.tasks.split(",") if args.tasks else policy_ck["tasks"]
+    require_stored_positions(args.data_dir, tasks)  # every episode is replayed from its stored position
     data = load_datasets(args.data_dir, tasks, args.data_quality, policy_ck["benchmark_seed"])
     H = agent.skill.H
     decisions = torch.arange(0, EPISODE_LEN, H)  # the decision points T = 0, H, 2H, ... of a 500-step episode

@@ -37,6 +37,7 @@ from goskill_utils import (  # noqa: E402
     ensure_writable,
     load_datasets,
     require_counts,
+    require_stored_positions,
 )
 
 
@@ -96,13 +97,14 @@ def main(args: Args) -> None:
 
     require_counts(("--per-skill", args.per_skill), ("--size", args.size))
     ensure_writable(os.path.dirname(os.path.abspath(args.output)))
-    check_rendering()
     model, ck = load_skill_model(args.skill_checkpoint)
     if not model.use_vq:
         raise GoSkillError(
             f"{args.skill_checkpoint}: field 'model_args.continuous_skills': expected discrete skills (a codebook)"
         )
     tasks = args.tasks.split(",") if args.tasks else ck["tasks"]
+    require_stored_positions(args.data_dir, tasks)  # every example is replayed from its stored position
+    check_rendering()
     data = load_datasets(args.data_dir, tasks, args.data_quality)
     starts = torch.arange(0, EPISODE_LEN - model.H + 1)
     labels = {

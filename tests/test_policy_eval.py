@@ -730,3 +730,32 @@ def test_oracle_skills_drive_the_decoder_with_the_data_labels(skills_a, policies
         for k in ("oracle_success", "policy_success"):
             assert 0.0 <= r[k] <= 1.0
     assert (tmp_path / "out" / "oracle_skills.md").read_text().count("\n") == len(res["tasks"]) + 3
+
+
+def test_decoder_error_is_the_training_path_error_on_successful_windows(skills_a, policies, dataset, tmp_path):
+    """scripts/decoder_error.py: the teacher-forced decoder error with each window's own code equals the
+    training forward pass (SkillModel.forward: skill_input -> quantize -> decode) on the same windows of the
+    latest successful episodes, and BC's error is its own forward on the same states."""
+    run_stage("scripts/decoder_error", ["--skill-checkpoint", skills_a.out / "skills.pt",
+                                        "--bc-checkpoint", policies("bc").path, "--data-dir", dataset,
+                                        "--episodes-per-task", "2", "--output-dir", tmp_path / "out"], tmp_path)  # fmt: skip
+    res = json.loads((tmp_path / "out" / "decoder_error.json").read_text())
+    model, _ = es.load_skill_model(str(skills_a.out / "skills.pt"))
+    bc, bc_ck = tp.load_policy(str(policies("bc").path))
+    bc.eval()
+    assert res["tasks"], "no task measured"
+    for task, r in res["tasks"].items():
+        d = gu.load_task_dataset(str(dataset / f"{task}.npz"))
+        eps = np.sort(np.flatnonzero(d["success"].any(1))[::-1][:2])
+        starts = list(range(0, 500 - model.H + 1, model.H))
+        assert r["episodes"] == len(eps) and r["windows"] == len(eps) * len(starts)
+        obs = torch.as_tensor(d["observations"][eps], dtype=torch.float32)
+        act = torch.as_tensor(d["actions"][eps], dtype=torch.float32)
+        t = torch.tensor(starts)[:, None] + torch.arange(model.H + 1)
+        obs_w, act_w = obs[:, t].flatten(0, 1), act[:, t[:, :-1]].flatten(0, 1)
+        with torch.no_grad():
+            pred = model(model.normalize(obs_w), act_w, 0.0)[0]
+            bc_pred = bc((None, (obs_w[:, :-1] - bc_ck["obs_mean"]) / bc_ck["obs_std"], None, None))
+        assert r["decoder"] == pytest.approx(es.action_mse(pred, act_w).mean().item(), rel=1e-4)
+        assert r["bc"] == pytest.approx(es.action_mse(bc_pred, act_w).mean().item(), rel=1e-4)
+        assert len(r["decoder_by_step"]) == model.H

@@ -6,6 +6,7 @@ episode, the MH baselines' per-task heads, and the bf16 training path that a GPU
 from __future__ import annotations
 
 import contextlib
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -189,6 +190,9 @@ def extraction_args(**kw):
         batch_per_task=16,
         no_resampling=False,
         focal_gamma=2.0,
+        policy_loss="focal",
+        prompt_layernorm=False,
+        init="torch",
         return_scale=100.0,
     )
     return SimpleNamespace(**{**base, **kw})
@@ -322,6 +326,26 @@ def test_dead_codes_are_reseeded_with_goal_embeddings(reseed_every, monkeypatch)
     else:
         assert "charts/codes_reseeded" not in writer.scalars
         assert torch.allclose(code0, torch.full_like(code0, 1e3), rtol=1e-3)
+
+
+def test_no_code_is_reseeded_in_the_last_reseed_every_steps(monkeypatch):
+    """Every code saved after extraction trained with the encoder and decoder for >= --reseed-every steps:
+    with every window on code 0 (all others dead at every check), re-seeds happen at steps 1 and 3 of 6,
+    not at step 5 (the old rule re-seeded on the very last step, straight into skills_extract.pt)."""
+    raw, model, mean, std = random_tasks_and_model()
+    data = es.EpisodeData(raw, ["a", "b"], mean, std, "cpu")
+    monkeypatch.setattr(es.VectorQuantizer, "nearest", lambda self, z: torch.zeros(z.shape[:-1], dtype=torch.long))
+    args = extraction_args(extract_iters=6, kmeans_init_step=0, reseed_every=2)
+    opt, sched = es.make_optimizer(model, args)
+    writer = RecordingWriter()
+    es.run_extraction(model, data, args, opt, sched, torch.Generator().manual_seed(0), contextlib.nullcontext(), writer)
+    assert [step for step, _ in writer.scalars["charts/codes_reseeded"]] == [1, 3]
+    # the schedule itself: the quick start's sizes (2000, k-means at 200, every 200) end at 1799, not 1999
+    quick = SimpleNamespace(extract_iters=2000, kmeans_init_step=200, reseed_every=200)
+    assert [s for s in range(2000) if es.reseed_due(s, quick)] == list(range(399, 1800, 200))
+    assert not any(
+        es.reseed_due(s, SimpleNamespace(extract_iters=50, kmeans_init_step=0, reseed_every=0)) for s in range(50)
+    )
 
 
 def test_focal_gamma_reaches_the_policy_loss():

@@ -173,6 +173,61 @@ def test_vq_unused_codes_get_no_gradient():
     assert torch.count_nonzero(vq.codebook.grad[2]) == 0 and torch.count_nonzero(vq.codebook.grad[:2]) > 0
 
 
+def test_ema_codebook_update_on_hand_example():
+    """--codebook ema: counts and sums are moving averages (decay d), a code is sum / Laplace-smoothed count;
+    the loss is the commitment term alone, a mean over batch and dims, and reaches z only."""
+    vq = es.VectorQuantizer(3, 2, kind="ema", decay=0.5)
+    e0 = torch.tensor([[0.0, 0.0], [1.0, 1.0], [-2.0, 0.0]])
+    vq.set_codes(e0, torch.tensor([2.0, 1.0, 1.0]))  # as if code 0 had 2 goals per batch, codes 1, 2 one
+    z = torch.tensor([[0.2, 0.1], [0.9, 1.3], [-1.5, 0.2], [0.4, -0.1]], requires_grad=True)
+    vq.train()
+    z_q, idx, loss = vq(z, 1.0)
+    assert idx.tolist() == [0, 1, 2, 0]
+    assert torch.allclose(z_q, e0[idx], atol=1e-6)  # the forward value is the code before the update
+    # by hand: squared distances 0.05, 0.10, 0.29, 0.17 over 4 x 2 entries
+    assert loss.item() == pytest.approx((0.05 + 0.10 + 0.29 + 0.17) / 8, rel=1e-5)
+    count = 0.5 * torch.tensor([2.0, 1.0, 1.0]) + 0.5 * torch.tensor([2.0, 1.0, 1.0])  # = [2, 1, 1]
+    sums = 0.5 * e0 * torch.tensor([2.0, 1.0, 1.0])[:, None] + 0.5 * torch.tensor([[0.6, 0.0], [0.9, 1.3], [-1.5, 0.2]])
+    n, eps = count.sum(), 1e-5
+    want = sums / ((count + eps) / (n + 3 * eps) * n)[:, None]
+    assert torch.allclose(vq.codebook.detach(), want, atol=1e-5)
+    # code 0 by hand: sum 0.5 * 2 * (0, 0) + 0.5 * ((0.2, 0.1) + (0.4, -0.1)) = (0.3, 0), count 2
+    assert torch.allclose(vq.codebook[0].detach(), torch.tensor([0.15, 0.0]), atol=1e-4)
+    loss.backward()
+    assert torch.allclose(z.grad, 2 * (z.detach() - e0[idx]) / 8, atol=1e-6)
+    assert vq.codebook.grad is None  # codes move by EMA only
+    # eval mode, and a frozen codebook (enhancement), leave the codes where they are
+    before = vq.codebook.detach().clone()
+    vq.eval()
+    vq(z.detach(), 1.0)
+    vq.train()
+    vq.update_ema = False
+    vq(z.detach(), 1.0)
+    assert torch.equal(vq.codebook.detach(), before)
+
+
+def test_ema_codebook_follows_moving_goals_where_grad_lags():
+    """The reason for EMA at small budgets: goals that move as the encoder trains. Two clusters drift
+    away; after 20 steps the EMA codes sit on them, gradient codes (Adam, lr 3e-4) have barely moved."""
+    torch.manual_seed(0)
+    centres = torch.tensor([[0.0, 0.0], [1.0, 1.0]])
+    ema, grad = es.VectorQuantizer(2, 2, kind="ema"), es.VectorQuantizer(2, 2, kind="grad")
+    for vq in (ema, grad):
+        vq.set_codes(centres, torch.tensor([32.0, 32.0]))
+    opt = torch.optim.Adam(grad.parameters(), lr=3e-4)
+    for step in range(20):
+        shift = 0.02 * (step + 1)
+        z = torch.cat([centres[0] + shift + 0.01 * torch.randn(32, 2), centres[1] - shift + 0.01 * torch.randn(32, 2)])
+        ema(z, 1.0)
+        opt.zero_grad()
+        grad(z, 0.25)[2].backward()
+        opt.step()
+    target = centres + torch.tensor([[0.4, 0.4], [-0.4, -0.4]])
+    # EMA lags a steady drift by speed * d / (1 - d) = 0.02 * 4 per coordinate: 0.113 here
+    assert (ema.codebook.detach() - target).norm(dim=1).max() < 0.13
+    assert (grad.codebook.detach() - target).norm(dim=1).min() > 0.3
+
+
 # ----------------------------------------------------------------------------------------------
 # 2. goals (Eq. 4, 6) and the causal decoder (Eq. 7)
 # ----------------------------------------------------------------------------------------------
