@@ -736,9 +736,9 @@ def test_decoder_error_is_the_training_path_error_on_successful_windows(skills_a
     """scripts/decoder_error.py: the teacher-forced decoder error with each window's own code equals the
     training forward pass (SkillModel.forward: skill_input -> quantize -> decode) on the same windows of the
     latest successful episodes, and BC's error is its own forward on the same states."""
-    run_stage("scripts/decoder_error", ["--skill-checkpoint", skills_a.out / "skills.pt",
-                                        "--bc-checkpoint", policies("bc").path, "--data-dir", dataset,
-                                        "--episodes-per-task", "2", "--output-dir", tmp_path / "out"], tmp_path)  # fmt: skip
+    args = ["--skill-checkpoint", skills_a.out / "skills.pt", "--bc-checkpoint", policies("bc").path,
+            "--data-dir", dataset, "--episodes-per-task", "2", "--output-dir", tmp_path / "out"]  # fmt: skip
+    run_stage("scripts/decoder_error", args, tmp_path)
     res = json.loads((tmp_path / "out" / "decoder_error.json").read_text())
     model, _ = es.load_skill_model(str(skills_a.out / "skills.pt"))
     bc, bc_ck = tp.load_policy(str(policies("bc").path))
