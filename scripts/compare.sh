@@ -17,6 +17,9 @@
 #              ablations (Tables 1, 2): no-vq no-resampling no-rg ae mh focal no-augment;
 #              the parity swaps (docs/implementation.md): legacy (this code's first choices, all at once),
 #              grad-codebook reseed separate-embedding no-input-ln token-positions torch-init prompt-ln
+#              official-go-skill: the authors' own code on the same data, sizes and iterations
+#              (scripts/official_parity.py; needs OFFICIAL_DIR, a local checkout of DarkDawn233/GoSkill, and
+#              `pip install -r scripts/requirements-official.txt`)
 #   JOBS       one-thread jobs at a time (default 2)
 # A re-run skips finished runs.
 set -euo pipefail
@@ -52,6 +55,11 @@ job() {  # job <quality> <method> <seed>: train and evaluate one run
   [ -f "$out/results.json" ] && return 0  # done in an earlier invocation
   mkdir -p "$OUT/logs" && exec > "$OUT/logs/$q-$m-s$s.log" 2>&1
   case $m in
+    official-go-skill)  # the same sizes, t_e = 30 % and the interleaved phase, in the authors' code
+      $PY scripts/official_parity.py --official-dir "${OFFICIAL_DIR:?set OFFICIAL_DIR to a checkout of DarkDawn233/GoSkill}" \
+        --data-dir "$DATA" --tasks mt10 --data-quality "$q" --seed "$s" --n-layers 2 --d-model 128 --n-heads 4 \
+        --context-len 10 --prompt-len 5 --warmup-steps 100 --extract-iters "$ex" --policy-iters "$both" \
+        --output-dir "$out" ;;
     prompt-dt|mtdt|mh-prompt-dt|mh-mtdt|bc)  # ITERS policy steps
       $PY train_policy.py --policy "$m" $common $POLICY --iters "$ITERS" --output-dir "$ck" &&
       $PY evaluate.py --seed "$s" --policy-checkpoint "$ck/policy.pt" --output-dir "$out" ;;
