@@ -150,6 +150,9 @@ class Args:
     """write `skills_last.pt` for --resume every this many iterations"""
     resume: bool = False
     """continue from `<output-dir>/skills_last.pt` (the model args must match)"""
+    snapshot_every: int = 0
+    """also write `skills_enhance_<k>.pt` after every this many enhancement iterations k, for learning curves
+    (scripts/learning_curve.py pairs it with the policy's `policy_<k>.pt`); 0: none"""
 
     # ablations (paper Table 1, Table 2, Sec. 5.2, Figure 6)
     no_reached_goal: bool = False
@@ -772,6 +775,7 @@ def run_enhancement(
     start: int = 0,
     opt_state=None,
     save=None,
+    snapshot=None,
 ):
     """Skill enhancement (Algorithm 1, bottom): G and the codebook frozen, the decoder alone retrained on
     batches drawn uniformly over skill classes (resampling; `--no-resampling`: uniformly over windows),
@@ -798,6 +802,8 @@ def run_enhancement(
         if (step + 1) % args.save_every == 0 and save is not None:
             check_finite(mse, "enhancement (action MSE)", step)
             save(step + 1, opt_e)
+        if snapshot is not None and args.snapshot_every and (step + 1 - args.extract_iters) % args.snapshot_every == 0:
+            snapshot(step + 1, opt_e)
     if total_iters > first:
         el = time.time() - t0
         print(
@@ -921,6 +927,7 @@ def check_args(args: Args) -> None:
         ("--enhance-iters", args.enhance_iters),
         ("--warmup-steps", args.warmup_steps),
         ("--reseed-every", args.reseed_every),
+        ("--snapshot-every", args.snapshot_every),
         minimum=0,
     )
     require(args.continuous_skills or args.n_skills >= 2, "--n-skills", args.n_skills, "at least 2 skills")
@@ -1081,7 +1088,11 @@ def main(args: Args) -> None:
     # skill enhancement: decoder only, batches uniform over skill classes (Algorithm 1, bottom)
     opt_state = ck["optimizer"] if start and ck["stage"] == "enhance" else None
     save = lambda step, opt_e: save_atomic(run.checkpoint(model, step, "enhance", opt_e), paths["_last"])
-    opt_e = run_enhancement(model, data, index, eval_sets, args, gen, amp, writer, start, opt_state, save)
+    snapshot = lambda step, opt_e: save_atomic(
+        run.checkpoint(model, step, "enhance", opt_e),
+        os.path.join(args.output_dir, f"skills_enhance_{step - args.extract_iters}.pt"),
+    )
+    opt_e = run_enhancement(model, data, index, eval_sets, args, gen, amp, writer, start, opt_state, save, snapshot)
 
     mse = per_skill_mse(model, data, eval_sets, amp)
     run.stats["mse_per_skill_after_enhancement"] = {str(k): v for k, v in mse.items()}

@@ -27,6 +27,7 @@ Run:  python train_policy.py --tasks mt10                       (paper defaults,
 
 from __future__ import annotations
 
+import math
 import os
 import time
 from dataclasses import asdict, dataclass
@@ -141,6 +142,12 @@ class Args:
     """write `policy_last.pt` for --resume every this many iterations"""
     resume: bool = False
     """continue from `<output-dir>/policy_last.pt`"""
+    snapshot_every: int = 0
+    """also write `policy_<iteration>.pt` every this many iterations, for learning curves
+    (scripts/learning_curve.py); 0: none. Training is the same with and without"""
+    top_fraction: float = 1.0
+    """train on each task's best this fraction of episodes by return (`--policy bc --top-fraction 0.1`:
+    filtered BC, the standard floor on mixed-quality data); 1.0: every episode"""
 
 
 # ----------------------------------------------------------------------------------------------
@@ -406,9 +413,18 @@ def load_policy(path: str, device="cpu") -> tuple[nn.Module, dict]:
     return model, ck
 
 
+def top_episodes(d: dict, fraction: float) -> dict:
+    """A task's best `fraction` of episodes by return (at least one), kept in collection order (filtered BC)."""
+    n = len(d["rewards"])
+    keep = np.sort(np.argsort(-d["rewards"].sum(1), kind="stable")[: max(1, math.ceil(fraction * n))])
+    return {k: (v if k == "metadata" else v[keep]) for k, v in d.items()}
+
+
 def prepare(args, tasks: list[str], device, skill_ck_path: str | None):
     """Data, frozen skill model and sequences for a policy run (shared with finetune_ml45.py)."""
     data = load_datasets(args.data_dir, tasks, args.data_quality)
+    if args.top_fraction < 1.0:
+        data = {t: top_episodes(d, args.top_fraction) for t, d in data.items()}
     skill_model, skill_ck = None, None
     if args.policy == "go-skill":
         skill_model, skill_ck = load_skill_model(skill_ck_path, device)
@@ -571,7 +587,8 @@ def check_args(args: Args) -> None:
         ("--log-every", args.log_every),
         ("--save-every", args.save_every),
     )
-    require_counts(("--warmup-steps", args.warmup_steps), minimum=0)
+    require_counts(("--warmup-steps", args.warmup_steps), ("--snapshot-every", args.snapshot_every), minimum=0)
+    require(0 < args.top_fraction <= 1, "--top-fraction", args.top_fraction, "a fraction in (0, 1]")
     require(args.d_model % args.n_heads == 0, "--d-model", args.d_model, f"a multiple of --n-heads {args.n_heads}")
     require(args.warmup_steps < args.iters, "--warmup-steps", args.warmup_steps, f"fewer than --iters {args.iters}")
     require(args.lr > 0, "--lr", args.lr, "a learning rate > 0")
@@ -657,9 +674,13 @@ def main(args: Args) -> None:
     t0, step = time.time(), start
     while step < args.iters:
         n = min(args.save_every - step % args.save_every, args.iters - step)
+        if args.snapshot_every:
+            n = min(n, args.snapshot_every - step % args.snapshot_every)
         losses = train_steps(model, opt, sched, sampler, args, gen, amp, n, step, writer)
         step += n
         save_atomic(ckpt(step), last)
+        if args.snapshot_every and step % args.snapshot_every == 0:
+            save_atomic(ckpt(step), os.path.join(args.output_dir, f"policy_{step}.pt"))
         print(f"iteration {step}: loss {losses[-100:].mean().item():.4f}")
     el = time.time() - t0
     print(f"policy: {args.iters - start} iterations in {el:.0f}s ({el / max(1, args.iters - start):.3f} s/iteration)")

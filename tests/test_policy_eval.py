@@ -31,6 +31,8 @@ from helpers import (
     EPISODES,
     OBS_DIM,
     POLICY_ARGS,
+    POLICY_TINY,
+    SKILLS_A_ARGS,
     TASKS,
     TINY,
     assert_one_error_line,
@@ -759,3 +761,43 @@ def test_decoder_error_is_the_training_path_error_on_successful_windows(skills_a
         assert r["decoder"] == pytest.approx(es.action_mse(pred, act_w).mean().item(), rel=1e-4)
         assert r["bc"] == pytest.approx(es.action_mse(bc_pred, act_w).mean().item(), rel=1e-4)
         assert len(r["decoder_by_step"]) == model.H
+
+
+def test_snapshots_leave_training_unchanged_and_the_curve_deploys_them(skills_a, dataset, tmp_path):
+    """--snapshot-every: the skill model and the policy come out bit for bit as without snapshots; the curve
+    has one point per snapshot at iteration t_e + k (the paper's count), and its last point is what
+    evaluate.py prints for the same pair of checkpoints, seed and episodes."""
+    run = tmp_path / "run"
+    run_stage("extract_skills", [*SKILLS_A_ARGS, "--snapshot-every", "20", "--data-dir", dataset, "--output-dir", run],
+              tmp_path)  # fmt: skip
+    same = torch.load(run / "skills.pt", weights_only=True)["model"]
+    ref = torch.load(skills_a.out / "skills.pt", weights_only=True)["model"]
+    assert all(torch.equal(same[k], ref[k]) for k in ref)
+    assert sorted(p.name for p in run.glob("skills_enhance_*.pt")) == ["skills_enhance_20.pt", "skills_enhance_40.pt"]
+    policy = [*POLICY_TINY, "--iters", "40", "--skill-checkpoint", run / "skills_extract.pt", "--data-dir", dataset]
+    run_stage("train_policy", [*policy, "--snapshot-every", "20", "--output-dir", run], tmp_path)
+    run_stage("train_policy", [*policy, "--output-dir", tmp_path / "plain"], tmp_path)
+    a = torch.load(run / "policy.pt", weights_only=True)["model"]
+    b = torch.load(tmp_path / "plain" / "policy.pt", weights_only=True)["model"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    run_stage("scripts/learning_curve", ["--run-dir", run, "--episodes-per-task", "2", "--envs-per-task", "2",
+                                         "--seed", "3"], tmp_path)  # fmt: skip
+    curve = json.loads((run / "curve.json").read_text())
+    assert [q["iteration"] for q in curve["points"]] == [60 + 20, 60 + 40]  # t_e = 60 extraction iterations
+    pair = ["--skill-checkpoint", run / "skills_enhance_40.pt", "--policy-checkpoint", run / "policy_40.pt"]
+    run_stage("evaluate", [*pair, "--episodes-per-task", "2", "--envs-per-task", "2", "--seed", "3",
+                           "--output-dir", tmp_path / "eval"], tmp_path)  # fmt: skip
+    res = json.loads((tmp_path / "eval" / "results.json").read_text())
+    assert curve["points"][-1]["success"] == res["mean_success_rate"]
+    assert curve["points"][-1]["return"] == pytest.approx(res["mean_return"], rel=1e-9)
+
+
+def test_top_fraction_keeps_each_tasks_best_episodes_in_collection_order():
+    """Filtered BC's data: the best ceil(f * n) episodes by return, in their original order."""
+    rewards = np.array([[1.0, 1.0], [5.0, 0.0], [0.0, 0.5], [3.0, 3.0], [2.0, 2.0]])  # returns 2, 5, 0.5, 6, 4
+    d = {"rewards": rewards, "observations": np.arange(5)[:, None], "metadata": {"x": 1}}
+    top = tp.top_episodes(d, 0.4)
+    assert top["observations"].ravel().tolist() == [1, 3]  # returns 5 and 6, in collection order
+    assert top["metadata"] == {"x": 1}
+    assert tp.top_episodes(d, 0.01)["observations"].ravel().tolist() == [3]  # at least one episode
+    assert tp.top_episodes(d, 1.0)["observations"].ravel().tolist() == [0, 1, 2, 3, 4]
