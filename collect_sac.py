@@ -13,8 +13,9 @@ Two behaviours:
                        256x256 MLPs), the paper's data. 2M steps per task is a cluster job:
                        one task per job (README, "Cluster-scale SAC collection").
   --behavior scripted  MetaWorld's scripted expert plus Gaussian action noise whose std decays
-                       linearly over the task's episodes from --noise-start to --noise-end:
-                       a fast stand-in for the random -> expert progression of SAC-Replay.
+                       over the task's episodes from --noise-start to --noise-end (--noise-schedule
+                       linear or quadratic): a fast stand-in for the random -> expert progression of
+                       SAC-Replay.
 
 Run:
   python collect_sac.py --behavior scripted --tasks mt10 --episodes-per-task 50 --num-workers 2
@@ -212,7 +213,9 @@ class Args:
     noise_start: float = 1.0
     """scripted: Gaussian action-noise std of the first (non-random) episode"""
     noise_end: float = 0.0
-    """scripted: action-noise std of the last episode (linear decay in between)"""
+    """scripted: action-noise std of the last episode (--noise-schedule decides the decay in between)"""
+    noise_schedule: Literal["linear", "quadratic"] = "linear"
+    """scripted: std over the noisy episodes (u = 0 -> 1): linear end + (start - end)(1 - u), quadratic (1 - u)^2"""
     random_episodes: int = 0
     """scripted: the first episodes use uniform random actions (like SAC's warm-up)"""
 
@@ -377,9 +380,13 @@ def make_metadata(task: str, args: Args, **extra) -> dict:
 # --behavior scripted: noisy scripted expert
 # ----------------------------------------------------------------------------------------------
 def noise_schedule(args: Args) -> np.ndarray:
-    """Per-episode action-noise std: linear from noise_start to noise_end; inf marks random episodes."""
+    """Per-episode action-noise std from noise_start to noise_end, linear or quadratic in the episode index
+    (--noise-schedule); inf marks random episodes."""
     n = args.episodes_per_task
-    std = np.linspace(args.noise_start, args.noise_end, max(n - args.random_episodes, 1))
+    m = max(n - args.random_episodes, 1)
+    std = np.linspace(args.noise_start, args.noise_end, m)
+    if args.noise_schedule == "quadratic":  # (1 - u)^2 in place of (1 - u), u = 0 -> 1 over the m episodes
+        std = args.noise_end + (args.noise_start - args.noise_end) * np.linspace(1.0, 0.0, m) ** 2
     std = np.concatenate([np.full(args.random_episodes, np.inf), std])[:n]
     return std.astype(np.float32)
 

@@ -257,6 +257,16 @@ def test_scripted_actions_replay(scripted, task):
     replay(task, gu.load_task_dataset(str(scripted.paths[task])))
 
 
+def test_noise_schedule_linear_and_quadratic():
+    """--noise-schedule against hand-computed stds: one random episode (inf), then u = 0, 1/3, 2/3, 1."""
+    base = dict(episodes_per_task=5, random_episodes=1, noise_start=10.0, noise_end=1.0)
+    linear = cs.noise_schedule(cs.Args(**base))
+    quadratic = cs.noise_schedule(cs.Args(**base, noise_schedule="quadratic"))
+    np.testing.assert_array_equal(linear, np.float32([np.inf, 10, 7, 4, 1]))  # 1 + 9 (1 - u)
+    np.testing.assert_allclose(quadratic, [np.inf, 10, 5, 2, 1], rtol=1e-6)  # 1 + 9 (1 - u)^2: 9, 4, 1, 0
+    assert linear.dtype == quadratic.dtype == np.float32
+
+
 # ----------------------------------------------------------------------------------------------
 # 2. SAC: gradient updates happen and are logged; the replay is the dataset
 # ----------------------------------------------------------------------------------------------
