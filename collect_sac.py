@@ -893,6 +893,11 @@ def is_complete(path: str, task: str | None = None, args: Args | None = None) ->
     n_ep = args.episodes_per_task if args.behavior == "scripted" else -(-args.total_timesteps // EPISODE_LEN)
     want = {"task": task, "behavior": args.behavior, "benchmark_seed": args.benchmark_seed, "goals": args.goals}
     bad = [f"{k} {m.get(k)} (this run: {v})" for k, v in want.items() if m.get(k) != v]
+    if args.behavior == "scripted":  # the behaviour itself: seed and noise settings (older files: linear decay)
+        made = {"noise_schedule": "linear", **m.get("args", {})}
+        keys = ("seed", "noise_start", "noise_end", "random_episodes", "noise_schedule")
+        bad += [f"--{k.replace('_', '-')} {made.get(k)} (this run: {getattr(args, k)})" for k in keys
+                if made.get(k) != getattr(args, k)]  # fmt: skip
     if d["rewards"].shape[0] != n_ep:
         bad.append(f"{d['rewards'].shape[0]} episodes (this run: {n_ep})")
     if bad:

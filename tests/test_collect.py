@@ -18,7 +18,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from helpers import TIMEOUT, describe, run_stage, stage_cmd  # TIMEOUT: seconds per subprocess
+from helpers import TIMEOUT, assert_one_error_line, describe, run_stage, stage_cmd  # TIMEOUT: seconds per subprocess
 
 import collect_sac as cs
 import goskill_utils as gu
@@ -478,6 +478,18 @@ def test_rerun_skips_complete_files_and_overwrite_recollects(scripted, tmp_path)
     assert gu.read_metadata(str(reach))["args"]["overwrite"] is True
     assert_same_arrays(scripted.paths["reach-v3"], reach)
     assert sorted(os.listdir(data)) == ["data_overview.png", "push-v3.npz", "reach-v3.npz"]
+
+
+def test_rerun_with_other_noise_settings_stops_instead_of_reusing(scripted, tmp_path):
+    """A complete file made with another behaviour (here --noise-start) is neither reused nor replaced."""
+    data = tmp_path / "data"
+    shutil.copytree(scripted.data, data)
+    before = (data / "reach-v3.npz").read_bytes()
+    proc = run_collect([*SCRIPTED_ARGS, "--tasks", "reach", "--noise-start", "3.0", "--data-dir", data],
+                       cwd=tmp_path / "cwd", check=False)  # fmt: skip
+    assert proc.returncode != 0
+    assert_one_error_line(proc, "reach-v3.npz", "other settings", "--noise-start", "--overwrite")
+    assert (data / "reach-v3.npz").read_bytes() == before
 
 
 # ----------------------------------------------------------------------------------------------
