@@ -102,7 +102,7 @@ class Args:
     """dropout in the decoder"""
     encoder_hidden: int = 256
     """hidden width of the goal-encoder MLP"""
-    codebook: Literal["ema", "grad"] = "ema"
+    codebook: Literal["ema", "grad"] = "grad"
     """ema: the official codebook, codes are exponential moving averages of the goals assigned to them (decay
     --ema-decay), the encoder pulled by a commitment term alone; grad: Eq. 3 as written, codes trained by the
     gradient of ||sg[z] - e||^2"""
@@ -111,15 +111,15 @@ class Args:
     vq_alpha: float | None = None
     """alpha of Eq. 3, the commitment weight. Default: 1.0 on a per-dimension mean for --codebook ema (official,
     with the action loss also a per-dimension mean); 0.25 on the squared L2 summed over dims for grad (VQ-VAE's)"""
-    decoder_embedding: Literal["shared", "separate"] = "shared"
+    decoder_embedding: Literal["shared", "separate"] = "separate"
     """shared: one linear embedding for the skill and the reached goals z_{t,h}, which live in the same goal
     space (official); separate: one each"""
-    decoder_input_ln: bool = True
+    decoder_input_ln: bool = False
     """LayerNorm over the decoder's input tokens (official); --no-decoder-input-ln: none"""
-    decoder_positions: Literal["timestep", "token"] = "timestep"
+    decoder_positions: Literal["timestep", "token"] = "token"
     """timestep: a learned embedding of the step h in the window added to the step's tokens, none on the skill
     token (official); token: a learned position embedding per token of the 1 + 3H"""
-    init: Literal["gpt2", "torch"] = "gpt2"
+    init: Literal["gpt2", "torch"] = "torch"
     """gpt2: transformer-block Linear weights N(0, 0.02), biases 0 (official, via HF GPT-2); torch: PyTorch's
     default initialisation"""
 
@@ -140,7 +140,7 @@ class Args:
     """skill enhancement iterations"""
     kmeans_init_step: int = 500
     """extraction steps with continuous goals before the codebook is set by k-means on them"""
-    reseed_every: int = 0
+    reseed_every: int = 500
     """re-seed codes unused over this many extraction steps with current goal embeddings; never within the
     last this many steps of extraction, so every saved code is one the model trained against. 0: never
     (official)"""

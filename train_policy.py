@@ -114,15 +114,15 @@ class Args:
     """--policy bc: hidden layers of the MLP"""
     return_scale: float = 1000.0
     """return-to-go is divided by this"""
-    policy_loss: Literal["ce", "focal"] = "ce"
+    policy_loss: Literal["ce", "focal"] = "focal"
     """GO-Skill's skill classification loss: ce, plain cross-entropy (what the official trainer computes: its
     config's `focal_loss: true` is read by no code); focal, Eq. 9 with --focal-gamma (the paper's text, Table 2)"""
     focal_gamma: float = 2.0
     """--policy-loss focal: focusing parameter gamma of Eq. 9 (0 = cross-entropy)"""
-    prompt_layernorm: bool = False
+    prompt_layernorm: bool = True
     """the input LayerNorm also covers the prompt tokens; off: the history tokens only (official GO-Skill and
     Prompt-DT code)"""
-    init: Literal["gpt2", "torch"] = "gpt2"
+    init: Literal["gpt2", "torch"] = "torch"
     """gpt2: transformer-block Linear weights N(0, 0.02), biases 0 (official, HF GPT-2); torch: PyTorch's default"""
     lr: float = 3e-4
     """AdamW learning rate"""

@@ -14,9 +14,10 @@
 #   QUALITIES  data splits (default near-optimal; "near-optimal sub-optimal" for both)
 #   ITERS      iterations per method (default 2000)
 #   METHODS    default "go-skill bc prompt-dt mtdt mh-prompt-dt mh-mtdt"; more: go-skill-equal-steps;
-#              ablations (Tables 1, 2): no-vq no-resampling no-rg ae mh focal no-augment;
-#              the parity swaps (docs/implementation.md): legacy (this code's first choices, all at once),
-#              grad-codebook reseed separate-embedding no-input-ln token-positions torch-init prompt-ln
+#              ablations (Tables 1, 2): no-vq no-resampling no-rg ae mh no-focal no-augment;
+#              the official code's choices (docs/implementation.md, "Parity"): official-choices (all of them),
+#              official-skill (the skill-model side), official-policy (the policy side), one at a time:
+#              ema-codebook shared-embedding input-ln timestep-positions gpt2-init no-focal history-ln
 #              official-go-skill: the authors' own code on the same data, sizes and iterations
 #              (scripts/official_parity.py; needs OFFICIAL_DIR, a local checkout of DarkDawn233/GoSkill, and
 #              `pip install -r scripts/requirements-official.txt`)
@@ -30,11 +31,11 @@ METHODS=${METHODS:-go-skill bc prompt-dt mtdt mh-prompt-dt mh-mtdt}
 if [ "$DATA" = data ] && [ ! -f data/reach-v3.npz ]; then
   $PY collect_sac.py --behavior scripted --tasks mt10 --episodes-per-task 50 --num-workers 2
 fi
-export SKILL="--n-layers 2 --d-model 128 --n-heads 4 --encoder-hidden 128 --warmup-steps 100"
+export SKILL="--n-layers 2 --d-model 128 --n-heads 4 --encoder-hidden 128 --warmup-steps 100 --reseed-every 100"
 export POLICY="--n-layers 2 --d-model 128 --n-heads 4 --context-len 10 --prompt-len 5 --warmup-steps 100"
-export LEGACY_SKILL="--codebook grad --reseed-every 100 --decoder-embedding separate --no-decoder-input-ln \
-  --decoder-positions token --init torch"
-export LEGACY_POLICY="--policy-loss focal --prompt-layernorm --init torch"
+export OFFICIAL_SKILL="--codebook ema --reseed-every 0 --decoder-embedding shared --decoder-input-ln \
+  --decoder-positions timestep --init gpt2"
+export OFFICIAL_POLICY="--policy-loss ce --no-prompt-layernorm --init gpt2"
 job() {  # job <quality> <method> <seed>: train and evaluate one run
   local q=$1 m=$2 s=$3 ck=$OUT/ck/$1/$2/s$3 out=$OUT/results/$1/$2/s$3 xs="" xp=""
   local common="--tasks mt10 --data-dir $DATA --data-quality $q --seed $s"
@@ -42,12 +43,13 @@ job() {  # job <quality> <method> <seed>: train and evaluate one run
   case $m in  # the ablations (Tables 1 and 2 of the paper) and the parity swaps, one flag each
     no-rg) xs="--no-reached-goal" ;;           no-vq) xs="--continuous-skills" ;;
     ae) xs="--action-encoder --no-reached-goal" ;; no-resampling) xs="--no-resampling" ;;
-    mh) xs="--multi-head" ;;                   focal) xp="--policy-loss focal" ;;
-    no-augment) xp="--no-augment" ;;           legacy) xs=$LEGACY_SKILL xp=$LEGACY_POLICY ;;
-    grad-codebook) xs="--codebook grad" ;;     reseed) xs="--reseed-every 100" ;;
-    separate-embedding) xs="--decoder-embedding separate" ;; no-input-ln) xs="--no-decoder-input-ln" ;;
-    token-positions) xs="--decoder-positions token" ;; torch-init) xs="--init torch" xp="--init torch" ;;
-    prompt-ln) xp="--prompt-layernorm" ;;
+    mh) xs="--multi-head" ;;                   no-focal) xp="--policy-loss ce" ;;
+    no-augment) xp="--no-augment" ;;
+    official-choices) xs=$OFFICIAL_SKILL xp=$OFFICIAL_POLICY ;;
+    official-skill) xs=$OFFICIAL_SKILL ;;      official-policy) xp=$OFFICIAL_POLICY ;;
+    ema-codebook) xs="--codebook ema --reseed-every 0" ;; shared-embedding) xs="--decoder-embedding shared" ;;
+    input-ln) xs="--decoder-input-ln" ;;       timestep-positions) xs="--decoder-positions timestep" ;;
+    gpt2-init) xs="--init gpt2" xp="--init gpt2" ;; history-ln) xp="--no-prompt-layernorm" ;;
     go-skill-equal-steps) ex=$((ITERS / 4)) both=$((ITERS / 4)) ;;
   esac
   local policy_iters=$both
