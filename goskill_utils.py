@@ -313,6 +313,13 @@ def load_datasets(
     return out
 
 
+def latest_successful_episodes(d: dict, n: int) -> np.ndarray:
+    """Up to n successful episodes of a loaded task dataset, the latest in collection order first (the least
+    noisy in a random -> expert progression); returned in file order. For the diagnostic scripts."""
+    succeeded = np.flatnonzero(d["success"].any(1))
+    return np.sort(succeeded[::-1][:n])
+
+
 def require_stored_positions(data_dir: str, tasks: list[str]) -> None:
     """For tools that replay data episodes from their stored reset positions (`rand_vec`): one error line
     naming the first file that has none (metadata `positions_stored: false`, e.g. the authors' data

@@ -39,6 +39,7 @@ from goskill_utils import (  # noqa: E402
     GoSkillError,
     cli,
     ensure_writable,
+    latest_successful_episodes,
     load_datasets,
     require_counts,
     write_json,
@@ -65,12 +66,6 @@ class Args:
     """seed of the control's code draws"""
     output_dir: str = "results/decoder_error"
     """folder for decoder_error.json and decoder_error.md"""
-
-
-def successful_episodes(d: dict, n: int) -> np.ndarray:
-    """Up to n successful episodes, the latest in collection order first; returned in file order."""
-    succeeded = np.flatnonzero(d["success"].any(1))
-    return np.sort(succeeded[::-1][:n])
 
 
 @torch.no_grad()
@@ -124,7 +119,7 @@ def main(args: Args) -> None:
     res = {"tasks": {}, "args": asdict(args), "horizon": skill.H}
     for t in tasks:
         d = data[t]
-        eps = successful_episodes(d, args.episodes_per_task)
+        eps = latest_successful_episodes(d, args.episodes_per_task)
         if len(eps) == 0:
             print(f"{t}: no successful episode in {args.data_dir}/{t}.npz ({args.data_quality}); skipped")
             continue

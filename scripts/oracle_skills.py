@@ -43,6 +43,7 @@ from goskill_utils import (  # noqa: E402
     GoSkillError,
     cli,
     ensure_writable,
+    latest_successful_episodes,
     load_datasets,
     require_counts,
     require_stored_positions,
@@ -82,12 +83,6 @@ class OracleSkills(SeqAgent):
         self.decisions.append(idx)
         self.idx = idx
         return self.skill.vq.codebook[idx].float()
-
-
-def pick_episodes(d: dict, n: int) -> np.ndarray:
-    """Up to n successful episodes, the latest in collection order first; returned in file order."""
-    succeeded = np.flatnonzero(d["success"].any(1))
-    return np.sort(succeeded[::-1][:n])
 
 
 def run_on_positions(agent, task: str, rand_vecs: np.ndarray, benchmark_seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -146,7 +141,7 @@ def main(args: Args) -> None:
     res = {"tasks": {}, "args": vars(args), "benchmark_seed": policy_ck["benchmark_seed"], "horizon": H}
     for t in tasks:
         d = data[t]
-        eps = pick_episodes(d, args.episodes_per_task)
+        eps = latest_successful_episodes(d, args.episodes_per_task)
         if len(eps) == 0:
             print(f"{t}: no successful episode in {args.data_dir}/{t}.npz ({args.data_quality}); skipped")
             continue
