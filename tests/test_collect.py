@@ -12,13 +12,21 @@ import os
 import platform
 import shutil
 import subprocess
+import sys
 from importlib.metadata import version
 from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from helpers import TIMEOUT, assert_one_error_line, describe, run_stage, stage_cmd  # TIMEOUT: seconds per subprocess
+from helpers import (
+    REPO,
+    TIMEOUT,
+    assert_one_error_line,
+    describe,
+    run_stage,
+    stage_cmd,
+)  # TIMEOUT: seconds per subprocess
 
 import collect_sac as cs
 import goskill_utils as gu
@@ -658,3 +666,27 @@ def test_old_format_file_stops_a_stage_with_one_line(scripted, tmp_path):
     line = no_traceback_one_error_line(proc)
     assert "reach-v3.npz" in line and "format_version" in line and "re-collect" in line
     assert not (tmp_path / "out").exists() or not list((tmp_path / "out").iterdir())
+
+
+def test_data_quality_measures_splits_tail_and_progression():
+    """scripts/data_quality.py's per-task numbers on a hand-made task of 10 episodes in collection order."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("data_quality", REPO / "scripts" / "data_quality.py")
+    dq = importlib.util.module_from_spec(spec)
+    sys.modules["data_quality"] = dq  # its Args dataclass looks its module up there
+    spec.loader.exec_module(dq)
+    returns = np.array([0.0, 2.0, 1.0, 3.0, 5.0, 4.0, 7.0, 6.0, 9.0, 10.0])  # fifths: 1, 2, 4.5, 6.5, 9.5
+    rewards = np.zeros((10, 500))
+    rewards[:, 0] = returns
+    success = np.zeros((10, 500), bool)
+    success[[3, 7, 8, 9], 100] = True  # one success in the first half (episode 3), three in the last four
+    r = dq.task_quality({"rewards": rewards, "success": success, "metadata": {}})
+    assert r["episodes"] == 10 and r["near_optimal_success"] == pytest.approx(0.4)
+    assert r["sub_optimal_success"] == pytest.approx(0.2)  # 1 of the first 5
+    assert r["tail_episodes"] == 2 and r["tail_successes"] == 2
+    assert r["return_fifths"] == pytest.approx([1.0, 2.0, 4.5, 6.5, 9.5]) and r["rises"]
+    # the weakest step: fifths 1 -> 2 (episodes [0, 2] -> [1, 3]): diff 1 over sqrt(2/2 + 2/2) = 0.707
+    assert r["weakest_step_se"] == pytest.approx(1 / np.sqrt(2.0))
+    rewards[4, 0], rewards[5, 0] = 0.0, 0.0  # third fifth drops to 0: no longer rising
+    assert not dq.task_quality({"rewards": rewards, "success": success, "metadata": {}})["rises"]
