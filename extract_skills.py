@@ -332,7 +332,7 @@ class SkillModel(nn.Module):
         action_encoder: bool,
         multi_head: bool,
         # the parity options; their defaults here are this code's first layout, so that checkpoints written
-        # before they existed rebuild unchanged (Args' defaults are the official choices)
+        # before they existed rebuild unchanged (Args' defaults choose per run; the official choices are flags)
         codebook: str = "grad",
         ema_decay: float = 0.8,
         decoder_embedding: str = "separate",

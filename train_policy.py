@@ -678,9 +678,10 @@ def main(args: Args) -> None:
             n = min(n, args.snapshot_every - step % args.snapshot_every)
         losses = train_steps(model, opt, sched, sampler, args, gen, amp, n, step, writer)
         step += n
-        save_atomic(ckpt(step), last)
+        ck = ckpt(step)
+        save_atomic(ck, last)
         if args.snapshot_every and step % args.snapshot_every == 0:
-            save_atomic(ckpt(step), os.path.join(args.output_dir, f"policy_{step}.pt"))
+            save_atomic(ck, os.path.join(args.output_dir, f"policy_{step}.pt"))
         print(f"iteration {step}: loss {losses[-100:].mean().item():.4f}")
     el = time.time() - t0
     print(f"policy: {args.iters - start} iterations in {el:.0f}s ({el / max(1, args.iters - start):.3f} s/iteration)")
