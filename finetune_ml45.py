@@ -165,7 +165,7 @@ def pretrained_args(args: Args, skill_ck: dict, policy_ck: dict):
     this_run = dict(lr=args.lr, seed=args.seed, tasks=args.tasks, data_dir=args.data_dir, data_quality="near-optimal")
     skill_args = dataclasses.replace(es.Args(**skill_ck["args"]), **this_run)
     policy_args = dataclasses.replace(
-        tp.Args(**{"policy_loss": "focal", **policy_ck["args"]}),  # before --policy-loss: focal was the rule
+        tp.Args(**{**tp.LEGACY_POLICY_ARGS, **policy_ck["args"]}),
         **this_run,
         warmup_steps=args.warmup_steps,
         batch_per_task=args.batch_per_task or policy_ck["args"]["batch_per_task"],

@@ -114,15 +114,17 @@ class Args:
     """--policy bc: hidden layers of the MLP"""
     return_scale: float = 1000.0
     """return-to-go is divided by this"""
-    policy_loss: Literal["ce", "focal"] = "focal"
+    policy_loss: Literal["ce", "focal"] = "ce"
     """GO-Skill's skill classification loss: ce, plain cross-entropy (what the official trainer computes: its
-    config's `focal_loss: true` is read by no code); focal, Eq. 9 with --focal-gamma (the paper's text, Table 2)"""
+    config's `focal_loss: true` is read by no code, so the paper's numbers are cross-entropy's); focal, Eq. 9
+    with --focal-gamma (the paper's text, Table 2). Deviation from the paper's text: ce is the default, level
+    with focal at the quick-start scale over 3 seeds (docs/implementation.md, item 16)"""
     focal_gamma: float = 2.0
     """--policy-loss focal: focusing parameter gamma of Eq. 9 (0 = cross-entropy)"""
-    prompt_layernorm: bool = True
-    """the input LayerNorm also covers the prompt tokens; off: the history tokens only (official GO-Skill and
-    Prompt-DT code)"""
-    init: Literal["gpt2", "torch"] = "torch"
+    prompt_layernorm: bool = False
+    """the input LayerNorm also covers the prompt tokens; off (default): the history tokens only (official
+    GO-Skill and Prompt-DT code)"""
+    init: Literal["gpt2", "torch"] = "gpt2"
     """gpt2: transformer-block Linear weights N(0, 0.02), biases 0 (official, HF GPT-2); torch: PyTorch's default"""
     lr: float = 3e-4
     """AdamW learning rate"""
@@ -148,6 +150,11 @@ class Args:
     top_fraction: float = 1.0
     """train on each task's best this fraction of episodes by return (`--policy bc --top-fraction 0.1`:
     filtered BC, the standard floor on mixed-quality data); 1.0: every episode"""
+
+
+# Args of runs saved before --policy-loss, --prompt-layernorm and --init existed (and before the defaults moved
+# to the official side): what those runs trained with, for reading their stored args
+LEGACY_POLICY_ARGS = {"policy_loss": "focal", "prompt_layernorm": True, "init": "torch"}
 
 
 # ----------------------------------------------------------------------------------------------

@@ -14,10 +14,15 @@
 #   QUALITIES  data splits (default near-optimal; "near-optimal sub-optimal" for both)
 #   ITERS      iterations per method (default 2000)
 #   METHODS    default "go-skill bc prompt-dt mtdt mh-prompt-dt mh-mtdt"; more: go-skill-equal-steps;
-#              ablations (Tables 1, 2): no-vq no-resampling no-rg ae mh no-focal no-augment;
+#              bc-floor (BC trained to convergence, 10000 steps whatever ITERS), filtered-bc (the same on each
+#              task's top 10 % episodes by return);
+#              ablations (Tables 1, 2): no-vq no-resampling no-rg ae mh focal (Eq. 9; the default is cross-
+#              entropy, the official trainer's) no-augment;
 #              the official code's choices (docs/implementation.md, "Parity"): official-choices (all of them),
 #              official-skill (the skill-model side), official-policy (the policy side), one at a time:
-#              ema-codebook shared-embedding input-ln timestep-positions gpt2-init no-focal history-ln
+#              ema-codebook shared-embedding input-ln timestep-positions gpt2-init;
+#              first-policy: the policy's first defaults (focal loss, LayerNorm over the prompt too, PyTorch init);
+#              single swaps back: focal prompt-ln
 #              official-go-skill: the authors' own code on the same data, sizes and iterations
 #              (scripts/official_parity.py; needs OFFICIAL_DIR, a local checkout of DarkDawn233/GoSkill, and
 #              `pip install -r scripts/requirements-official.txt`)
@@ -35,7 +40,8 @@ export SKILL="--n-layers 2 --d-model 128 --n-heads 4 --encoder-hidden 128 --warm
 export POLICY="--n-layers 2 --d-model 128 --n-heads 4 --context-len 10 --prompt-len 5 --warmup-steps 100"
 export OFFICIAL_SKILL="--codebook ema --reseed-every 0 --decoder-embedding shared --decoder-input-ln \
   --decoder-positions timestep --init gpt2"
-export OFFICIAL_POLICY="--policy-loss ce --no-prompt-layernorm --init gpt2"
+export OFFICIAL_POLICY="--policy-loss ce --no-prompt-layernorm --init gpt2"  # the policy's defaults since 2026-12-17
+export FIRST_POLICY="--policy-loss focal --prompt-layernorm --init torch"  # the policy's defaults before
 job() {  # job <quality> <method> <seed>: train and evaluate one run
   local q=$1 m=$2 s=$3 ck=$OUT/ck/$1/$2/s$3 out=$OUT/results/$1/$2/s$3 xs="" xp=""
   local common="--tasks mt10 --data-dir $DATA --data-quality $q --seed $s"
@@ -43,7 +49,9 @@ job() {  # job <quality> <method> <seed>: train and evaluate one run
   case $m in  # the ablations (Tables 1 and 2 of the paper) and the parity swaps, one flag each
     no-rg) xs="--no-reached-goal" ;;           no-vq) xs="--continuous-skills" ;;
     ae) xs="--action-encoder --no-reached-goal" ;; no-resampling) xs="--no-resampling" ;;
-    mh) xs="--multi-head" ;;                   no-focal) xp="--policy-loss ce" ;;
+    mh) xs="--multi-head" ;;                   no-focal) xp="--policy-loss ce" ;;  # = the default now
+    focal) xp="--policy-loss focal" ;;         prompt-ln) xp="--prompt-layernorm" ;;
+    first-policy) xp=$FIRST_POLICY ;;
     no-augment) xp="--no-augment" ;;
     official-choices) xs=$OFFICIAL_SKILL xp=$OFFICIAL_POLICY ;;
     official-skill) xs=$OFFICIAL_SKILL ;;      official-policy) xp=$OFFICIAL_POLICY ;;
@@ -62,6 +70,11 @@ job() {  # job <quality> <method> <seed>: train and evaluate one run
         --data-dir "$DATA" --tasks mt10 --data-quality "$q" --seed "$s" --n-layers 2 --d-model 128 --n-heads 4 \
         --context-len 10 --prompt-len 5 --warmup-steps 100 --extract-iters "$ex" --policy-iters "$both" \
         --output-dir "$out" ;;
+    bc-floor|filtered-bc)  # converged, whatever ITERS: 10000 steps of 16 x 10 states per task; filtered BC on
+      # each task's top 10 % episodes by return (the standard floor on mixed-quality data)
+      $PY train_policy.py --policy bc $common --context-len 10 --batch-per-task 16 --iters 10000 --warmup-steps 200 \
+        $([ "$m" = filtered-bc ] && echo --top-fraction 0.1) --output-dir "$ck" &&
+      $PY evaluate.py --seed "$s" --policy-checkpoint "$ck/policy.pt" --output-dir "$out" ;;
     prompt-dt|mtdt|mh-prompt-dt|mh-mtdt|bc)  # ITERS policy steps
       $PY train_policy.py --policy "$m" $common $POLICY --iters "$ITERS" --output-dir "$ck" &&
       $PY evaluate.py --seed "$s" --policy-checkpoint "$ck/policy.pt" --output-dir "$out" ;;
