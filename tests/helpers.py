@@ -25,7 +25,9 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
+import torch
 
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:  # the stage scripts, importable (`import collect_sac`)
@@ -40,50 +42,18 @@ OBS_DIM, ACT_DIM = gu.OBS_DIM, gu.ACT_DIM
 
 # the session fixtures' settings (tests/conftest.py): scripted data, two tiny skill runs, tiny policies
 COLLECT_ARGS = ["--behavior", "scripted", "--tasks", "reach,push", "--episodes-per-task", str(EPISODES)]
-TINY = [
-    "--tasks",
-    "reach,push",
-    "--n-layers",
-    "1",
-    "--d-model",
-    "32",
-    "--n-heads",
-    "2",
-    "--encoder-hidden",
-    "32",
-    "--kmeans-init-step",
-    "20",
-    "--reseed-every",
-    "20",
-    "--warmup-steps",
-    "10",
-    "--batch-per-task",
-    "8",
-    "--no-cuda",
-]
+TINY = (
+    "--tasks reach,push --n-layers 1 --d-model 32 --n-heads 2 --encoder-hidden 32 --kmeans-init-step 20 "
+    "--reseed-every 20 --warmup-steps 10 --batch-per-task 8 --no-cuda"
+).split()
 SKILLS_A_ARGS = [*TINY, "--extract-iters", "60", "--enhance-iters", "40", "--log-every", "5"]
 SKILLS_SHORT_ARGS = [*TINY, "--extract-iters", "40", "--enhance-iters", "0", "--save-every", "20", "--log-every", "10"]
 H_DEFAULT, M_DEFAULT = 10, 16  # the skill horizon and codebook size of those runs (extract_skills.py defaults)
 
-POLICY_TINY = [
-    "--tasks",
-    "reach,push",
-    "--n-layers",
-    "1",
-    "--d-model",
-    "32",
-    "--n-heads",
-    "2",
-    "--context-len",
-    "4",
-    "--prompt-len",
-    "2",
-    "--warmup-steps",
-    "5",
-    "--log-every",
-    "10",
-    "--no-cuda",
-]
+POLICY_TINY = (
+    "--tasks reach,push --n-layers 1 --d-model 32 --n-heads 2 --context-len 4 --prompt-len 2 --warmup-steps 5 "
+    "--log-every 10 --no-cuda"
+).split()
 POLICY_ARGS = {
     # the GO-Skill policy of the integration run, long enough to see its loss go down
     "go-skill": [*POLICY_TINY, "--policy", "go-skill", "--iters", "150", "--batch-per-task", "8"],
@@ -174,15 +144,50 @@ def save_proc(folder: Path, proc) -> None:
     (folder / "stderr.txt").write_text(proc.stderr)
 
 
-def tb_scalars(cwd: Path, tag: str) -> list[tuple[int, float]]:
-    """(step, value) of a TensorBoard scalar over every run under cwd/runs, sorted by step."""
+def tb_events(run_dir: Path, tag: str, required: bool = True) -> list:
+    """The events (.step, .value) of a TensorBoard scalar in one run folder ([] if absent and not required)."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    out = []
-    for run in sorted((cwd / "runs").iterdir()):
-        ea = EventAccumulator(str(run), size_guidance={"scalars": 0})
-        ea.Reload()
-        if tag in ea.Tags()["scalars"]:
-            out += [(e.step, e.value) for e in ea.Scalars(tag)]
+    ea = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
+    ea.Reload()
+    if tag not in ea.Tags()["scalars"]:
+        assert not required, f"{tag} not logged in {run_dir}: {ea.Tags()['scalars']}"
+        return []
+    return ea.Scalars(tag)
+
+
+def tb_scalars(cwd: Path, tag: str) -> list[tuple[int, float]]:
+    """(step, value) of a TensorBoard scalar over every run under cwd/runs, sorted by step."""
+    out = [(e.step, e.value) for run in sorted((cwd / "runs").iterdir()) for e in tb_events(run, tag, False)]
     assert out, f"no TensorBoard scalar {tag!r} under {cwd / 'runs'}"
     return sorted(out)
+
+
+# ----------------------------------------------------------------------------------------------
+# tiny models and random data for the unit tests
+# ----------------------------------------------------------------------------------------------
+def random_episodes(rng, n_ep: int, reward_high: float | None = None) -> dict:
+    """n_ep random episodes of one task: observations [n_ep, 501, S], actions [n_ep, 500, A] uniform in
+    [-1, 1], and rewards uniform in [0, reward_high] if it is given; drawn from `rng` in that order."""
+    d = {
+        "observations": rng.normal(size=(n_ep, gu.EPISODE_LEN + 1, OBS_DIM)).astype(np.float32),
+        "actions": rng.uniform(-1, 1, (n_ep, gu.EPISODE_LEN, ACT_DIM)).astype(np.float32),
+    }
+    if reward_high is not None:
+        d["rewards"] = rng.uniform(0, reward_high, (n_ep, gu.EPISODE_LEN)).astype(np.float32)
+    return d
+
+
+def tiny_skill_model(seed: int = 0, codebook_std: float = 0.5, **kw):
+    """A tiny SkillModel (1 layer x 32, H 5, 8 codes x 16), the codebook drawn N(0, codebook_std^2) so that
+    windows pick different codes; keyword arguments override the constructor's."""
+    import extract_skills as es
+
+    cfg = dict(obs_dim=OBS_DIM, act_dim=ACT_DIM, horizon=5, n_skills=8, skill_dim=16, n_layers=1, n_heads=2)
+    cfg.update(d_model=32, dropout=0.0, encoder_hidden=32, no_reached_goal=False, continuous_skills=False)
+    cfg.update(action_encoder=False, multi_head=False)
+    torch.manual_seed(seed)
+    model = es.SkillModel(**{**cfg, **kw})
+    with torch.no_grad():
+        model.vq.codebook.normal_(0, codebook_std)
+    return model

@@ -26,6 +26,7 @@ from helpers import (
     describe,
     run_stage,
     stage_cmd,
+    tb_events,
 )  # TIMEOUT: seconds per subprocess
 
 import collect_sac as cs
@@ -139,23 +140,6 @@ def assert_episode_structure(d: dict, n: int) -> None:
     goal = d["observations"][:, :, -3:]
     assert (goal == goal[:, :1]).all()
     assert np.abs(goal).sum(-1).min() > 0
-
-
-def scalars(run_dir: Path, tag: str) -> list:
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-    acc = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
-    acc.Reload()
-    assert tag in acc.Tags()["scalars"], f"{tag} not logged in {run_dir}: {acc.Tags()['scalars']}"
-    return acc.Scalars(tag)
-
-
-def no_traceback_one_error_line(proc) -> str:
-    assert proc.returncode != 0, describe(proc)
-    assert "Traceback" not in proc.stderr, describe(proc)
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: "), describe(proc)
-    return lines[0]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -293,14 +277,14 @@ def test_sac_run_trains_and_logs(sac):
 
     run_dirs = sorted((full.cwd / "runs").iterdir())
     assert [p.name for p in run_dirs] == ["reach-v3__collect_sac__1"]
-    qf = scalars(run_dirs[0], "losses/qf_loss")
+    qf = tb_events(run_dirs[0], "losses/qf_loss")
     assert len(qf) >= 3
     assert min(e.step for e in qf) >= SAC_LEARNING_STARTS
     assert all(np.isfinite(e.value) for e in qf)
-    assert all(np.isfinite(e.value) for e in scalars(run_dirs[0], "losses/actor_loss"))
-    alpha = [e.value for e in scalars(run_dirs[0], "losses/alpha")]
+    assert all(np.isfinite(e.value) for e in tb_events(run_dirs[0], "losses/actor_loss"))
+    alpha = [e.value for e in tb_events(run_dirs[0], "losses/alpha")]
     assert alpha and all(a != 1.0 for a in alpha), f"entropy temperature never tuned: {alpha}"  # exp(0) = 1
-    assert sorted(e.step for e in scalars(run_dirs[0], "charts/eval_success_rate")) == [750, 1500]
+    assert sorted(e.step for e in tb_events(run_dirs[0], "charts/eval_success_rate")) == [750, 1500]
 
 
 def test_sac_actions_replay(sac):
@@ -315,7 +299,7 @@ def test_sac_actions_replay(sac):
 def test_sac_stop_and_resume_is_bit_exact(sac):
     full, part = sac.full, sac.part
     assert full.proc.returncode == 0, describe(full.proc)
-    line = no_traceback_one_error_line(part.proc)
+    line = assert_one_error_line(part.proc)
     assert f"stopped after {SAC_STOP_AFTER} steps" in line and "--resume" in line
     assert not part.path.exists()  # no complete file from a stopped run
     ck = part.data / "sac_checkpoints"
@@ -348,7 +332,7 @@ def test_unknown_task_is_one_error_line(tmp_path, spec, named):
     proc = run_collect(
         ["--behavior", "scripted", "--tasks", spec, "--data-dir", tmp_path / "data"], cwd=tmp_path, check=False
     )
-    line = no_traceback_one_error_line(proc)
+    line = assert_one_error_line(proc)
     assert "--tasks" in line and named in line
     assert "reach-v3" in line  # lists the valid names
     assert not (tmp_path / "data").exists()  # nothing written
@@ -663,7 +647,7 @@ def test_old_format_file_stops_a_stage_with_one_line(scripted, tmp_path):
         tmp_path,
         check=False,
     )
-    line = no_traceback_one_error_line(proc)
+    line = assert_one_error_line(proc)
     assert "reach-v3.npz" in line and "format_version" in line and "re-collect" in line
     assert not (tmp_path / "out").exists() or not list((tmp_path / "out").iterdir())
 

@@ -17,56 +17,15 @@ import goskill_utils as gu
 import train_policy as tp
 
 # long enough for the decoder to use its skill input (the shared tiny run is not: it learns the mean action)
-LEARN_SKILL_ARGS = [
-    "--tasks",
-    "reach,push",
-    "--n-layers",
-    "1",
-    "--d-model",
-    "64",
-    "--n-heads",
-    "2",
-    "--encoder-hidden",
-    "64",
-    "--kmeans-init-step",
-    "50",
-    "--reseed-every",
-    "50",
-    "--warmup-steps",
-    "20",
-    "--batch-per-task",
-    "16",
-    "--extract-iters",
-    "400",
-    "--enhance-iters",
-    "0",
-    "--dropout",
-    "0.0",
-    "--no-cuda",
-]
-LEARN_POLICY_ARGS = [
-    "--tasks",
-    "reach,push",
-    "--n-layers",
-    "1",
-    "--d-model",
-    "64",
-    "--n-heads",
-    "2",
-    "--context-len",
-    "4",
-    "--prompt-len",
-    "2",
-    "--warmup-steps",
-    "20",
-    "--iters",
-    "300",
-    "--batch-per-task",
-    "16",
-    "--dropout",
-    "0.0",
-    "--no-cuda",
-]
+LEARN_SKILL_ARGS = (
+    "--tasks reach,push --n-layers 1 --d-model 64 --n-heads 2 --encoder-hidden 64 "
+    "--kmeans-init-step 50 --reseed-every 50 --warmup-steps 20 --batch-per-task 16 "
+    "--extract-iters 400 --enhance-iters 0 --dropout 0.0 --no-cuda"
+).split()
+LEARN_POLICY_ARGS = (
+    "--tasks reach,push --n-layers 1 --d-model 64 --n-heads 2 --context-len 4 --prompt-len 2 "
+    "--warmup-steps 20 --iters 300 --batch-per-task 16 --dropout 0.0 --no-cuda"
+).split()
 
 
 @pytest.fixture(scope="module")

@@ -37,6 +37,7 @@ from helpers import (
     TINY,
     assert_one_error_line,
     no_tmp_files,
+    random_episodes,
     run_stage,
     stage_cmd,
     with_flag,
@@ -154,12 +155,7 @@ def random_rollout(steps: int, n_env: int, seed: int = 3):
 
 
 def fake_task_data(n_ep: int = 3, seed: int = 0) -> dict:
-    rng = np.random.default_rng(seed)
-    return {
-        "observations": rng.normal(size=(n_ep, gu.EPISODE_LEN + 1, OBS_DIM)).astype(np.float32),
-        "actions": rng.uniform(-1, 1, (n_ep, gu.EPISODE_LEN, ACT_DIM)).astype(np.float32),
-        "rewards": rng.uniform(0, 10, (n_ep, gu.EPISODE_LEN)).astype(np.float32),
-    }
+    return random_episodes(np.random.default_rng(seed), n_ep, reward_high=10.0)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -11,7 +11,8 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import torch
-from helpers import ACT_DIM, OBS_DIM
+import torch.nn.functional as F
+from helpers import ACT_DIM, OBS_DIM, random_episodes, tiny_skill_model
 
 import collect_sac as cs
 import extract_skills as es
@@ -130,41 +131,10 @@ def test_bc_policy_ignores_everything_but_the_state():
 # ----------------------------------------------------------------------------------------------
 # bf16: the code path a GPU (and a CPU with AMX) takes, exercised here whatever the CPU
 # ----------------------------------------------------------------------------------------------
-def tiny_skill_model(seed: int = 0, **kw) -> es.SkillModel:
-    torch.manual_seed(seed)
-    args = dict(
-        obs_dim=OBS_DIM,
-        act_dim=ACT_DIM,
-        horizon=H,
-        n_skills=8,
-        skill_dim=16,
-        n_layers=1,
-        n_heads=2,
-        d_model=32,
-        dropout=0.0,
-        encoder_hidden=32,
-        no_reached_goal=False,
-        continuous_skills=False,
-        action_encoder=False,
-        multi_head=False,
-    )
-    model = es.SkillModel(**{**args, **kw})
-    with torch.no_grad():
-        model.vq.codebook.normal_(0, 0.5)
-    return model
-
-
 def random_tasks_and_model():
     """Two tasks of 2 random episodes each, and a tiny skill model normalised on them."""
     rng = np.random.default_rng(0)
-    raw = {
-        t: {
-            "observations": rng.normal(size=(2, gu.EPISODE_LEN + 1, OBS_DIM)).astype(np.float32),
-            "actions": rng.uniform(-1, 1, (2, gu.EPISODE_LEN, ACT_DIM)).astype(np.float32),
-            "rewards": rng.uniform(0, 1, (2, gu.EPISODE_LEN)).astype(np.float32),
-        }
-        for t in ("a", "b")
-    }
+    raw = {t: random_episodes(rng, 2, reward_high=1.0) for t in ("a", "b")}
     model = tiny_skill_model()
     mean, std, act_std = es.pooled_stats(raw)
     model.set_normalization(mean, std, act_std)
@@ -375,6 +345,28 @@ def test_focal_gamma_reaches_the_policy_loss():
         assert loss.item() == pytest.approx(want.item(), rel=1e-5), gamma
         losses[gamma] = loss.item()
     assert losses[0.0] > losses[2.0] > losses[5.0]  # the gamma of the args, not a fixed one
+
+
+def test_policy_loss_ignores_padding():
+    """Windows that start before the episode are padded; policy_step averages the loss over real positions
+    only (the padded ones repeat the last decision and must not count twice)."""
+    raw, model, mean, std = random_tasks_and_model()
+    seqs = {t: tp.build_sequences("go-skill", raw[t], model, mean, std, 100.0, H) for t in ("a", "b")}
+    table, k_long = tp.token_table_of(model), 40  # a long history: about a third of the windows are padded
+    sampler = tp.SequenceSampler(seqs, tp.make_prompts(seqs, K_STAR, TOP, table), k_long, True, "cpu", table)
+    args = extraction_args(policy="go-skill", n_layers=1, n_heads=2, d_model=16, dropout=0.0, context_len=k_long)
+    args.prompt_len, args.batch_per_task, args.policy_loss = K_STAR, 8, "ce"
+    torch.manual_seed(0)
+    policy = tp.build_policy(args, model, OBS_DIM, (seqs["a"]["rtg"].shape[1] - 1) // seqs["a"]["stride"] + 1, 2)
+    opt, sched = es.make_optimizer(policy, args)
+    policy.eval()
+    hist, prompt, target, mask, task = sampler.sample(8, torch.Generator().manual_seed(3))
+    assert (~mask).sum() >= 10 and mask.sum() >= 10  # the case under test: real and padded positions
+    with torch.no_grad():
+        per_pos = F.cross_entropy(policy(hist, prompt, task).float().transpose(1, 2), target, reduction="none")
+    loss = tp.policy_step(policy, opt, sched, sampler, args, torch.Generator().manual_seed(3), contextlib.nullcontext())
+    assert loss[0].item() == pytest.approx(per_pos[mask].mean().item(), rel=1e-5)
+    assert abs(per_pos[mask].mean() - per_pos.mean()) > 1e-3  # padding would have moved it
 
 
 # ----------------------------------------------------------------------------------------------

@@ -37,8 +37,10 @@ from helpers import (
     assert_one_error_line,
     describe,
     no_tmp_files,
+    random_episodes,
     run_stage,
     tb_scalars,
+    tiny_skill_model,
     with_flag,
 )
 
@@ -62,28 +64,8 @@ CKPT_KEYS = {
 # helpers (the subprocess helpers and the session fixtures are in tests/helpers.py and tests/conftest.py)
 # ----------------------------------------------------------------------------------------------
 def tiny_model(seed: int = 0, **kw) -> es.SkillModel:
-    cfg = dict(
-        obs_dim=OBS_DIM,
-        act_dim=ACT_DIM,
-        horizon=6,
-        n_skills=8,
-        skill_dim=16,
-        n_layers=2,
-        n_heads=2,
-        d_model=32,
-        dropout=0.1,
-        encoder_hidden=32,
-        no_reached_goal=False,
-        continuous_skills=False,
-        action_encoder=False,
-        multi_head=False,
-    )
-    cfg.update(kw)
-    torch.manual_seed(seed)
-    model = es.SkillModel(**cfg)
-    with torch.no_grad():
-        model.vq.codebook.normal_()  # spread-out codes, so windows pick different ones
-    return model
+    """helpers.tiny_skill_model with H = 6, 2 layers, dropout 0.1 and an N(0, 1) codebook."""
+    return tiny_skill_model(seed, codebook_std=1.0, **{"horizon": 6, "n_layers": 2, "dropout": 0.1, **kw})
 
 
 def random_windows(model: es.SkillModel, B: int = 8, seed: int = 1):
@@ -369,13 +351,7 @@ def test_check_args_rejects_bad_combinations():
 
 def fake_episode_data(H: int, n_ep: int = 3, seed: int = 0):
     rng = np.random.default_rng(seed)
-    data = {
-        t: {
-            "observations": rng.normal(size=(n_ep, gu.EPISODE_LEN + 1, OBS_DIM)).astype(np.float32),
-            "actions": rng.uniform(-1, 1, (n_ep, gu.EPISODE_LEN, ACT_DIM)).astype(np.float32),
-        }
-        for t in TASKS
-    }
+    data = {t: random_episodes(rng, n_ep) for t in TASKS}
     return es.EpisodeData(data, TASKS, torch.zeros(OBS_DIM), torch.ones(OBS_DIM), torch.device("cpu"))
 
 
