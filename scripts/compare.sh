@@ -8,8 +8,9 @@
 # enhancement + 50 % policy: 500 + 500 + 1000 at 2000).
 # Usage: PY=.venv/bin/python bash scripts/compare.sh [seeds...]     (default seeds 1 2 3)
 # Settings (environment):
-#   DATA       dataset folder (default data: the quick start's scripted MT10 data, collected if missing;
-#              data/sac-replay for the SAC-Replay data of scripts/sac_replay_mt10.sh)
+#   DATA       dataset folder (default data/mixed: the quick start's mixed-quality MT10 data of
+#              scripts/mixed_mt10.sh, collected if missing; data: the first quick start's near-expert scripted
+#              data, 50 episodes per task, collected if missing; data/sac-replay: scripts/sac_replay_mt10.sh)
 #   OUT        where runs go (default bench): checkpoints OUT/ck, logs OUT/logs, results OUT/results
 #   QUALITIES  data splits (default near-optimal; "near-optimal sub-optimal" for both)
 #   ITERS      iterations per method (default 2000)
@@ -29,11 +30,13 @@
 #   JOBS       one-thread jobs at a time (default 2)
 # A re-run skips finished runs.
 set -euo pipefail
-export OMP_NUM_THREADS=1 PY=${PY:-python} DATA=${DATA:-data} OUT=${OUT:-bench} ITERS=${ITERS:-2000}
+export OMP_NUM_THREADS=1 PY=${PY:-python} DATA=${DATA:-data/mixed} OUT=${OUT:-bench} ITERS=${ITERS:-2000}
 seeds=("${@:-1 2 3}")
 QUALITIES=${QUALITIES:-near-optimal}
 METHODS=${METHODS:-go-skill bc prompt-dt mtdt mh-prompt-dt mh-mtdt}
-if [ "$DATA" = data ] && [ ! -f data/reach-v3.npz ]; then
+if [ "$DATA" = data/mixed ] && [ ! -f data/mixed/reach-v3.npz ]; then  # the quick start's data
+  PY=$PY bash scripts/mixed_mt10.sh
+elif [ "$DATA" = data ] && [ ! -f data/reach-v3.npz ]; then  # the first quick start's near-expert scripted data
   $PY collect_sac.py --behavior scripted --tasks mt10 --episodes-per-task 50 --num-workers 2
 fi
 export SKILL="--n-layers 2 --d-model 128 --n-heads 4 --encoder-hidden 128 --warmup-steps 100 --reseed-every 100"

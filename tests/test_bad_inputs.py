@@ -73,6 +73,7 @@ def test_output_dir_that_is_a_file_stops_before_training(tmp_path, dataset):
     assert out.read_text() == "not a folder"
 
 
+@pytest.mark.slow
 def test_skill_resume_on_other_data_or_a_shorter_schedule_is_refused(tmp_path, dataset, skills_short):
     out = tmp_path / "out"
     shutil.copytree(skills_short.out, out)
@@ -107,6 +108,7 @@ def test_skill_resume_on_other_data_or_a_shorter_schedule_is_refused(tmp_path, d
     no_tmp_files(out)
 
 
+@pytest.mark.slow
 def test_policy_resume_against_another_skill_set_is_refused(tmp_path, dataset, policies, skills_short):
     pol = policies("go-skill")
     out = tmp_path / "out"
@@ -210,6 +212,7 @@ def test_aggregate_with_a_malformed_task_entry_is_one_line(tmp_path):
     assert not (tmp_path / "agg" / "results.json").exists()
 
 
+@pytest.mark.slow
 def test_truncated_sac_resume_checkpoint_is_one_line(tmp_path):
     ck_dir = tmp_path / "data" / "sac_checkpoints"
     ck_dir.mkdir(parents=True)

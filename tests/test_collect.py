@@ -262,6 +262,7 @@ def test_noise_schedule_linear_and_quadratic():
 # ----------------------------------------------------------------------------------------------
 # 2. SAC: gradient updates happen and are logged; the replay is the dataset
 # ----------------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_sac_run_trains_and_logs(sac):
     full = sac.full
     assert full.proc.returncode == 0, describe(full.proc)
@@ -287,6 +288,7 @@ def test_sac_run_trains_and_logs(sac):
     assert sorted(e.step for e in tb_events(run_dirs[0], "charts/eval_success_rate")) == [750, 1500]
 
 
+@pytest.mark.slow
 def test_sac_actions_replay(sac):
     """Both the random warm-up (steps < learning_starts) and the policy's actions replay."""
     assert sac.full.proc.returncode == 0, describe(sac.full.proc)
@@ -296,6 +298,7 @@ def test_sac_actions_replay(sac):
 # ----------------------------------------------------------------------------------------------
 # 3. SAC --stop-after + --resume = one uninterrupted run
 # ----------------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_sac_stop_and_resume_is_bit_exact(sac):
     full, part = sac.full, sac.part
     assert full.proc.returncode == 0, describe(full.proc)
@@ -449,6 +452,7 @@ def test_load_datasets_checks_task_and_benchmark_seed(scripted, tmp_path):
 # ----------------------------------------------------------------------------------------------
 # 5. a re-run skips complete files; --overwrite re-collects
 # ----------------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_rerun_skips_complete_files_and_overwrite_recollects(scripted, tmp_path):
     data = tmp_path / "data"
     shutil.copytree(scripted.data, data)  # copy2: mtimes kept
@@ -596,6 +600,7 @@ def test_resolve_tasks_names():
 # ----------------------------------------------------------------------------------------------
 # 9. the random-goal setting (paper appendix A) and MetaWorld's fixed goals as an option
 # ----------------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_fixed_goals_option_uses_the_pre_sampled_goals(tmp_path):
     run_collect(
         [

@@ -158,6 +158,7 @@ def test_expert_slice_is_the_end_of_the_collection_order(heldout):
 # ----------------------------------------------------------------------------------------------
 # 2. the fine-tuning run: frozen skills, decoder and policy fine-tuned side by side
 # ----------------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_finetune_freezes_encoder_and_codebook_and_trains_decoder_and_policy(finetuned, pretrained):
     pre, ft = load(pretrained.skill), load(finetuned.out / "skills.pt")
     assert ft["model_args"] == pre["model_args"] and ft["model"].keys() == pre["model"].keys()
@@ -233,6 +234,7 @@ def test_finetune_writes_results_and_curve(finetuned, pretrained, heldout, tmp_p
     no_tmp_files(finetuned.out)
 
 
+@pytest.mark.slow
 def test_evaluate_loads_the_finetuned_checkpoints(finetuned, tmp_path):
     out = tmp_path / "results"
     proc = run_stage(
@@ -263,6 +265,7 @@ def test_evaluate_loads_the_finetuned_checkpoints(finetuned, tmp_path):
 # ----------------------------------------------------------------------------------------------
 # 3. --from-scratch: same sizes, no pre-training
 # ----------------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_from_scratch_trains_a_new_skill_set(scratch, pretrained, heldout):
     assert f"extracted skills on the held-out tasks for {SCRATCH_EXTRACT} iterations" in scratch.proc.stdout
     assert f"fine-tuning data: {HELDOUT} {EXPERT_EPISODES} ep" in scratch.proc.stdout
@@ -316,6 +319,7 @@ def test_heldout_task_in_pretraining_is_one_error_line(pretrained, dataset, tmp_
     )
 
 
+@pytest.mark.slow
 def test_allow_pretrain_overlap_warns_and_runs(pretrained, dataset, tmp_path):
     args = with_flag(with_flag(FT_TINY, "--tasks", "reach"), "--iters", "2")
     run = finetune(tmp_path, pretrained.skill, pretrained.policy, dataset, args, "--allow-pretrain-overlap")
@@ -363,6 +367,7 @@ def test_policy_of_another_skill_set_is_one_error_line(pretrained, skills_short,
     finetune_fails(tmp_path, other, pretrained.policy, heldout, "skill_set_id", str(pretrained.policy))
 
 
+@pytest.mark.slow
 def test_dt_baseline_policy_is_one_error_line(pretrained, policies, heldout, tmp_path):
     finetune_fails(tmp_path, pretrained.skill, policies("prompt-dt").path, heldout, "'policy'", "prompt-dt", "go-skill")
 

@@ -95,6 +95,7 @@ def test_import_matches_the_sources_in_file_index_order(imported):
     no_tmp_files(out)
 
 
+@pytest.mark.slow
 def test_stages_train_on_it_and_replay_tools_refuse_it(imported, tmp_path):
     """The skill and policy stages train on the import unchanged; the tools that replay data episodes from
     their stored positions stop with one line naming the file and the field."""

@@ -27,6 +27,8 @@ LEARN_POLICY_ARGS = (
     "--warmup-steps 20 --iters 300 --batch-per-task 16 --dropout 0.0 --no-cuda"
 ).split()
 
+pytestmark = pytest.mark.slow  # the whole file (pytest -m "not slow" skips it): training runs
+
 
 @pytest.fixture(scope="module")
 def learned(tmp_path_factory, dataset):

@@ -374,6 +374,7 @@ def test_integration_four_stages(dataset, skills_a, policies, evaluation):
 
 
 # (whether the policy learns, against the majority label and a random agent: tests/test_learning.py)
+@pytest.mark.slow
 def test_scripted_expert_scores_in_the_evaluation_loop():
     tasks = ["reach-v3", "drawer-close-v3", "button-press-topdown-v3"]
 
@@ -422,6 +423,7 @@ def test_scripted_expert_scores_in_the_evaluation_loop():
         np.testing.assert_array_equal(fixed["tasks"][tasks[0]]["rand_vec"][e], pickle.loads(goals[e].data)["rand_vec"])
 
 
+@pytest.mark.slow
 def test_multi_wave_evaluation_runs_every_episode_on_its_own_stream():
     """5 episodes per task on 2 envs: 3 waves, the last one partial. Env i's episodes are the next draws of its own
     position stream: with 1 env (3 waves of 1) env 0's positions and the scripted expert's returns are the same."""
@@ -455,6 +457,7 @@ def test_target_return_overrides_the_prompt_target():
     assert torch.allclose(fixed.hist["rtg"][0], torch.full((len(TASKS),), 1234.0 / scale))  # what the policy saw
 
 
+@pytest.mark.slow
 def test_sub_optimal_split_goes_through_the_training_stages(dataset, tmp_path):
     """--data-quality sub-optimal: the skill model and the policy see the first half of every task's episodes in
     collection order; the policy's target return is the best return of that half, not of all the data."""
@@ -489,6 +492,7 @@ def test_sub_optimal_split_goes_through_the_training_stages(dataset, tmp_path):
 # ----------------------------------------------------------------------------------------------
 # 4. the policy variants
 # ----------------------------------------------------------------------------------------------
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["go-skill", "prompt-dt", "mtdt", "mh-prompt-dt", "mh-mtdt", "bc"])
 def test_policy_variant_trains_and_acts(kind, policies, skills_a):
     pol = policies(kind)
@@ -513,6 +517,7 @@ def test_policy_variant_trains_and_acts(kind, policies, skills_a):
         assert usage.shape == (gu.EPISODE_LEN // H,) and usage.min() >= 0 and usage.max() < M
 
 
+@pytest.mark.slow
 def test_mtdt_sees_no_prompt(policies):
     outs = {}
     for kind in ("mtdt", "prompt-dt"):
@@ -698,6 +703,7 @@ def test_plot_writes_chart_and_table(tmp_path):
         ev.main(tyro.cli(ev.Args, args=["--plot", str(tmp_path / "bad.json"), "--output-dir", str(out)]))
 
 
+@pytest.mark.slow
 def test_oracle_skills_drive_the_decoder_with_the_data_labels(skills_a, policies, dataset, tmp_path):
     """scripts/oracle_skills.py: on the data's own positions (the latest successful episodes), the oracle
     agent acts with exactly the data's window labels at T = 0, H, 2H, ..., makes no policy call, and the
@@ -730,6 +736,7 @@ def test_oracle_skills_drive_the_decoder_with_the_data_labels(skills_a, policies
     assert (tmp_path / "out" / "oracle_skills.md").read_text().count("\n") == len(res["tasks"]) + 3
 
 
+@pytest.mark.slow
 def test_decoder_error_is_the_training_path_error_on_successful_windows(skills_a, policies, dataset, tmp_path):
     """scripts/decoder_error.py: the teacher-forced decoder error with each window's own code equals the
     training forward pass (SkillModel.forward: skill_input -> quantize -> decode) on the same windows of the
@@ -759,6 +766,7 @@ def test_decoder_error_is_the_training_path_error_on_successful_windows(skills_a
         assert len(r["decoder_by_step"]) == model.H
 
 
+@pytest.mark.slow
 def test_snapshots_leave_training_unchanged_and_the_curve_deploys_them(skills_a, dataset, tmp_path):
     """--snapshot-every: the skill model and the policy come out bit for bit as without snapshots; the curve
     has one point per snapshot at iteration t_e + k (the paper's count), and its last point is what

@@ -19,6 +19,8 @@ SKILL = [
     "10",
 ]
 
+pytestmark = pytest.mark.slow  # the whole file (pytest -m "not slow" skips it): training runs
+
 
 def weights(path) -> dict:
     return torch.load(path, weights_only=True)["model"]

@@ -392,6 +392,7 @@ def test_action_encoder_needs_no_reached_goal_one_error_line(tmp_path):
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "flags",
     [["--action-encoder", "--no-reached-goal"], ["--continuous-skills"], ["--no-reached-goal"], ["--multi-head"]],
@@ -657,6 +658,7 @@ def test_skill_distribution_outputs(skills_a, dataset):
 # ----------------------------------------------------------------------------------------------
 # 6. --resume
 # ----------------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_resume_continues_the_step_count(skills_short, dataset, tmp_path):
     out = tmp_path / "out"
     shutil.copytree(skills_short.out, out)

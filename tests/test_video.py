@@ -11,6 +11,7 @@ import os
 import subprocess
 import sys
 
+import pytest
 from helpers import REPO, TIMEOUT, assert_one_error_line, describe, stage_cmd
 from PIL import Image
 
@@ -26,6 +27,7 @@ def evaluate(cwd, args, gl=GL) -> subprocess.CompletedProcess:
     )
 
 
+@pytest.mark.slow
 def test_capture_video_records_the_evaluated_episodes(skills_a, policies, tmp_path):
     common = ["--skill-checkpoint", skills_a.out / "skills.pt", "--policy-checkpoint", policies("go-skill").path,
               "--tasks", "reach-v3", "--episodes-per-task", "3", "--envs-per-task", "3", "--no-cuda"]  # fmt: skip
@@ -95,6 +97,7 @@ def test_capture_video_without_opengl_is_one_line(skills_a, policies, tmp_path):
     assert not (tmp_path / "out" / "results.json").exists()
 
 
+@pytest.mark.slow
 def test_skill_atlas_shows_every_skill_in_use(skills_a, dataset, tmp_path):
     """scripts/skill_atlas.py: one row per code that labels some window, with the same window counts as the
     skill model's own statistics (the same frozen labelling), three frames per example."""
@@ -129,6 +132,7 @@ print("same", bool((a1 == a2).all()), "different", bool((a1 != b).any()))
 """
 
 
+@pytest.mark.slow
 def test_envs_rendering_in_turn_each_show_their_own_scene(tmp_path):
     """Two envs with their own GL contexts, rendered A, B, A: A's two frames agree (each env's context is made
     current before it renders; otherwise A's second frame is drawn in B's context). In a subprocess: MuJoCo
