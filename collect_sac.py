@@ -21,7 +21,7 @@ Run:
   python collect_sac.py --behavior scripted --tasks mt10 --episodes-per-task 50 --num-workers 2
   python collect_sac.py --tasks reach-v3 --total-timesteps 2000000        # SAC, one task
 
-Every later stage reads the data through `load_datasets` / `load_task_dataset` of this file.
+Every later stage reads the data through `load_datasets` / `load_task_dataset` of goskill_utils.py.
 """
 
 from __future__ import annotations
@@ -281,7 +281,7 @@ def make_task_env(task: str, benchmark_seed: int, render_size: int | None = None
 
     `metaworld.MT1(task, seed=benchmark_seed)` draws the same 50 goals for a task whatever other
     tasks a run uses (an `MT50(seed=...)` would draw them in sequence over all 50 tasks). Used by
-    every stage, including the evaluation of ML45's held-out tasks (goal visible, facts.md).
+    every stage, including the evaluation of ML45's held-out tasks (goal-observable envs, as for every task).
     render_size: the env also renders `render_size`^2 RGB frames from the "corner" camera (`render_frame`).
     """
     import metaworld

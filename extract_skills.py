@@ -1,6 +1,6 @@
 """Stage 2 of GO-Skill: goal-oriented skill extraction and skill enhancement.
 
-Reads:  `<data-dir>/<task>.npz` through collect_sac.py's loader.
+Reads:  `<data-dir>/<task>.npz` through goskill_utils.py's loader.
 Writes: `<output-dir>/skills_extract.pt`  frozen goal encoder + codebook after extraction
                                           (all that train_policy.py needs; it may start then),
         `<output-dir>/skills.pt`          the final skill model after enhancement,

@@ -1,6 +1,6 @@
 """Stage 3 of GO-Skill: the skill-based high-level policy (and the flat DT baselines).
 
-Reads:  `<data-dir>/<task>.npz` (collect_sac.py's loader) and, for GO-Skill, the skill checkpoint
+Reads:  `<data-dir>/<task>.npz` (goskill_utils.py's loader) and, for GO-Skill, the skill checkpoint
         written right after extraction (`checkpoints/skills_extract.pt`: its goal encoder and
         codebook are frozen from then on, so this stage may run while enhancement continues).
 Writes: `<output-dir>/policy.pt` (and `policy_last.pt` for --resume), TensorBoard logs in `runs/`.

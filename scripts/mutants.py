@@ -42,12 +42,8 @@ class Mutant:
     neutral: str = ""  # non-empty: the bug does not change behaviour at test scale (the evidence)
 
 
-T_POL, T_SKL, T_LRN, T_PROT = (
-    "tests/test_policy_eval.py",
-    "tests/test_skills.py",
-    "tests/test_learning.py",
-    ("tests/test_protocol.py"),
-)
+T_POL, T_SKL, T_LRN = "tests/test_policy_eval.py", "tests/test_skills.py", "tests/test_learning.py"
+T_PROT, T_SAC = "tests/test_protocol.py", "tests/test_sac.py"
 MUTANTS = [
     # ---- the skill model (extract_skills.py)
     Mutant(
@@ -156,6 +152,28 @@ MUTANTS = [
         "return torch.tanh(self.net(hist[1][torch.randperm(len(hist[1]))] if self.training else hist[1]))",
         [f"{T_LRN}::test_trained_agent_beats_a_random_agent_on_reach[bc]"],
     ),
+    # ---- data collection (collect_sac.py)
+    Mutant(
+        "td-target-ignores-done",
+        "collect_sac.py",
+        "return rew + (1 - done) * self.args.gamma * min_q_next",
+        "return rew + self.args.gamma * min_q_next",
+        [f"{T_SAC}::test_td_target_by_hand_on_two_transitions"],
+    ),
+    Mutant(
+        "td-target-drops-the-entropy-term",
+        "collect_sac.py",
+        "min_q_next = self.qf_target(next_obs, next_a).min(0).values - self.alpha * next_logp",
+        "min_q_next = self.qf_target(next_obs, next_a).min(0).values - 0 * next_logp",
+        [f"{T_SAC}::test_td_target_by_hand_on_two_transitions"],
+    ),
+    Mutant(
+        "random-goals-frozen",
+        "collect_sac.py",
+        "            env._freeze_rand_vec = False\n",
+        "            env._freeze_rand_vec = True\n",
+        ["tests/test_collect.py::test_goal_sampler_random_positions_are_fresh_and_seeded"],
+    ),
     # ---- deployment (evaluate.py)
     Mutant(
         "rtg-never-decremented",
@@ -177,6 +195,20 @@ MUTANTS = [
         "s_n = (torch.as_tensor(obs, dtype=torch.float32, device=self.device) - self.mean) / self.std",
         "s_n = torch.as_tensor(obs, dtype=torch.float32, device=self.device) - self.mean",
         [f"{T_POL}::test_deployment_decides_every_H_steps_and_resets_the_reference"],
+    ),
+    Mutant(
+        "evaluation-on-the-datas-positions",
+        "evaluate.py",
+        'task_seed(seed * 1000 + i, t, "eval")',
+        "task_seed(seed, t)",
+        [f"{T_POL}::test_integration_four_stages"],
+    ),
+    Mutant(
+        "success-at-the-last-step-only",
+        "evaluate.py",
+        'success[j] |= info["success"] > 0',
+        'success[j] = info["success"] > 0',
+        [f"{T_POL}::test_scripted_expert_scores_in_the_evaluation_loop"],
     ),
     Mutant(
         "decision-timesteps-off-by-one",
