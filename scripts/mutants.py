@@ -150,7 +150,7 @@ MUTANTS = [
         "train_policy.py",
         "return torch.tanh(self.net(hist[1]))  # states [B, L, S] -> actions [B, L, A]",
         "return torch.tanh(self.net(hist[1][torch.randperm(len(hist[1]))] if self.training else hist[1]))",
-        [f"{T_LRN}::test_trained_agent_beats_a_random_agent_on_reach[bc]"],
+        [f"{T_LRN}::test_bc_fits_the_data_better_than_the_mean_action"],
     ),
     # ---- data collection (collect_sac.py)
     Mutant(

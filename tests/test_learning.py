@@ -113,13 +113,41 @@ def random_agent_returns(task: str, rand_vecs: list, seed: int = 0) -> torch.Ten
     return torch.tensor(out)
 
 
+@pytest.fixture(scope="module")
+def learned_bc(tmp_path_factory, dataset):
+    """The BC floor trained as long as GO-Skill's policy, on the same data: its `policy.pt`."""
+    args = [*LEARN_POLICY_ARGS, "--policy", "bc"]
+
+    def build(folder):
+        run_stage("train_policy", [*args, "--data-dir", dataset, "--output-dir", folder / "out"], folder)
+
+    return shared(tmp_path_factory, "learned_bc", args, build) / "out" / "policy.pt"
+
+
+def test_bc_fits_the_data_better_than_the_mean_action(learned_bc, dataset):
+    """BC's action error on the data's states vs the best state-independent prediction, the data's mean action
+    (paired per state): a BC that does not see the state it is trained on can at best learn the mean action."""
+    policy, ck = tp.load_policy(str(learned_bc))
+    data = gu.load_datasets(str(dataset), TASKS)
+    obs = torch.cat([torch.as_tensor(d["observations"][:, :-1:10]).flatten(0, 1) for d in data.values()])
+    act = torch.cat([torch.as_tensor(d["actions"][:, ::10]).flatten(0, 1) for d in data.values()])
+    with torch.no_grad():
+        pred = policy((None, ((obs - ck["obs_mean"]) / ck["obs_std"])[:, None], None, None))[:, 0]
+    err_bc, err_mean = (pred - act).pow(2).sum(-1), (act.mean(0) - act).pow(2).sum(-1)
+    gain, margin = significantly_below(err_bc, err_mean)
+    print(f"BC action error {err_bc.mean():.3f} vs mean action {err_mean.mean():.3f}, 3 s.e. {margin:.3f}")
+    assert gain > margin, f"BC action error {err_bc.mean():.3f} vs the mean action's {err_mean.mean():.3f}"
+
+
 @pytest.mark.parametrize("kind", ["go-skill", "prompt-dt", "bc"])
-def test_trained_agent_beats_a_random_agent_on_reach(kind, learned, dataset, tmp_path):
+def test_trained_agent_beats_a_random_agent_on_reach(kind, learned, learned_bc, dataset, tmp_path):
     """The deployed agent's reach-v3 return vs uniform random actions on the same 10 evaluation positions
     (read back from results.json): a policy that ignores its input, or a deployment that scrambles it,
     scores like the random agent."""
     if kind == "go-skill":
         ckpts = ["--skill-checkpoint", learned / "skills.pt", "--policy-checkpoint", learned / "policy.pt"]
+    elif kind == "bc":
+        ckpts = ["--policy-checkpoint", learned_bc]
     else:  # a flat baseline trained as long as GO-Skill's policy, on the same data
         run_stage(
             "train_policy",
