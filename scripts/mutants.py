@@ -103,6 +103,13 @@ MUTANTS = [
         [f"{T_SKL}::test_enhancement_keeps_encoder_and_codebook_and_one_skill_set"],
     ),
     Mutant(
+        "kmeans-centres-never-used",
+        "extract_skills.py",
+        "model.vq.set_codes(centres, share * batch)  # EMA counts: goals per batch",
+        "pass  # model.vq.set_codes(centres, share * batch)",
+        [f"{T_PROT}::test_dead_codes_are_reseeded_with_goal_embeddings"],
+    ),
+    Mutant(
         "dead-codes-never-reseeded",
         "extract_skills.py",
         "        args.reseed_every > 0\n        and since > 0",
@@ -195,6 +202,20 @@ MUTANTS = [
         "s_n = (torch.as_tensor(obs, dtype=torch.float32, device=self.device) - self.mean) / self.std",
         "s_n = torch.as_tensor(obs, dtype=torch.float32, device=self.device) - self.mean",
         [f"{T_POL}::test_deployment_decides_every_H_steps_and_resets_the_reference"],
+    ),
+    Mutant(
+        "mh-heads-all-task-0-at-deployment",
+        "evaluate.py",
+        "self.task = ti.to(self.device)  # for the MH baselines' per-task heads",
+        "self.task = torch.zeros_like(ti).to(self.device)",
+        [f"{T_POL}::test_batched_agent_equals_one_env_at_a_time", f"{T_PROT}::test_mh_policy_has_one_head_per_task"],
+    ),
+    Mutant(
+        "deployment-ignores-the-policys-skill",
+        "evaluate.py",
+        "idx = out.argmax(-1)",
+        "idx = torch.zeros_like(out.argmax(-1))",
+        [f"{T_LRN}::test_trained_agent_beats_a_random_agent_on_reach[go-skill]"],
     ),
     Mutant(
         "evaluation-on-the-datas-positions",
