@@ -229,7 +229,7 @@ MUTANTS = [
         "evaluate.py",
         'success[j] |= info["success"] > 0',
         'success[j] = info["success"] > 0',
-        [f"{T_POL}::test_scripted_expert_scores_in_the_evaluation_loop"],
+        [f"{T_POL}::test_success_is_success_at_any_step_not_the_last"],
     ),
     Mutant(
         "decision-timesteps-off-by-one",

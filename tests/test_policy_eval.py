@@ -423,6 +423,32 @@ def test_scripted_expert_scores_in_the_evaluation_loop():
         np.testing.assert_array_equal(fixed["tasks"][tasks[0]]["rand_vec"][e], pickle.loads(goals[e].data)["rand_vec"])
 
 
+def test_success_is_success_at_any_step_not_the_last():
+    """An agent that solves reach with the scripted expert in its first 100 steps, then drives the arm away:
+    each episode counts as a success (the paper's rule), although replaying its actions shows that the last
+    step is no success (the control)."""
+
+    class SolveThenLeave(ev.ScriptedAgent):
+        def reset(self, env_tasks):
+            super().reset(env_tasks)
+            self.t, self.actions = 0, []
+
+        def act(self, obs):
+            a = super().act(obs) if self.t < 100 else np.tile(np.array([0.0, 0.0, 1.0, 0.0]), (len(obs), 1))
+            self.t += 1
+            self.actions.append(a)
+            return a
+
+    agent = SolveThenLeave()
+    raw = ev.run_episodes(agent, ["reach-v3"], 2, 0, envs_per_task=2, seed=1, progress=False)["tasks"]["reach-v3"]
+    assert raw["success"] == [True, True]
+    env, goals = cs.make_task_env("reach-v3", 0)
+    for i, rv in enumerate(raw["rand_vec"]):
+        cs.replay_reset(env, goals, np.array(rv))
+        infos = [env.step(a[i].astype(np.float32))[4] for a in agent.actions]
+        assert any(x["success"] for x in infos[:100]) and not infos[-1]["success"], f"episode {i}"
+
+
 @pytest.mark.slow
 def test_multi_wave_evaluation_runs_every_episode_on_its_own_stream():
     """5 episodes per task on 2 envs: 3 waves, the last one partial. Env i's episodes are the next draws of its own
