@@ -208,7 +208,7 @@ MUTANTS = [
         "evaluate.py",
         "self.task = ti.to(self.device)  # for the MH baselines' per-task heads",
         "self.task = torch.zeros_like(ti).to(self.device)",
-        [f"{T_POL}::test_batched_agent_equals_one_env_at_a_time", f"{T_PROT}::test_mh_policy_has_one_head_per_task"],
+        [f"{T_POL}::test_mh_deployment_uses_each_envs_task_head"],
     ),
     Mutant(
         "deployment-ignores-the-policys-skill",

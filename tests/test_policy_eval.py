@@ -319,6 +319,26 @@ def test_batched_agent_equals_one_env_at_a_time(kind):
         assert torch.equal(batched.skill_usage(), torch.cat([a.skill_usage() for a in singles]))
 
 
+def test_mh_deployment_uses_each_envs_task_head():
+    """MH baselines at deployment: env i's action comes from the head of env i's task (the control: the same
+    input through the other task's head gives another action)."""
+    _, pck, _ = tiny_agent_parts("mtdt")
+    torch.manual_seed(1)
+    policy = tp.SeqPolicy(OBS_DIM, ACT_DIM, ACT_DIM, gu.EPISODE_LEN, 1, 2, 16, 0.1, 3, 2, False, "action", 2).eval()
+    agent = ev.SeqAgent(policy, {**pck, "policy": "mh-mtdt"})
+    env_tasks = ["push-v3", "reach-v3", "push-v3"]  # task indices 1, 0, 1
+    agent.reset(env_tasks)
+    obs = random_rollout(1, len(env_tasks), seed=2)[0][0]
+    a = torch.as_tensor(agent.act(obs))
+    s_n = (torch.as_tensor(obs, dtype=torch.float32) - pck["obs_mean"]) / pck["obs_std"]
+    hist = (agent.rtg[:, None], s_n[:, None], torch.zeros(3, 1, ACT_DIM), torch.zeros(3, 1, dtype=torch.long))
+    with torch.no_grad():
+        own = policy(hist, agent.prompt, torch.tensor([1, 0, 1]))[:, -1].clamp(-1, 1)
+        other = policy(hist, agent.prompt, torch.tensor([0, 1, 0]))[:, -1].clamp(-1, 1)
+    assert torch.allclose(a, own, atol=1e-5)
+    assert not torch.allclose(own, other, atol=1e-3)
+
+
 # ----------------------------------------------------------------------------------------------
 # 3. the four stages end to end
 # ----------------------------------------------------------------------------------------------
