@@ -215,7 +215,7 @@ MUTANTS = [
         "evaluate.py",
         "idx = out.argmax(-1)",
         "idx = torch.zeros_like(out.argmax(-1))",
-        [f"{T_LRN}::test_trained_agent_beats_a_random_agent_on_reach[go-skill]"],
+        [f"{T_POL}::test_deployment_decides_every_H_steps_and_resets_the_reference"],
     ),
     Mutant(
         "evaluation-on-the-datas-positions",

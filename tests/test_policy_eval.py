@@ -104,13 +104,15 @@ class CountingPolicy:
     """Wraps a SeqPolicy: records every call's inputs (what SeqAgent uses of a policy, nothing more)."""
 
     def __init__(self, inner):
-        self.inner, self.calls = inner, []
+        self.inner, self.calls, self.outputs = inner, [], []
         self.cfg, self.K, self.output = inner.cfg, inner.K, inner.output
         self.token_dim, self.max_timestep = inner.token_dim, inner.max_timestep
 
     def __call__(self, hist, prompt, task=None):
         self.calls.append((tuple(x.clone() for x in hist), tuple(x.clone() for x in prompt)))
-        return self.inner(hist, prompt, task)
+        out = self.inner(hist, prompt, task)
+        self.outputs.append(out.detach().clone())
+        return out
 
 
 def tiny_agent_parts(kind: str = "go-skill", horizon: int = 4, seed: int = 0, multi_head: bool = False):
@@ -275,6 +277,10 @@ def test_deployment_decides_every_H_steps_and_resets_the_reference():
         assert torch.allclose(torch.as_tensor(a), ref, atol=1e-5), f"step {t}"
         agent.observe(rew[t])
     assert agent.policy_calls == 4 and len(agent.decisions) == 4
+    # each decision is the policy's own choice: the argmax of its logits at the newest state token
+    chosen = [out[:, -1].argmax(-1) for out in wrapped.outputs]
+    assert all(torch.equal(d, c) for d, c in zip(agent.decisions, chosen))
+    assert len(set(torch.cat(chosen).tolist())) > 1  # the choices vary, so a fixed skill would be caught
     scale = pck["return_scale"]
     target = torch.tensor([pck["target_returns"][t] for t in TASKS])
     for k, (hist, prompt) in enumerate(wrapped.calls):
