@@ -212,19 +212,19 @@ def read_episode(path: str) -> tuple[dict, int]:
 def import_task(task: str, files: list[str], args: Args, path: str) -> dict:
     """Read one task's episodes, write its `.npz` to `path` (atomic); -> summary."""
     t0 = time.time()
-    env, goals = make_task_env(task, args.benchmark_seed)
-    env.set_task(goals[0])
-    rand_vec_dim = len(env._last_rand_vec)  # the task's reset-position size, as in collected files
-    env.close()
-    d = empty_episodes(len(files), rand_vec_dim)
-    d["rand_vec"][:] = np.nan  # not stored by the authors (metadata positions_stored: false)
+    d = empty_episodes(len(files), 0)
     d["timeouts"][:, -1] = True  # every episode is a whole 500-step MetaWorld episode
     clipped = 0
-    for e, f in enumerate(progress(files, desc=task, leave=False)):
+    for e, f in enumerate(progress(files, desc=task, leave=False)):  # every file checked before the env is built
         ep, c = read_episode(f)
         for k, v in ep.items():
             d[k][e] = v
         clipped += c
+    env, goals = make_task_env(task, args.benchmark_seed)
+    env.set_task(goals[0])
+    # not stored by the authors (metadata positions_stored: false); the task's reset-position size, as collected
+    d["rand_vec"] = np.full((len(files), len(env._last_rand_vec)), np.nan)  # float64, as empty_episodes
+    env.close()
     meta = {
         "format_version": FORMAT_VERSION,
         "task": task,

@@ -18,11 +18,17 @@ import os
 # Set before torch is imported (here or in a stage subprocess, which inherits the environment).
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
+import contextlib
 import fcntl
+import io
 import json
+import random
+import runpy
 import shutil
+import signal
 import subprocess
 import sys
+import traceback
 from pathlib import Path
 
 import numpy as np
@@ -78,6 +84,52 @@ def run_stage(script: str, args, cwd: Path, check: bool = True) -> subprocess.Co
     if check:
         assert proc.returncode == 0, describe(proc)
     return proc
+
+
+def run_cli(script: str, args, cwd: Path) -> subprocess.CompletedProcess:
+    """`python <script>.py args` run inside the pytest process, for the cases that must end in one error line.
+
+    The file runs as `__main__` (runpy), so it goes through the same `cli(main, Args)` line as on the command
+    line, without the ~4 s a new interpreter spends importing torch and MetaWorld. Whatever a run may change
+    in this process is put back afterwards: the environment (collect_sac.py sets OMP_NUM_THREADS), the
+    working directory, torch's thread count, the global random states and the signal handlers. Each test
+    file keeps one case per stage as a real subprocess (`run_stage`), for the real entry point.
+    -> a CompletedProcess as `run_stage(..., check=False)` returns it (sys.exit("...") -> code 1, the
+    message on stderr, as the interpreter does; an uncaught exception -> code 1 and its traceback).
+    """
+    cwd.mkdir(parents=True, exist_ok=True)
+    cmd = stage_cmd(script, args)
+    saved = (
+        dict(os.environ), os.getcwd(), sys.argv, list(sys.path), torch.get_num_threads(), torch.get_rng_state(),
+        np.random.get_state(), random.getstate(), {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)},
+    )  # fmt: skip
+    out, err, code = io.StringIO(), io.StringIO(), 0
+    try:
+        os.chdir(cwd)
+        sys.argv = cmd[1:]
+        sys.path.insert(0, str(Path(cmd[1]).parent))  # as `python <file>` puts the file's folder first
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                runpy.run_path(cmd[1], run_name="__main__")
+            except SystemExit as e:  # what the interpreter does with it
+                code = e.code if e.code is None or isinstance(e.code, int) else 1
+                if code == 1 and not isinstance(e.code, int):
+                    print(e.code, file=sys.stderr)
+            except Exception:
+                traceback.print_exc()
+                code = 1
+    finally:
+        env, cwd0, sys.argv, sys.path[:], threads, torch_rng, np_rng, py_rng, handlers = saved
+        os.environ.clear()
+        os.environ.update(env)
+        os.chdir(cwd0)
+        torch.set_num_threads(threads)
+        torch.set_rng_state(torch_rng)
+        np.random.set_state(np_rng)
+        random.setstate(py_rng)
+        for s, h in handlers.items():
+            signal.signal(s, h)
+    return subprocess.CompletedProcess(cmd, code or 0, out.getvalue(), err.getvalue())
 
 
 def describe(proc) -> str:

@@ -1,6 +1,7 @@
 """Bad input, as a user gives it: every case ends in one `error:` line that names the flag or the file,
 a non-zero exit, no traceback, and nothing written or overwritten. Argument checks run before any data
-is loaded, so these cases are fast."""
+is loaded, so these cases are fast: most run in this process (`helpers.run_cli`, the stage file as
+`__main__`); one per stage runs as a subprocess (SUBPROCESS_CASES), the real command line."""
 
 from __future__ import annotations
 
@@ -8,7 +9,16 @@ import shutil
 
 import numpy as np
 import pytest
-from helpers import COLLECT_ARGS, POLICY_ARGS, TINY, assert_one_error_line, no_tmp_files, run_stage, with_flag
+from helpers import (
+    COLLECT_ARGS,
+    POLICY_ARGS,
+    TINY,
+    assert_one_error_line,
+    no_tmp_files,
+    run_cli,
+    run_stage,
+    with_flag,
+)
 
 import goskill_utils as gu
 
@@ -49,6 +59,7 @@ ARG_CASES = {
     "collect-workers-0": ("collect_sac", [*COLLECT_ARGS, "--num-workers", "0"], ["--num-workers 0"]),
     "evaluate-episodes-0": ("evaluate", ["--episodes-per-task", "0", "--no-cuda"], ["--episodes-per-task 0"]),
 }
+SUBPROCESS_CASES = {"extract-iters-0", "policy-iters-0", "collect-workers-0", "evaluate-episodes-0"}
 
 
 @pytest.mark.parametrize("name", list(ARG_CASES))
@@ -58,7 +69,9 @@ def test_bad_argument_is_one_line_and_writes_nothing(name, tmp_path, dataset):
     extra = {"collect_sac": ["--data-dir", out], "evaluate": ["--output-dir", out]}.get(
         stage, ["--data-dir", dataset, "--output-dir", out]
     )
-    proc = run_stage(stage, [*args, *extra], tmp_path / "cwd", check=False)
+    cwd = tmp_path / "cwd"
+    run = run_stage if name in SUBPROCESS_CASES else run_cli
+    proc = run(stage, [*args, *extra], cwd, **({"check": False} if run is run_stage else {}))
     assert_one_error_line(proc, *words)
     assert len([ln for ln in proc.stderr.splitlines() + proc.stdout.splitlines() if ln.strip()]) <= 3
     assert not out.exists() or not any(out.iterdir()), f"{name}: wrote {list(out.iterdir())}"
@@ -67,7 +80,7 @@ def test_bad_argument_is_one_line_and_writes_nothing(name, tmp_path, dataset):
 def test_output_dir_that_is_a_file_stops_before_training(tmp_path, dataset):
     out = tmp_path / "taken"
     out.write_text("not a folder")
-    proc = run_stage("extract_skills", [*SKILL, "--data-dir", dataset, "--output-dir", out], tmp_path, check=False)
+    proc = run_cli("extract_skills", [*SKILL, "--data-dir", dataset, "--output-dir", out], tmp_path)
     assert_one_error_line(proc, str(out), "not writable")
     assert "extraction:" not in proc.stdout  # stopped before any training
     assert out.read_text() == "not a folder"
@@ -90,18 +103,16 @@ def test_skill_resume_on_other_data_or_a_shorter_schedule_is_refused(tmp_path, d
         out,
         "--resume",
     ]
-    other = run_stage(
+    other = run_cli(
         "extract_skills",
         [*base, "--extract-iters", "60", "--enhance-iters", "0", "--data-quality", "sub-optimal"],
         tmp_path,
-        check=False,
     )
     assert_one_error_line(other, "skills_last.pt", "data_fingerprint")
-    shorter = run_stage(
+    shorter = run_cli(
         "extract_skills",
         [*base, "--extract-iters", "30", "--enhance-iters", "10", "--kmeans-init-step", "10", "--reseed-every", "10"],
         tmp_path,
-        check=False,
     )
     assert_one_error_line(shorter, "skills_last.pt", "never rewound")
     assert (out / "skills_last.pt").read_bytes() == before
@@ -114,7 +125,7 @@ def test_policy_resume_against_another_skill_set_is_refused(tmp_path, dataset, p
     out = tmp_path / "out"
     shutil.copytree(pol.out, out)
     before = (out / "policy_last.pt").read_bytes()
-    proc = run_stage(
+    proc = run_cli(
         "train_policy",
         [
             *with_flag(POLICY, "--iters", "200"),
@@ -127,7 +138,6 @@ def test_policy_resume_against_another_skill_set_is_refused(tmp_path, dataset, p
             out,
         ],
         tmp_path,
-        check=False,
     )
     assert_one_error_line(proc, "policy_last.pt", "skill_set_id")
     assert (out / "policy_last.pt").read_bytes() == before
@@ -144,9 +154,7 @@ def test_observations_whose_square_overflows_are_refused(tmp_path, dataset):
         if task == "push-v3":
             arrays["observations"][0, 3, 5] = 3e38  # finite, at the float32 limit
         gu.save_npz_atomic(str(data / f"{task}.npz"), arrays, meta)
-    proc = run_stage(
-        "extract_skills", [*SKILL, "--data-dir", data, "--output-dir", tmp_path / "out"], tmp_path, check=False
-    )
+    proc = run_cli("extract_skills", [*SKILL, "--data-dir", data, "--output-dir", tmp_path / "out"], tmp_path)
     assert_one_error_line(proc, "push-v3.npz", "'observations'", "overflow")
 
 
@@ -166,7 +174,7 @@ def test_broken_policy_checkpoint_is_one_line(tmp_path, skills_a, policies, faul
             ck["model_args"] = {**ck["model_args"], "d_model": 64}
         torch.save(ck, bad)
     out = tmp_path / "results"
-    proc = run_stage(
+    proc = run_cli(
         "evaluate",
         [
             "--skill-checkpoint",
@@ -180,7 +188,6 @@ def test_broken_policy_checkpoint_is_one_line(tmp_path, skills_a, policies, faul
             "--no-cuda",
         ],
         tmp_path,
-        check=False,
     )
     words = {
         "no-model-args": ["'model_args'", "missing"],
@@ -202,11 +209,10 @@ def test_aggregate_with_a_malformed_task_entry_is_one_line(tmp_path):
     bad = {**good, "tasks": {"reach-v3": {"success_rate": 1.0}}}
     (tmp_path / "a.json").write_text(json.dumps(good))
     (tmp_path / "b.json").write_text(json.dumps(bad))
-    proc = run_stage(
+    proc = run_cli(
         "evaluate",
         ["--aggregate", tmp_path / "a.json", tmp_path / "b.json", "--output-dir", tmp_path / "agg"],
         tmp_path,
-        check=False,
     )
     assert_one_error_line(proc, "b.json", "tasks.reach-v3.mean_return")
     assert not (tmp_path / "agg" / "results.json").exists()
@@ -217,11 +223,10 @@ def test_truncated_sac_resume_checkpoint_is_one_line(tmp_path):
     ck_dir = tmp_path / "data" / "sac_checkpoints"
     ck_dir.mkdir(parents=True)
     (ck_dir / "reach-v3.pt").write_bytes(b"PK\x03\x04 truncated")
-    proc = run_stage(
+    proc = run_cli(
         "collect_sac",
         ["--tasks", "reach", "--total-timesteps", "1000", "--resume", "--data-dir", tmp_path / "data"],
         tmp_path,
-        check=False,
     )
     assert_one_error_line(proc, "reach-v3.pt", "unreadable SAC checkpoint")
     assert not (tmp_path / "data" / "reach-v3.npz").exists()
@@ -277,7 +282,7 @@ def test_every_loader_refuses_the_other_checkpoint_kind(case, skills_a, policies
             "policy",
         ),
     }[case]
-    proc = run_stage(stage, [*args, "--output-dir", out, "--no-cuda"], tmp_path, check=False)
+    proc = run_cli(stage, [*args, "--output-dir", out, "--no-cuda"], tmp_path)
     assert_one_error_line(proc, str(bad), "field 'kind'", f"expected '{expected}'")
     assert not out.exists() or not any(out.iterdir())
     no_tmp_files(out)

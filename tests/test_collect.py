@@ -24,6 +24,7 @@ from helpers import (
     TIMEOUT,
     assert_one_error_line,
     describe,
+    run_cli,
     run_stage,
     stage_cmd,
     tb_events,
@@ -72,8 +73,8 @@ def _cmd(args) -> list[str]:
     return stage_cmd("collect_sac", args)
 
 
-def run_collect(args, cwd: Path, check: bool = True) -> subprocess.CompletedProcess:
-    return run_stage("collect_sac", args, cwd, check)
+def run_collect(args, cwd: Path) -> subprocess.CompletedProcess:
+    return run_stage("collect_sac", args, cwd)
 
 
 def raw_arrays(path) -> tuple[dict, dict]:
@@ -243,7 +244,7 @@ def test_scripted_writes_the_data_picture(scripted):
     assert img[..., :3].std() > 0.05  # not a blank canvas
 
 
-@pytest.mark.parametrize("task", SCRIPTED_TASKS)
+@pytest.mark.parametrize("task", [SCRIPTED_TASKS[0], pytest.param(SCRIPTED_TASKS[1], marks=pytest.mark.slow)])
 def test_scripted_actions_replay(scripted, task):
     """Uniform-random, noisy and noise-free episodes all replay to the recorded data."""
     replay(task, gu.load_task_dataset(str(scripted.paths[task])))
@@ -332,8 +333,8 @@ def test_sac_stop_and_resume_is_bit_exact(sac):
 # ----------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("spec, named", [("foo", "foo-v3"), ("reach,pushh-v3", "pushh-v3"), (",", "','")])
 def test_unknown_task_is_one_error_line(tmp_path, spec, named):
-    proc = run_collect(
-        ["--behavior", "scripted", "--tasks", spec, "--data-dir", tmp_path / "data"], cwd=tmp_path, check=False
+    proc = run_cli(
+        "collect_sac", ["--behavior", "scripted", "--tasks", spec, "--data-dir", tmp_path / "data"], tmp_path
     )
     line = assert_one_error_line(proc)
     assert "--tasks" in line and named in line
@@ -481,8 +482,8 @@ def test_rerun_with_other_noise_settings_stops_instead_of_reusing(scripted, tmp_
     data = tmp_path / "data"
     shutil.copytree(scripted.data, data)
     before = (data / "reach-v3.npz").read_bytes()
-    proc = run_collect([*SCRIPTED_ARGS, "--tasks", "reach", "--noise-start", "3.0", "--data-dir", data],
-                       cwd=tmp_path / "cwd", check=False)  # fmt: skip
+    args = [*SCRIPTED_ARGS, "--tasks", "reach", "--noise-start", "3.0", "--data-dir", data]
+    proc = run_cli("collect_sac", args, tmp_path / "cwd")
     assert proc.returncode != 0
     assert_one_error_line(proc, "reach-v3.npz", "other settings", "--noise-start", "--overwrite")
     assert (data / "reach-v3.npz").read_bytes() == before
@@ -646,11 +647,10 @@ def test_old_format_file_stops_a_stage_with_one_line(scripted, tmp_path):
     data.mkdir()
     for task in SCRIPTED_TASKS:
         _rewrite(scripted.paths[task], data / f"{task}.npz", meta_update={"format_version": 1})
-    proc = run_stage(
+    proc = run_cli(
         "extract_skills",
         ["--tasks", "reach,push", "--data-dir", data, "--output-dir", tmp_path / "out", "--no-cuda"],
         tmp_path,
-        check=False,
     )
     line = assert_one_error_line(proc)
     assert "reach-v3.npz" in line and "format_version" in line and "re-collect" in line

@@ -25,7 +25,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import numpy as np
 import pytest
 import torch
-from helpers import H_DEFAULT, OBS_DIM, assert_one_error_line, describe, no_tmp_files, run_stage, with_flag
+from helpers import H_DEFAULT, OBS_DIM, assert_one_error_line, describe, no_tmp_files, run_cli, run_stage, with_flag
 
 import evaluate as ev
 import extract_skills as es
@@ -74,34 +74,27 @@ def pretrained(skills_a, policies) -> SimpleNamespace:
     return SimpleNamespace(skill=skills_a.out / "skills.pt", policy=policies("go-skill").path)
 
 
-def finetune(cwd: Path, skill, policy, data, args=FT_TINY, *extra, check: bool = True) -> SimpleNamespace:
-    out = cwd / "out"
-    proc = run_stage(
-        "finetune_ml45",
-        [
-            "--skill-checkpoint",
-            skill,
-            "--policy-checkpoint",
-            policy,
-            "--data-dir",
-            data,
-            "--output-dir",
-            out,
-            *args,
-            *extra,
-        ],
-        cwd,
-        check=check,
-    )
-    return SimpleNamespace(cwd=cwd, out=out, proc=proc)
+def finetune_args(cwd: Path, skill, policy, data, args, *extra) -> list:
+    return [
+        "--skill-checkpoint", skill, "--policy-checkpoint", policy, "--data-dir", data, "--output-dir", cwd / "out",
+        *args, *extra,
+    ]  # fmt: skip
+
+
+def finetune(cwd: Path, skill, policy, data, args=FT_TINY, *extra) -> SimpleNamespace:
+    """A fine-tuning run as a user starts it (a subprocess); it must succeed."""
+    proc = run_stage("finetune_ml45", finetune_args(cwd, skill, policy, data, args, *extra), cwd)
+    return SimpleNamespace(cwd=cwd, out=cwd / "out", proc=proc)
 
 
 def finetune_fails(cwd: Path, skill, policy, data, *words, args=FT_TINY) -> str:
-    """The run stops with one `error:` line naming `words`, and writes nothing."""
-    run = finetune(cwd, skill, policy, data, args, check=False)
-    line = assert_one_error_line(run.proc, *words)
-    assert not run.out.exists() or not any(run.out.iterdir()), sorted(p.name for p in run.out.iterdir())
-    no_tmp_files(run.out)
+    """The run stops with one `error:` line naming `words`, and writes nothing (run in this process:
+    `helpers.run_cli`)."""
+    out = cwd / "out"
+    proc = run_cli("finetune_ml45", finetune_args(cwd, skill, policy, data, args), cwd)
+    line = assert_one_error_line(proc, *words)
+    assert not out.exists() or not any(out.iterdir()), sorted(p.name for p in out.iterdir())
+    no_tmp_files(out)
     return line
 
 
@@ -222,6 +215,14 @@ def test_finetune_writes_results_and_curve(finetuned, pretrained, heldout, tmp_p
         assert 0 <= c["mean_success_rate"] <= 1 and math.isfinite(c["mean_return"]) and set(c["tasks"]) == {HELDOUT}
     for it in (0, 10):
         assert f"iteration {it}: success" in finetuned.proc.stdout
+    no_tmp_files(finetuned.out)
+
+
+@pytest.mark.slow
+def test_curve_point_is_the_model_of_that_iteration(finetuned, pretrained, heldout, tmp_path):
+    res = json.loads((finetuned.out / "results.json").read_text())
+    v = res["tasks"][HELDOUT]
+    curve = json.loads((finetuned.out / "curve.json").read_text())
     # a curve point is the evaluation of the model of that iteration: a longer run (30 iterations, the same seed,
     # so the same first 20 steps) has at iteration 20 exactly the result with which this 20-iteration run ended
     longer = finetune(tmp_path, pretrained.skill, pretrained.policy, heldout, with_flag(FT_TINY, "--iters", "30"))
@@ -231,7 +232,6 @@ def test_finetune_writes_results_and_curve(finetuned, pretrained, heldout, tmp_p
     assert long_curve[2]["tasks"][HELDOUT]["returns"] == pytest.approx(v["returns"], rel=1e-4)
     assert long_curve[2]["tasks"][HELDOUT]["success"] == v["success"]
     assert long_curve[1]["mean_return"] == pytest.approx(curve["curve"][1]["mean_return"], rel=1e-4)
-    no_tmp_files(finetuned.out)
 
 
 @pytest.mark.slow

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from helpers import EPISODES, TINY, assert_one_error_line, describe, no_tmp_files, run_stage, with_flag
+from helpers import EPISODES, TINY, assert_one_error_line, describe, no_tmp_files, run_cli, run_stage, with_flag
 
 import goskill_utils as gu
 
@@ -112,11 +112,11 @@ def test_stages_train_on_it_and_replay_tools_refuse_it(imported, tmp_path):
               tmp_path)  # fmt: skip
     first = str(out / "reach-v3.npz")  # the checkpoints' first task (--tasks reach,push)
     atlas_args = ["--skill-checkpoint", ck, "--data-dir", out, "--output", tmp_path / "atlas.png"]
-    atlas = run_stage("scripts/skill_atlas", atlas_args, tmp_path, check=False)
+    atlas = run_cli("scripts/skill_atlas", atlas_args, tmp_path)
     assert_one_error_line(atlas, first, "'rand_vec'", "positions_stored")
     oracle_args = ["--skill-checkpoint", ck, "--policy-checkpoint", tmp_path / "pol" / "policy.pt",
                    "--data-dir", out, "--output-dir", tmp_path / "oracle"]  # fmt: skip
-    oracle = run_stage("scripts/oracle_skills", oracle_args, tmp_path, check=False)
+    oracle = run_cli("scripts/oracle_skills", oracle_args, tmp_path)
     assert_one_error_line(oracle, first, "'rand_vec'", "positions_stored")
     assert not (tmp_path / "atlas.png").exists() and not (tmp_path / "oracle" / "oracle_skills.json").exists()
 
@@ -178,9 +178,8 @@ def test_bad_input_is_one_line_and_writes_nothing(case, tmp_path):
     edit, words = BAD[case]
     path = edit(tmp_path)
     out = tmp_path / "imported"
-    proc = run_stage(
+    proc = run_cli(
         "scripts/import_official_data", ["--official-root", tmp_path, *IMPORT_ARGS, "--output-dir", out], tmp_path,
-        check=False,
     )  # fmt: skip
     assert_one_error_line(proc, str(path), *words)
     assert not out.exists() or not any(out.iterdir()), sorted(p.name for p in out.rglob("*"))
@@ -190,11 +189,13 @@ def test_missing_task_folder_and_existing_output(tmp_path):
     write_official(tmp_path, n=EPISODES)
     out = tmp_path / "imported"
     args = ["--official-root", tmp_path, "--episodes", EPISODES, "--output-dir", out]
-    proc = run_stage("scripts/import_official_data", [*args, "--tasks", "reach-v2,window-open"], tmp_path, check=False)
+    proc = run_stage(  # the real command line
+        "scripts/import_official_data", [*args, "--tasks", "reach-v2,window-open"], tmp_path, check=False
+    )
     assert_one_error_line(proc, str(tmp_path / "metaworld" / "window-open-v2"), "task folder not found")
     assert not out.exists()
     run_stage("scripts/import_official_data", args, tmp_path)
     before = (out / "reach-v3.npz").read_bytes()
-    again = run_stage("scripts/import_official_data", args, tmp_path, check=False)
+    again = run_cli("scripts/import_official_data", args, tmp_path)
     assert_one_error_line(again, str(out / "push-v3.npz"), "exists", "--overwrite")
     assert (out / "reach-v3.npz").read_bytes() == before

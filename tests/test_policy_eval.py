@@ -38,6 +38,7 @@ from helpers import (
     assert_one_error_line,
     no_tmp_files,
     random_episodes,
+    run_cli,
     run_stage,
     stage_cmd,
     with_flag,
@@ -617,7 +618,7 @@ def test_mtdt_sees_no_prompt(policies):
 # ----------------------------------------------------------------------------------------------
 def _evaluate_fails(cwd: Path, skill, policy, *extra) -> subprocess.CompletedProcess:
     out = cwd / "results"
-    proc = run_stage(
+    proc = run_cli(
         "evaluate",
         [
             "--skill-checkpoint",
@@ -634,7 +635,6 @@ def _evaluate_fails(cwd: Path, skill, policy, *extra) -> subprocess.CompletedPro
             *extra,
         ],
         cwd,
-        check=False,
     )
     assert not (out / "results.json").exists()
     no_tmp_files(out)

@@ -38,6 +38,7 @@ from helpers import (
     describe,
     no_tmp_files,
     random_episodes,
+    run_cli,
     run_stage,
     tb_scalars,
     tiny_skill_model,
@@ -382,11 +383,10 @@ def test_no_resampling_flag_and_frozen_encoder_in_enhancement(no_resampling, mon
 
 
 def test_action_encoder_needs_no_reached_goal_one_error_line(tmp_path):
-    proc = run_stage(
+    proc = run_cli(
         "extract_skills",
         [*TINY, "--action-encoder", "--data-dir", tmp_path / "nodata", "--output-dir", tmp_path / "out"],
         tmp_path / "cwd",
-        check=False,
     )
     assert_one_error_line(proc, "--action-encoder", "--no-reached-goal")
     assert not (tmp_path / "out").exists()
@@ -703,7 +703,7 @@ def test_resume_with_other_model_args_is_one_error_line(skills_short, dataset, t
     out = tmp_path / "out"
     shutil.copytree(skills_short.out, out)
     before = {p.name: p.read_bytes() for p in out.iterdir()}
-    proc = run_stage(
+    proc = run_cli(
         "extract_skills",
         [
             *with_flag(TINY, "--d-model", "64"),
@@ -718,7 +718,6 @@ def test_resume_with_other_model_args_is_one_error_line(skills_short, dataset, t
             out,
         ],
         tmp_path / "cwd",
-        check=False,
     )
     assert_one_error_line(proc, "model_args", "d_model")
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before  # nothing rewritten
@@ -736,11 +735,10 @@ def test_wrong_observation_size_is_one_error_line(dataset, tmp_path):
     arrays["observations"] = np.zeros((2, gu.EPISODE_LEN + 1, OBS_DIM - 1), np.float32)
     gu.save_npz_atomic(str(bad / "reach-v3.npz"), arrays, gu.read_metadata(str(dataset / "reach-v3.npz")))
     out = tmp_path / "out"
-    proc = run_stage(
+    proc = run_cli(
         "extract_skills",
         [*TINY, "--extract-iters", "30", "--enhance-iters", "0", "--data-dir", bad, "--output-dir", out],
         tmp_path / "cwd",
-        check=False,
     )
     assert_one_error_line(proc, "reach-v3.npz", "observations", "39")
     assert not out.exists() or not any(out.iterdir())
@@ -748,7 +746,7 @@ def test_wrong_observation_size_is_one_error_line(dataset, tmp_path):
 
 def test_task_missing_from_data_dir_is_one_error_line(dataset, tmp_path):
     out = tmp_path / "out"
-    proc = run_stage(
+    proc = run_cli(
         "extract_skills",
         [
             *with_flag(TINY, "--tasks", "reach,drawer-close"),
@@ -762,7 +760,6 @@ def test_task_missing_from_data_dir_is_one_error_line(dataset, tmp_path):
             out,
         ],
         tmp_path / "cwd",
-        check=False,
     )
     assert_one_error_line(proc, "drawer-close-v3")
     assert not out.exists() or not any(out.iterdir())
