@@ -1,7 +1,7 @@
 """Stage 1 of GO-Skill: the offline multi-task MetaWorld v3 dataset.
 
 Reads:  nothing (it runs MetaWorld).
-Writes: `<data-dir>/<task>.npz`, one file per task (schema in README.md, "Dataset schema").
+Writes: `<data-dir>/<task>.npz`, one file per task (schema: docs/data.md, "Dataset schema").
 
 Paper: appendix A. The paper's data is SAC-Replay (He et al., 2023): a SAC agent is trained
 from scratch on each task with random goals, and *every* transition it sees, in collection
@@ -11,7 +11,7 @@ replay, Sub-Optimal its first 50 % (a choice made at load time here, see `load_t
 Two behaviours:
   --behavior sac       CleanRL-style SAC (twin Q, target nets, automatic entropy tuning,
                        256x256 MLPs), the paper's data. 2M steps per task is a cluster job:
-                       one task per job (README, "Cluster-scale SAC collection").
+                       one task per job (docs/data.md, "Cluster-scale SAC collection").
   --behavior scripted  MetaWorld's scripted expert plus Gaussian action noise whose std decays
                        over the task's episodes from --noise-start to --noise-end (--noise-schedule
                        linear or quadratic): a fast stand-in for the random -> expert progression of
@@ -22,6 +22,9 @@ Run:
   python collect_sac.py --tasks reach-v3 --total-timesteps 2000000        # SAC, one task
 
 Every later stage reads the data through `load_datasets` / `load_task_dataset` of goskill_utils.py.
+The envs, task sets and start positions are goskill_env.py's (shared with evaluation). Reading order:
+Args; the scripted behaviour; SAC (networks, agent, replay = dataset, resumable checkpoint); the per-task
+collection loop; main.
 """
 
 from __future__ import annotations
@@ -33,17 +36,19 @@ import os
 import random
 import time
 import warnings
-import zlib
 from dataclasses import asdict, dataclass
 from typing import Literal
 
 import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
 
+from goskill_env import GoalSampler, make_task_env, resolve_tasks, task_seed
 from goskill_utils import (
     ACT_DIM,
     EPISODE_LEN,
     FORMAT_VERSION,
-    N_GOALS,
     OBS_DIM,
     SCHEMA,
     DatasetError,
@@ -67,114 +72,6 @@ from goskill_utils import (
 )
 
 warnings.filterwarnings("ignore", message="Constant.s. may be too high")  # MetaWorld scripted policies
-
-
-# Paper appendix A, Table "Detailed task set" (v2 names -> v3 names); MT10 is MetaWorld's own.
-MT10 = [
-    "reach",
-    "push",
-    "pick-place",
-    "door-open",
-    "drawer-open",
-    "drawer-close",
-    "button-press-topdown",
-    "peg-insert-side",
-    "window-open",
-    "window-close",
-]
-MT30 = [
-    "basketball",
-    "bin-picking",
-    "button-press-topdown",
-    "button-press",
-    "button-press-wall",
-    "coffee-button",
-    "coffee-pull",
-    "coffee-push",
-    "dial-turn",
-    "disassemble",
-    "door-close",
-    "door-lock",
-    "door-open",
-    "door-unlock",
-    "drawer-close",
-    "drawer-open",
-    "faucet-close",
-    "faucet-open",
-    "hand-insert",
-    "handle-press-side",
-    "handle-press",
-    "handle-pull-side",
-    "handle-pull",
-    "lever-pull",
-    "peg-insert-side",
-    "pick-out-of-hole",
-    "pick-place-wall",
-    "push-back",
-    "push",
-    "reach",
-]
-ML45_TEST = ["bin-picking", "box-close", "door-lock", "door-unlock", "hand-insert"]
-MT50 = [
-    "assembly",
-    "basketball",
-    "bin-picking",
-    "box-close",
-    "button-press-topdown",
-    "button-press-topdown-wall",
-    "button-press",
-    "button-press-wall",
-    "coffee-button",
-    "coffee-pull",
-    "coffee-push",
-    "dial-turn",
-    "disassemble",
-    "door-close",
-    "door-lock",
-    "door-open",
-    "door-unlock",
-    "hand-insert",
-    "drawer-close",
-    "drawer-open",
-    "faucet-open",
-    "faucet-close",
-    "hammer",
-    "handle-press-side",
-    "handle-press",
-    "handle-pull-side",
-    "handle-pull",
-    "lever-pull",
-    "pick-place-wall",
-    "pick-out-of-hole",
-    "pick-place",
-    "plate-slide",
-    "plate-slide-side",
-    "plate-slide-back",
-    "plate-slide-back-side",
-    "peg-insert-side",
-    "peg-unplug-side",
-    "soccer",
-    "stick-push",
-    "stick-pull",
-    "push",
-    "push-wall",
-    "push-back",
-    "reach",
-    "reach-wall",
-    "shelf-place",
-    "sweep-into",
-    "sweep",
-    "window-open",
-    "window-close",
-]
-TASK_SETS = {
-    "mt10": MT10,
-    "mt30": MT30,
-    "mt50": MT50,
-    "ml45-train": [t for t in MT50 if t not in ML45_TEST],
-    "ml45-test": ML45_TEST,
-}
-TASK_SETS = {k: [f"{t}-v3" for t in v] for k, v in TASK_SETS.items()}
 
 
 @dataclass
@@ -206,7 +103,6 @@ class Args:
     """re-collect tasks whose complete file already exists (default: skip them)"""
     num_workers: int = 1
     """tasks run in this many processes on one machine, one thread each"""
-
     # --behavior scripted
     episodes_per_task: int = 200
     """scripted: number of full 500-step episodes per task"""
@@ -218,7 +114,6 @@ class Args:
     """scripted: std over the noisy episodes (u = 0 -> 1): linear end + (start - end)(1 - u), quadratic (1 - u)^2"""
     random_episodes: int = 0
     """scripted: the first episodes use uniform random actions (like SAC's warm-up)"""
-
     # --behavior sac (CleanRL sac_continuous_action.py defaults unless noted)
     total_timesteps: int = 2_000_000
     """sac: environment steps per task (paper: 2M transitions per task); rounded up to whole episodes"""
@@ -259,105 +154,8 @@ class Args:
 
 
 # ----------------------------------------------------------------------------------------------
-# Task names and environments
+# The dataset file's metadata (the file itself: goskill_utils.save_npz_atomic, its loader load_datasets)
 # ----------------------------------------------------------------------------------------------
-def resolve_tasks(spec: str) -> list[str]:
-    """`mt10` or `reach-v3,push` -> list of v3 task names. Unknown names raise GoSkillError."""
-    if spec.lower() in TASK_SETS:
-        return list(TASK_SETS[spec.lower()])
-    names = [s.strip() for s in spec.split(",") if s.strip()]
-    names = [n if n.endswith("-v3") else f"{n}-v3" for n in names]
-    unknown = [n for n in names if n not in TASK_SETS["mt50"]]
-    if unknown or not names:
-        raise GoSkillError(
-            f"--tasks: unknown task {', '.join(unknown) or repr(spec)}; valid: named sets "
-            f"{', '.join(TASK_SETS)} or task names {', '.join(TASK_SETS['mt50'])}"
-        )
-    return list(dict.fromkeys(names))
-
-
-def make_task_env(task: str, benchmark_seed: int, render_size: int | None = None):
-    """One goal-observable MetaWorld env for `task` and its 50 goals (`env.set_task(goals[g])`).
-
-    `metaworld.MT1(task, seed=benchmark_seed)` draws the same 50 goals for a task whatever other
-    tasks a run uses (an `MT50(seed=...)` would draw them in sequence over all 50 tasks). Used by
-    every stage, including the evaluation of ML45's held-out tasks (goal-observable envs, as for every task).
-    render_size: the env also renders `render_size`^2 RGB frames from the "corner" camera (`render_frame`).
-    """
-    import metaworld
-
-    benchmark = metaworld.MT1(task, seed=benchmark_seed)
-    kw = {} if render_size is None else dict(render_mode="rgb_array", width=render_size, height=render_size)
-    env = benchmark.train_classes[task](**kw, **({"camera_name": "corner"} if render_size else {}))
-    return env, list(benchmark.train_tasks)
-
-
-def render_frame(env) -> np.ndarray:
-    """An RGB frame [size, size, 3] uint8 of an env made with `render_size`; rendering only reads the simulator
-    state, so an episode's numbers are the same with and without it (tested). MetaWorld's named cameras render
-    upside down: flipped here. Several envs render in turn, each with its own OpenGL context, so the env's own
-    context is made current first (gymnasium does this only for an env with several viewers)."""
-    viewer = env.mujoco_renderer._viewers.get("rgb_array")
-    if viewer is not None:
-        viewer.make_context_current()
-    return np.ascontiguousarray(np.flipud(env.render()))
-
-
-def task_seed(seed: int, task: str, stream: str = "data") -> int:
-    """A per-task seed that does not depend on the task's position in --tasks.
-
-    `stream` separates the seed streams: "data" (collection) and "eval" (evaluate.py) hash to
-    different seeds, so evaluation positions are fresh draws, not the data's.
-    """
-    salt = task if stream == "data" else f"{stream}/{task}"
-    return (seed * 1_000_003 + zlib.crc32(salt.encode())) % (2**31)
-
-
-class GoalSampler:
-    """Where each episode of one env starts: the random-goal setting, or MetaWorld's 50 fixed goals.
-
-    random (paper, appendix A: "both objects and goals are reset randomly at the start of each
-    episode"; official release: `_freeze_rand_vec = False`): after `set_task`, every `reset()` draws a
-    fresh position from the env's own RNG, seeded once with `seed`. fixed: episode e on goal e mod 50.
-    `reset(env)` -> (obs, rand_vec), rand_vec being the position the episode runs on (3-6 floats).
-    """
-
-    def __init__(self, env, goals: list, mode: str, seed: int):
-        if mode not in ("random", "fixed"):
-            raise GoSkillError(f"--goals: expected random or fixed, found {mode!r}")
-        self.env, self.goals, self.mode, self.episode = env, goals, mode, 0
-        env.set_task(goals[0])
-        env.seed(seed)
-        if mode == "random":
-            env._freeze_rand_vec = False
-            env.seeded_rand_vec = True
-
-    def goal_index(self) -> int:
-        """The fixed goal of the next episode, or -1 (random)."""
-        return self.episode % N_GOALS if self.mode == "fixed" else -1
-
-    def reset(self):
-        if self.mode == "fixed":
-            self.env.set_task(self.goals[self.episode % N_GOALS])
-        self.episode += 1
-        obs, _ = self.env.reset()
-        return obs, np.array(self.env._last_rand_vec, dtype=np.float64)
-
-
-def replay_reset(env, goals: list, rand_vec: np.ndarray):
-    """Reset `env` onto a stored episode's position (its `rand_vec`): stepping the stored actions from
-    here reproduces the episode (observations to ~1e-8, rewards to ~1e-7)."""
-    env.set_task(goals[0])
-    env._last_rand_vec = np.array(rand_vec, dtype=np.float64).copy()
-    env._freeze_rand_vec = True
-    return env.reset()[0]
-
-
-# ----------------------------------------------------------------------------------------------
-# The dataset file: atomic write and a validating loader
-# ----------------------------------------------------------------------------------------------
-
-
 class Interrupted(GoSkillError):
     """A run stopped on purpose before it finished (SAC `--stop-after`)."""
 
@@ -433,7 +231,7 @@ def collect_scripted(task: str, args: Args, position: int = 0) -> tuple[dict, di
 # a tanh-Gaussian actor 256x256, batch 256, one critic update per env step, `policy_frequency`
 # actor (and temperature) updates every `policy_frequency` steps, Polyak targets, automatic
 # entropy tuning with the temperature loss on a fresh actor sample. What differs is only how it is
-# computed, for speed on one CPU core (measured side by side in README, "SAC speed"):
+# computed, for speed on one CPU core (measured side by side in docs/data.md, "SAC speed"):
 #   - the two critics are one batched MLP (`TwinQ`: one `baddbmm` per layer for both);
 #   - the replay buffer is the dataset's own arrays, seen as torch tensors (no copy, no numpy ->
 #     torch conversion per batch), sampled with torch's RNG;
@@ -445,69 +243,59 @@ LOG_STD_MIN, LOG_STD_MAX = -5, 2
 SAC_CKPT_VERSION = 2  # 2: TwinQ, torch-sampled batches, data in append-only chunks
 
 
-def sac_networks():
-    """(TwinQ, Actor) classes; torch is imported here so that scripted collection never needs it."""
-    import torch
-    import torch.nn as nn
-    import torch.nn.functional as F
+class TwinQ(nn.Module):
+    """SAC's two critics Q_1, Q_2 (obs, action) -> value as one MLP with a leading member axis:
+    layer weights [2, in, out]. Same maths and same initialisation as two nn.Linear stacks."""
 
-    class TwinQ(nn.Module):
-        """SAC's two critics Q_1, Q_2 (obs, action) -> value as one MLP with a leading member axis:
-        layer weights [2, in, out]. Same maths and same initialisation as two nn.Linear stacks."""
+    def __init__(self, hidden: int = 256, n: int = 2):
+        super().__init__()
+        sizes = [OBS_DIM + ACT_DIM, hidden, hidden, 1]
+        self.weights, self.biases = nn.ParameterList(), nn.ParameterList()
+        for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
+            bound = fan_in**-0.5  # nn.Linear's default: U(-1/sqrt(fan_in), 1/sqrt(fan_in))
+            self.weights.append(nn.Parameter(torch.empty(n, fan_in, fan_out).uniform_(-bound, bound)))
+            self.biases.append(nn.Parameter(torch.empty(n, 1, fan_out).uniform_(-bound, bound)))
 
-        def __init__(self, hidden: int = 256, n: int = 2):
-            super().__init__()
-            sizes = [OBS_DIM + ACT_DIM, hidden, hidden, 1]
-            self.weights, self.biases = nn.ParameterList(), nn.ParameterList()
-            for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
-                bound = fan_in**-0.5  # nn.Linear's default: U(-1/sqrt(fan_in), 1/sqrt(fan_in))
-                self.weights.append(nn.Parameter(torch.empty(n, fan_in, fan_out).uniform_(-bound, bound)))
-                self.biases.append(nn.Parameter(torch.empty(n, 1, fan_out).uniform_(-bound, bound)))
+    def forward(self, obs, act):  # [B, 39], [B, 4] -> [2, B]
+        h = torch.cat([obs, act], -1).expand(len(self.weights[0]), -1, -1)
+        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
+            h = torch.baddbmm(b, h, w)
+            h = F.relu(h) if i < len(self.weights) - 1 else h
+        return h.squeeze(-1)
 
-        def forward(self, obs, act):  # [B, 39], [B, 4] -> [2, B]
-            h = torch.cat([obs, act], -1).expand(len(self.weights[0]), -1, -1)
-            for i, (w, b) in enumerate(zip(self.weights, self.biases)):
-                h = torch.baddbmm(b, h, w)
-                h = F.relu(h) if i < len(self.weights) - 1 else h
-            return h.squeeze(-1)
 
-    class Actor(nn.Module):
-        """Tanh-squashed Gaussian; MetaWorld's action space is [-1, 1], so no rescaling."""
+class Actor(nn.Module):
+    """Tanh-squashed Gaussian; MetaWorld's action space is [-1, 1], so no rescaling."""
 
-        def __init__(self, hidden: int = 256):
-            super().__init__()
-            self.fc1 = nn.Linear(OBS_DIM, hidden)
-            self.fc2 = nn.Linear(hidden, hidden)
-            self.fc_mean = nn.Linear(hidden, ACT_DIM)
-            self.fc_logstd = nn.Linear(hidden, ACT_DIM)
+    def __init__(self, hidden: int = 256):
+        super().__init__()
+        self.fc1 = nn.Linear(OBS_DIM, hidden)
+        self.fc2 = nn.Linear(hidden, hidden)
+        self.fc_mean = nn.Linear(hidden, ACT_DIM)
+        self.fc_logstd = nn.Linear(hidden, ACT_DIM)
 
-        def forward(self, x):
-            x = F.relu(self.fc2(F.relu(self.fc1(x))))
-            log_std = torch.tanh(self.fc_logstd(x))
-            log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (log_std + 1)
-            return self.fc_mean(x), log_std
+    def forward(self, x):
+        x = F.relu(self.fc2(F.relu(self.fc1(x))))
+        log_std = torch.tanh(self.fc_logstd(x))
+        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (log_std + 1)
+        return self.fc_mean(x), log_std
 
-        def sample(self, x):
-            """a = tanh(mean + std * eps) and log pi(a|x) with the tanh correction ([B, 4], [B])."""
-            mean, log_std = self(x)
-            eps = torch.randn_like(mean)
-            y = torch.tanh(mean + log_std.exp() * eps)
-            log_normal = -0.5 * eps.pow(2) - log_std - 0.5 * math.log(2 * math.pi)
-            return y, (log_normal - torch.log(1 - y.pow(2) + 1e-6)).sum(-1)
+    def sample(self, x):
+        """a = tanh(mean + std * eps) and log pi(a|x) with the tanh correction ([B, 4], [B])."""
+        mean, log_std = self(x)
+        eps = torch.randn_like(mean)
+        y = torch.tanh(mean + log_std.exp() * eps)
+        log_normal = -0.5 * eps.pow(2) - log_std - 0.5 * math.log(2 * math.pi)
+        return y, (log_normal - torch.log(1 - y.pow(2) + 1e-6)).sum(-1)
 
-        def mode(self, x):
-            return torch.tanh(self(x)[0])
-
-    return TwinQ, Actor
+    def mode(self, x):
+        return torch.tanh(self(x)[0])
 
 
 class SAC:
     """The agent and its update (CleanRL's training step, see the section comment)."""
 
     def __init__(self, args: Args, device):
-        import torch
-
-        TwinQ, Actor = sac_networks()
         self.args, self.device = args, device
         self.actor = Actor().to(device)
         self.qf = TwinQ().to(device)
@@ -525,16 +313,12 @@ class SAC:
 
     def td_target(self, rew, done, next_obs):
         """y = r + gamma (1 - done) (min_i Q'_i(s', a') - alpha log pi(a'|s')), a' ~ pi(.|s')."""
-        import torch
-
         with torch.no_grad():
             next_a, next_logp = self.actor.sample(next_obs)
             min_q_next = self.qf_target(next_obs, next_a).min(0).values - self.alpha * next_logp
             return rew + (1 - done) * self.args.gamma * min_q_next
 
     def update(self, obs, act, rew, done, next_obs, global_step: int) -> dict:
-        import torch
-
         args = self.args
         target_q = self.td_target(rew, done, next_obs)
         q = self.qf(obs, act)  # [2, B]
@@ -564,14 +348,10 @@ class SAC:
         return {"qf_loss": qf_loss, "qf_values": q[0], "actor_loss": self.actor_loss}
 
     def act(self, obs):
-        import torch
-
         with torch.no_grad():
             return self.actor.sample(obs[None])[0][0].cpu().numpy()
 
     def act_deterministic(self, obs):
-        import torch
-
         with torch.no_grad():
             return self.actor.mode(torch.as_tensor(obs, dtype=torch.float32, device=self.device)[None])[0].cpu().numpy()
 
@@ -591,8 +371,6 @@ class SAC:
         return out
 
     def load_state_dict(self, state: dict) -> None:
-        import torch
-
         for k, m in self.modules().items():
             m.load_state_dict(state[k])
         with torch.no_grad():
@@ -610,8 +388,6 @@ class Replay:
     """
 
     def __init__(self, d: dict, device):
-        import torch
-
         self.device = device
         self.obs = torch.from_numpy(d["observations"]).view(-1, OBS_DIM)
         self.act = torch.from_numpy(d["actions"]).view(-1, ACT_DIM)
@@ -629,8 +405,6 @@ class Replay:
 
     def sample(self, n_seen: int, batch_size: int):
         """A uniform batch of the first `n_seen` transitions (torch's RNG, checkpointed)."""
-        import torch
-
         return self.batch(torch.randint(0, n_seen, (batch_size,)))
 
 
@@ -661,8 +435,6 @@ class SACCheckpoint:
         return sorted(out)
 
     def save(self, agent: SAC, d: dict, step: int, saved_episodes: int, rngs: dict, args: Args) -> int:
-        import torch
-
         ep = step // EPISODE_LEN
         if ep > saved_episodes:
             path = os.path.join(self.dir, f"{self.task}.chunk-{saved_episodes:07d}-{ep:07d}.npz")
@@ -685,8 +457,6 @@ class SACCheckpoint:
 
     def restore(self, agent: SAC, d: dict, args: Args) -> tuple[int, dict]:
         """Load the agent and the data up to its step into `agent` and `d`; return (step, RNG states)."""
-        import torch
-
         # to the CPU: RNG states must stay CPU ByteTensors; load_state_dict moves the rest to the device
         ck = read_torch_file(self.agent_path, DatasetError, "SAC checkpoint", "; delete it to start the task afresh")
         if not isinstance(ck, dict) or ck.get("sac_ckpt_version") != SAC_CKPT_VERSION:
@@ -736,14 +506,12 @@ class SACCheckpoint:
 
 def sac_setup(task: str, args: Args):
     """Seeds, float precision and device of one task's SAC run. -> (seed, device)."""
-    import torch
-
     seed = task_seed(args.seed, task)
     random.seed(seed)
     torch.manual_seed(seed)
     torch.backends.cudnn.deterministic = args.torch_deterministic
     # Denormal floats (Adam's second moments of tiny gradients) are ~100x slower on x86 CPUs; flushing
-    # them to zero changes nothing measurable and gives ~1.13x here (README, "SAC speed").
+    # them to zero changes nothing measurable and gives ~1.13x here (docs/data.md, "SAC speed").
     torch.set_flush_denormal(True)
     torch.set_float32_matmul_precision(args.matmul_precision)
     device = pick_device(args.cuda, f"[{task}] ")
@@ -910,7 +678,6 @@ def is_complete(path: str, task: str | None = None, args: Args | None = None) ->
 
 def run_task(job: tuple[str, Args, int]) -> str:
     task, args, position = job
-    import torch
 
     torch.set_num_threads(1)  # one thread per worker process
     if mp.parent_process() is not None:  # a worker: tqdm's default multiprocessing lock leaks a semaphore

@@ -21,13 +21,12 @@ task's best episodes, drawn by --seed. All episodes of all tasks of a wave step 
 batched forward per env step.
 
 Run:  python evaluate.py --skill-checkpoint checkpoints/skills.pt --policy-checkpoint checkpoints/policy.pt
-      python evaluate.py --aggregate s1/results.json s2/results.json --output-dir agg   (mean +- std over seeds)
-      python evaluate.py --plot results/*/*/results.json --output-dir results   (comparison.{png,md}, Figure 5)
+Summaries of several runs (mean +- std over seeds, the Figure 5 chart): scripts/report.py (the old
+`evaluate.py --aggregate / --plot` commands still run it).
 """
 
 from __future__ import annotations
 
-import json
 import os
 import time
 from dataclasses import dataclass, field
@@ -36,8 +35,8 @@ from typing import Literal
 import numpy as np
 import torch
 
-from collect_sac import GoalSampler, make_task_env, render_frame, resolve_tasks, task_seed
 from extract_skills import load_skill_model, skill_distribution_outputs
+from goskill_env import GoalSampler, make_task_env, render_frame, resolve_tasks, task_seed
 from goskill_utils import (
     EPISODE_LEN,
     CheckpointError,
@@ -83,9 +82,9 @@ class Args:
     target_return: float | None = None
     """return-to-go at the first decision (default: the return of the task's prompt episode)"""
     aggregate: list[str] = field(default_factory=list)
-    """instead of evaluating: combine these results.json files (one per training seed) into mean +- std"""
+    """instead of evaluating: `scripts/report.py --aggregate` (mean +- std over seeds)"""
     plot: list[str] = field(default_factory=list)
-    """instead of evaluating: bar chart (like Figure 5) of `<quality>/<method>/results.json` files -> comparison.png"""
+    """instead of evaluating: `scripts/report.py --plot` (the Figure 5 bar chart and its tables)"""
     capture_video: bool = False
     """also record the first --video-episodes evaluation episodes of each task to <output-dir>/videos/ (GIF, or
     MP4 with imageio-ffmpeg), every frame labelled with the task, step, active skill and return, plus a strip of
@@ -150,7 +149,7 @@ class SeqAgent:
         self.policy_calls += 1
         if self.policy.output == "skill_index":
             idx = out.argmax(-1)
-            token = self.skill.vq.codebook[idx].float()  # skill index -> codebook embedding
+            token = self.skill.skill_embedding(idx)  # skill index -> codebook embedding
             self.decisions.append(idx)
         else:
             idx, token = None, out.float()  # continuous skill embedding, or the action itself (DT)
@@ -406,126 +405,6 @@ def markdown_table(res: dict) -> str:
     return "\n".join(lines)
 
 
-def aggregate(paths: list[str]) -> dict:
-    """Mean +- std over results.json files of different training seeds (the paper reports 5)."""
-    runs = [read_results(p) for p in paths]
-    tasks = list(runs[0]["tasks"])
-    for p, r in zip(paths, runs):
-        if set(r["tasks"]) != set(tasks):
-            raise GoSkillError(
-                f"{p}: key 'tasks': expected the tasks of {paths[0]} ({', '.join(tasks)}), "
-                f"found {', '.join(r['tasks'])}"
-            )
-    out = {"tasks": {}, "runs": paths}
-    for t in tasks:
-        sr = [r["tasks"][t]["success_rate"] for r in runs]
-        mr = [r["tasks"][t]["mean_return"] for r in runs]
-        out["tasks"][t] = {
-            "success_rate": float(np.mean(sr)),
-            "success_rate_std": float(np.std(sr)),
-            "mean_return": float(np.mean(mr)),
-            "mean_return_std": float(np.std(mr)),
-            "episodes": sum(r["tasks"][t]["episodes"] for r in runs),
-        }
-    for key in ("mean_success_rate", "mean_return"):
-        vals = [r[key] for r in runs]
-        out[key], out[f"{key}_std"] = float(np.mean(vals)), float(np.std(vals))
-    return out
-
-
-def read_results(p: str) -> dict:
-    """One results.json of evaluate.py (a run or an aggregate), checked for the keys the summaries use."""
-    try:
-        with open(p) as f:
-            r = json.load(f)
-    except (OSError, json.JSONDecodeError) as e:
-        raise GoSkillError(f"{p}: unreadable results file ({type(e).__name__}: {e})") from None
-    for key in ("tasks", "mean_success_rate", "mean_return"):
-        if not isinstance(r, dict) or key not in r:
-            raise GoSkillError(f"{p}: key '{key}': missing (not a results.json of evaluate.py)")
-    for t, v in r["tasks"].items() if isinstance(r["tasks"], dict) else [("", None)]:
-        for key in ("success_rate", "mean_return", "episodes"):
-            if not isinstance(v, dict) or not isinstance(v.get(key), (int, float)):
-                raise GoSkillError(f"{p}: key 'tasks.{t}.{key}': expected a number (not a results.json of evaluate.py)")
-    return r
-
-
-def plot_comparison(paths: list[str], out_png: str) -> None:
-    """Bars with error bars of mean success rate and return (paper Figure 5). Each file's label is
-    its folder path: `<quality>/<method>/results.json` (aggregated with --aggregate, or one seed).
-    Writes `comparison.png` and the same numbers as a table, `comparison.md`, next to it, and the success
-    rate of every task, `comparison_tasks.md`."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    groups: dict = {}
-    for p in paths:
-        r = read_results(p)
-        method, quality = (
-            os.path.basename(os.path.dirname(os.path.abspath(p))),
-            os.path.basename(os.path.dirname(os.path.dirname(os.path.abspath(p)))),
-        )
-        groups.setdefault(quality, {})[method] = r
-    methods = sorted({m for g in groups.values() for m in g})
-    fig, axes = plt.subplots(1, 2, figsize=(4 + 1.2 * len(groups) * len(methods), 3.5))
-    for ax, key, label in zip(axes, ("mean_success_rate", "mean_return"), ("success rate", "return (500 steps)")):
-        width = 0.8 / max(1, len(methods))
-        for j, m in enumerate(methods):
-            xs = [i + j * width for i, q in enumerate(groups) if m in groups[q]]
-            ys = [groups[q][m][key] for q in groups if m in groups[q]]
-            es = [groups[q][m].get(f"{key}_std", 0.0) for q in groups if m in groups[q]]
-            ax.bar(xs, ys, width, yerr=es, capsize=3, label=m)
-        ax.set_xticks([i + 0.4 - width / 2 for i in range(len(groups))], list(groups))
-        ax.set_ylabel(label)
-    axes[0].legend(fontsize=8)
-    fig.tight_layout()
-    atomic_write(out_png, lambda f: fig.savefig(f, format="png", dpi=120))
-    plt.close(fig)
-    print(f"wrote {out_png}")
-    table = comparison_table(groups)
-    write_text(table + "\n", os.path.join(os.path.dirname(out_png), "comparison.md"))
-    print(table)
-    write_text(per_task_table(groups) + "\n", os.path.join(os.path.dirname(out_png), "comparison_tasks.md"))
-
-
-def comparison_table(groups: dict) -> str:
-    """The numbers behind the bars: one row per method, one column pair per data quality."""
-    qualities = list(groups)
-    methods = sorted({m for g in groups.values() for m in g})
-    head = "| method | " + " | ".join(f"{q} success | {q} return" for q in qualities) + " | seeds |"
-    lines = [head, "|---" * (2 * len(qualities) + 2) + "|"]
-    for m in methods:
-        cells, seeds = [], set()
-        for q in qualities:
-            r = groups[q].get(m)
-            if r is None:
-                cells += ["", ""]
-                continue
-            seeds.add(len(r.get("runs", [None])))  # an aggregated file lists its runs; a single run is 1
-            cells += [
-                f"{r['mean_success_rate']:.3f} ± {r.get('mean_success_rate_std', 0.0):.3f}",
-                f"{r['mean_return']:.0f} ± {r.get('mean_return_std', 0.0):.0f}",
-            ]
-        lines.append(f"| {m} | " + " | ".join(cells) + f" | {'/'.join(map(str, sorted(seeds)))} |")
-    return "\n".join(lines)
-
-
-def per_task_table(groups: dict) -> str:
-    """Success rate per task (rows) for every data quality and method (columns), mean +- std over seeds."""
-    columns = [(q, m) for q in groups for m in sorted(groups[q])]
-    tasks = list(dict.fromkeys(t for q, m in columns for t in groups[q][m]["tasks"]))
-    lines = ["| task | " + " | ".join(f"{m} {q}" for q, m in columns) + " |", "|---" * (len(columns) + 1) + "|"]
-    for t in tasks:
-        cells = []
-        for q, m in columns:
-            v = groups[q][m]["tasks"].get(t)
-            cells.append("" if v is None else f"{v['success_rate']:.2f} ± {v.get('success_rate_std', 0.0):.2f}")
-        lines.append(f"| {t} | " + " | ".join(cells) + " |")
-    return "\n".join(lines)
-
-
 def load_agent(skill_path: str, policy_path: str, device, target_return=None, seed: int = 1) -> tuple[SeqAgent, dict]:
     """Rebuild the deployable agent from the two checkpoints (used by finetune_ml45.py too)."""
     policy, policy_ck = load_policy(policy_path, device)
@@ -590,14 +469,10 @@ def evaluate_and_write(agent, policy_ck: dict, tasks: list[str], args, extra: di
 
 def main(args: Args) -> None:
     ensure_writable(args.output_dir)
-    if args.plot:
-        plot_comparison(args.plot, os.path.join(args.output_dir, "comparison.png"))
-        return
-    if args.aggregate:
-        res = aggregate(args.aggregate)
-        write_json(res, os.path.join(args.output_dir, "results.json"))
-        write_text(markdown_table(res) + "\n", os.path.join(args.output_dir, "results.md"))
-        print(markdown_table(res))
+    if args.plot or args.aggregate:  # reporting, not evaluation: scripts/report.py (kept here for old commands)
+        from scripts import report
+
+        report.main(report.Args(aggregate=args.aggregate, plot=args.plot, output_dir=args.output_dir))
         return
     require_counts(("--episodes-per-task", args.episodes_per_task), ("--envs-per-task", args.envs_per_task))
     if args.capture_video:

@@ -34,7 +34,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from collect_sac import resolve_tasks
+from goskill_env import resolve_tasks
 from goskill_utils import (
     ACT_DIM,
     CKPT_VERSION,
@@ -416,6 +416,15 @@ class SkillModel(nn.Module):
             if self.use_action_encoder:
                 return self.action_encoder((act.float() / self.act_std).flatten(1))  # [B, H*A] -> [B, D]
             return self.goal_encoder(obs_n[:, -1].float() - obs_n[:, 0].float())
+
+    @property
+    def codebook(self) -> torch.Tensor:
+        """The M skill embeddings F [M, D] (Eq. 5): the policy's skill tokens are these rows."""
+        return self.vq.codebook
+
+    def skill_embedding(self, idx: torch.Tensor) -> torch.Tensor:
+        """Skill indices -> their embeddings F(idx) in fp32, what the decoder is conditioned on at deployment."""
+        return self.vq.codebook[idx].float()
 
     def quantize(self, z: torch.Tensor, alpha: float):
         """-> (skill embedding, skill index or -1, VQ loss)."""

@@ -40,8 +40,8 @@ import torch
 
 import extract_skills as es
 import train_policy as tp
-from collect_sac import resolve_tasks
 from evaluate import SeqAgent, evaluate_and_write, run_episodes, summarize
+from goskill_env import resolve_tasks
 from goskill_utils import (
     CheckpointError,
     GoSkillError,

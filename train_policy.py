@@ -38,8 +38,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from collect_sac import resolve_tasks
 from extract_skills import CausalTransformer, label_skills, load_skill_model, make_optimizer, pooled_stats
+from goskill_env import resolve_tasks
 from goskill_utils import (
     ACT_DIM,
     CKPT_VERSION,
@@ -451,7 +451,7 @@ def prepare(args, tasks: list[str], device, skill_ck_path: str | None):
 
 def token_table_of(skill_model) -> torch.Tensor | None:
     """Skill index -> token: the frozen codebook (discrete skills), else None (tokens stored)."""
-    return skill_model.vq.codebook.detach().float().cpu() if skill_model is not None and skill_model.use_vq else None
+    return skill_model.codebook.detach().float().cpu() if skill_model is not None and skill_model.use_vq else None
 
 
 def build_policy(args, skill_model, obs_dim: int, max_timestep: int, n_tasks: int) -> nn.Module:

@@ -25,8 +25,8 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-import collect_sac as cs  # noqa: E402
 import extract_skills as es  # noqa: E402
+import goskill_env as genv  # noqa: E402
 import goskill_utils as gu  # noqa: E402
 import train_policy as tp  # noqa: E402
 
@@ -105,7 +105,7 @@ def build(size, gen):
 
 def learning_curves(data_dir: str, n_steps: int) -> None:
     """Extraction in fp32 and in bf16 from the same init and batches: held-out action MSE every n_steps / 6."""
-    tasks = cs.resolve_tasks("mt10")
+    tasks = genv.resolve_tasks("mt10")
     raw = gu.load_datasets(data_dir, tasks)
     mean, std, act_std = es.pooled_stats(raw)
     data = es.EpisodeData(raw, tasks, mean, std, "cpu")

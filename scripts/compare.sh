@@ -93,6 +93,6 @@ export -f job
 { for s in ${seeds[@]}; do for q in $QUALITIES; do for m in $METHODS; do echo "$q" "$m" "$s"; done; done; done
 } | xargs -P "${JOBS:-2}" -L 1 bash -c 'job "$@"' _
 for d in "$OUT"/results/*/*/; do
-  ls "$d"s*/results.json > /dev/null 2>&1 && $PY evaluate.py --aggregate "$d"s*/results.json --output-dir "$d"
+  ls "$d"s*/results.json > /dev/null 2>&1 && $PY scripts/report.py --aggregate "$d"s*/results.json --output-dir "$d"
 done
-$PY evaluate.py --plot "$OUT"/results/*/*/results.json --output-dir "$OUT/results"
+$PY scripts/report.py --plot "$OUT"/results/*/*/results.json --output-dir "$OUT/results"

@@ -25,7 +25,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 import numpy as np  # noqa: E402
 
-from collect_sac import resolve_tasks  # noqa: E402
+from goskill_env import resolve_tasks  # noqa: E402
 from goskill_utils import cli, load_datasets, quality_split, write_json, write_text  # noqa: E402
 
 TAIL = 0.2  # the expert tail: the last 20 % of the episodes

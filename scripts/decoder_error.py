@@ -83,7 +83,7 @@ def window_errors(skill, bc, bc_ck: dict, obs: torch.Tensor, act: torch.Tensor, 
     other = (idx + torch.randint(1, skill.M, idx.shape, generator=gen)) % skill.M  # never the own code
     out = {}
     for name, code in (("decoder", idx), ("decoder_other_code", other)):
-        pred = skill.decode(skill.vq.codebook[code].float(), reached, obs_n[:, :-1], act_w, code)  # [W, H, A]
+        pred = skill.decode(skill.skill_embedding(code), reached, obs_n[:, :-1], act_w, code)  # [W, H, A]
         out[name] = (pred - act_w).pow(2).sum(-1)
     s_bc = (obs_w[:, :-1] - bc_ck["obs_mean"]) / bc_ck["obs_std"]
     out["bc"] = (bc((None, s_bc, None, None)) - act_w).pow(2).sum(-1)

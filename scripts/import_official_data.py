@@ -44,7 +44,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 import numpy as np  # noqa: E402
 
-from collect_sac import TASK_SETS, make_task_env, resolve_tasks  # noqa: E402
+from goskill_env import TASK_SETS, make_task_env, resolve_tasks  # noqa: E402
 from goskill_utils import (  # noqa: E402
     ACT_DIM,
     EPISODE_LEN,

@@ -176,7 +176,7 @@ MUTANTS = [
     ),
     Mutant(
         "random-goals-frozen",
-        "collect_sac.py",
+        "goskill_env.py",
         "            env._freeze_rand_vec = False\n",
         "            env._freeze_rand_vec = True\n",
         ["tests/test_collect.py::test_goal_sampler_random_positions_are_fresh_and_seeded"],

@@ -22,7 +22,7 @@ What it does, in main_skill_dt.py's order (driving their classes; main_skill_dt.
     evaluation: OfficialAgent (their skill_dt_evaluate_episode_rtg, step by step) run by evaluate.run_episodes
 
 Writes <output-dir>/results.{json,md} in evaluate.py's schema (`"policy": "official-go-skill"`; accepted by
-`evaluate.py --aggregate` and `--plot`), skill_usage_eval.{json,png}, their config.json (the variant, as
+`scripts/report.py --aggregate` and `--plot`), skill_usage_eval.{json,png}, their config.json (the variant, as
 main_skill_dt.py saves it) and both models' state dicts by their save_model.
 
 Adaptations of their code (everything that differs from `python main_skill_dt.py --alg_name=skill_dt
@@ -87,8 +87,8 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from collect_sac import resolve_tasks  # noqa: E402
 from evaluate import evaluate_and_write  # noqa: E402
+from goskill_env import resolve_tasks  # noqa: E402
 from goskill_utils import (  # noqa: E402
     EPISODE_LEN,
     GoSkillError,

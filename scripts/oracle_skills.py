@@ -35,9 +35,9 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from collect_sac import make_task_env, replay_reset  # noqa: E402
 from evaluate import SeqAgent, load_agent  # noqa: E402
 from extract_skills import label_skills  # noqa: E402
+from goskill_env import make_task_env, replay_reset  # noqa: E402
 from goskill_utils import (  # noqa: E402
     EPISODE_LEN,
     GoSkillError,
@@ -82,7 +82,7 @@ class OracleSkills(SeqAgent):
         idx = self.labels[:, len(self.decisions)].to(self.device)
         self.decisions.append(idx)
         self.idx = idx
-        return self.skill.vq.codebook[idx].float()
+        return self.skill.skill_embedding(idx)
 
 
 def run_on_positions(agent, task: str, rand_vecs: np.ndarray, benchmark_seed: int) -> tuple[np.ndarray, np.ndarray]:

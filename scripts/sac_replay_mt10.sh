@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The laptop SAC-Replay dataset (README, "SAC-Replay at laptop scale"): one SAC run per MT10 task from
+# The laptop SAC-Replay dataset (docs/results.md, "SAC-Replay at laptop scale"): one SAC run per MT10 task from
 # scratch, random goals per episode, 100k environment steps (200 episodes) per task, every transition
 # kept in collection order; two worker processes, one thread each.
 #

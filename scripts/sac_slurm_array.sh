@@ -11,6 +11,6 @@
 #SBATCH --output=sac-%A_%a.out
 set -euo pipefail
 PY=${PY:-python}
-mapfile -t TASKS < <($PY -c "from collect_sac import TASK_SETS; print('\n'.join(TASK_SETS['mt50']))")
+mapfile -t TASKS < <($PY -c "from goskill_env import TASK_SETS; print('\n'.join(TASK_SETS['mt50']))")
 OMP_NUM_THREADS=1 $PY collect_sac.py --behavior sac --tasks "${TASKS[$SLURM_ARRAY_TASK_ID]}" \
     --total-timesteps 2000000 --data-dir data --resume

@@ -31,6 +31,7 @@ from helpers import (
 )  # TIMEOUT: seconds per subprocess
 
 import collect_sac as cs
+import goskill_env as genv
 import goskill_utils as gu
 
 SCRIPTED_TASKS = ["reach-v3", "push-v3"]
@@ -95,10 +96,10 @@ def assert_same_arrays(a_path, b_path) -> None:
 
 def replay(task: str, d: dict) -> None:
     """Re-run the recorded actions in a fresh env; the file must be what the env returns."""
-    env, goals = cs.make_task_env(task, d["metadata"]["benchmark_seed"])
+    env, goals = genv.make_task_env(task, d["metadata"]["benchmark_seed"])
     assert len(goals) == gu.N_GOALS
     for ep in range(d["actions"].shape[0]):
-        o = cs.replay_reset(env, goals, d["rand_vec"][ep])  # the episode's stored position
+        o = genv.replay_reset(env, goals, d["rand_vec"][ep])  # the episode's stored position
         obs, rew, term, trunc, succ = [o], [], [], [], []
         for t in range(gu.EPISODE_LEN):
             o, r, te, tr, info = env.step(d["actions"][ep, t])
@@ -214,7 +215,7 @@ def test_scripted_files_valid(scripted):
         for key in ("format_version", "task", "benchmark_seed", "behavior", "args", "packages"):
             assert key in meta, key
         assert meta["format_version"] == gu.FORMAT_VERSION == 2
-        assert meta["goals"] == "random" and meta["env_seed"] == cs.task_seed(1, task)
+        assert meta["goals"] == "random" and meta["env_seed"] == genv.task_seed(1, task)
         assert meta["task"] == task
         assert meta["benchmark_seed"] == 0
         assert meta["behavior"] == "scripted"
@@ -565,7 +566,7 @@ def test_resolve_tasks_sets():
     import metaworld.env_dict as ed
     from metaworld.policies import ENV_POLICY_MAP
 
-    sets = {name: cs.resolve_tasks(name) for name in ("mt10", "mt30", "mt50", "ml45-train", "ml45-test")}
+    sets = {name: genv.resolve_tasks(name) for name in ("mt10", "mt30", "mt50", "ml45-train", "ml45-test")}
     assert {k: len(v) for k, v in sets.items()} == {
         "mt10": 10,
         "mt30": 30,
@@ -586,16 +587,16 @@ def test_resolve_tasks_sets():
     assert set(sets["ml45-train"]) == set(ed.ML45_V3["train"])
     assert not set(sets["ml45-train"]) & set(sets["ml45-test"])
     assert set(sets["ml45-train"]) | set(sets["ml45-test"]) == set(sets["mt50"])
-    assert cs.resolve_tasks("MT10") == sets["mt10"]
+    assert genv.resolve_tasks("MT10") == sets["mt10"]
 
 
 def test_resolve_tasks_names():
-    assert cs.resolve_tasks("reach") == ["reach-v3"]
-    assert cs.resolve_tasks(" reach-v3 , push,pick-place ") == ["reach-v3", "push-v3", "pick-place-v3"]
-    assert cs.resolve_tasks("push,reach,push-v3") == ["push-v3", "reach-v3"]  # order kept, duplicates dropped
+    assert genv.resolve_tasks("reach") == ["reach-v3"]
+    assert genv.resolve_tasks(" reach-v3 , push,pick-place ") == ["reach-v3", "push-v3", "pick-place-v3"]
+    assert genv.resolve_tasks("push,reach,push-v3") == ["push-v3", "reach-v3"]  # order kept, duplicates dropped
     for bad in ("foo", "reach,foo", "", " , ", "reach-v2"):
         with pytest.raises(gu.GoSkillError, match="unknown task"):
-            cs.resolve_tasks(bad)
+            genv.resolve_tasks(bad)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -620,7 +621,7 @@ def test_fixed_goals_option_uses_the_pre_sampled_goals(tmp_path):
     )
     d = gu.load_task_dataset(str(tmp_path / "data" / "reach-v3.npz"))
     np.testing.assert_array_equal(d["goal_index"], [0, 1])
-    _, goals = cs.make_task_env("reach-v3", 0)
+    _, goals = genv.make_task_env("reach-v3", 0)
     import pickle
 
     for ep in range(2):  # each episode on goal ep's stored position
@@ -630,16 +631,16 @@ def test_fixed_goals_option_uses_the_pre_sampled_goals(tmp_path):
 
 
 def test_goal_sampler_random_positions_are_fresh_and_seeded():
-    env, goals = cs.make_task_env("push-v3", 0)
+    env, goals = genv.make_task_env("push-v3", 0)
     stored = {tuple(__import__("pickle").loads(g.data)["rand_vec"]) for g in goals}
-    a = cs.GoalSampler(env, goals, "random", 123)
+    a = genv.GoalSampler(env, goals, "random", 123)
     first = [a.reset()[1] for _ in range(5)]
     assert len({tuple(v) for v in first}) == 5  # a new position at every reset
     assert not {tuple(v) for v in first} & stored  # none of MetaWorld's 50 pre-sampled goals
-    env2, _ = cs.make_task_env("push-v3", 0)
-    b = cs.GoalSampler(env2, goals, "random", 123)
+    env2, _ = genv.make_task_env("push-v3", 0)
+    b = genv.GoalSampler(env2, goals, "random", 123)
     np.testing.assert_array_equal(np.stack(first), np.stack([b.reset()[1] for _ in range(5)]))  # seeded
-    assert cs.task_seed(1, "push-v3") != cs.task_seed(1, "push-v3", "eval")  # data and eval streams differ
+    assert genv.task_seed(1, "push-v3") != genv.task_seed(1, "push-v3", "eval")  # data and eval streams differ
 
 
 def test_old_format_file_stops_a_stage_with_one_line(scripted, tmp_path):

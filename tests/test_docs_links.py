@@ -48,3 +48,26 @@ def test_repository_paths_cited_in_code_and_docs_exist():
             if not any((REPO / (path + ext)).exists() for ext in ("", ".py", ".sh")):  # stage_cmd adds ".py"
                 bad.append(f"{f.relative_to(REPO)}: {path}")
     assert not bad, "\n".join(sorted(bad))
+
+
+SECTION = re.compile(r"\b(README(?:\.md)?|docs/\w+\.md),? \"([^\"]+)\"")  # `docs/data.md, "SAC speed"`
+
+
+def headings(path) -> set[str]:
+    text = re.sub(r"```.*?```", "", path.read_text(), flags=re.S)
+    return {re.sub(r"`", "", m.group(1)).strip() for m in re.finditer(r"^#+ (.+)$", text, re.M)}
+
+
+def test_sections_cited_by_name_exist():
+    """A comment or doc that sends the reader to a section by its title (`docs/data.md, "SAC speed"`) names a
+    heading of that file (the start of one: titles may go on in parentheses)."""
+    bad = []
+    for f in DOCS + CODE:
+        if f.is_dir() or f.suffix not in (".py", ".md", ".sh", ".txt", ""):
+            continue
+        text = re.sub(r"\s*\n\s*#?\s*", " ", f.read_text())  # a citation may wrap onto the next comment line
+        for doc, title in SECTION.findall(text):
+            target = REPO / (doc if doc.endswith(".md") else "README.md")
+            if not any(re.match(re.escape(title) + r"(\W|$)", h) for h in headings(target)):
+                bad.append(f"{f.relative_to(REPO)}: {doc}, {title!r}")
+    assert not bad, "\n".join(sorted(set(bad)))

@@ -11,8 +11,8 @@ import pytest
 import torch
 from helpers import TASKS, run_stage, shared
 
-import collect_sac as cs
 import extract_skills as es
+import goskill_env as genv
 import goskill_utils as gu
 import train_policy as tp
 
@@ -104,11 +104,11 @@ def test_policy_beats_the_majority_label(learned, dataset):
 
 def random_agent_returns(task: str, rand_vecs: list, seed: int = 0) -> torch.Tensor:
     """Returns of uniform random actions, one full episode on each of the given positions."""
-    env, goals = cs.make_task_env(task, 0)
+    env, goals = genv.make_task_env(task, 0)
     rng = np.random.default_rng(seed)
     out = []
     for rv in rand_vecs:
-        cs.replay_reset(env, goals, np.array(rv))
+        genv.replay_reset(env, goals, np.array(rv))
         out.append(sum(env.step(rng.uniform(-1, 1, gu.ACT_DIM).astype(np.float32))[1] for _ in range(gu.EPISODE_LEN)))
     return torch.tensor(out)
 

@@ -1,6 +1,6 @@
 """scripts/mutants.py's list stays true to the code: every mutant's edit applies exactly once and leaves a
 file that compiles, and every test it names exists. (Running the mutants is long and not part of CI:
-`python scripts/mutants.py`, README "Tests".)"""
+`python scripts/mutants.py`, README "Fresh machine: two commands".)"""
 
 from __future__ import annotations
 

@@ -46,11 +46,12 @@ from helpers import (
 from helpers import H_DEFAULT as H  # the skill horizon of the shared skill runs
 from helpers import M_DEFAULT as M  # their number of skills
 
-import collect_sac as cs
 import evaluate as ev
 import extract_skills as es
+import goskill_env as genv
 import goskill_utils as gu
 import train_policy as tp
+from scripts import report
 
 pytestmark = pytest.mark.filterwarnings("ignore:Constant.s. may be too high")  # MetaWorld's scripted experts
 
@@ -443,7 +444,7 @@ def test_scripted_expert_scores_in_the_evaluation_loop():
     }
     # --goals fixed: episode e on MetaWorld's pre-sampled goal e
     fixed = ev.run_episodes(ev.ScriptedAgent(), tasks[:1], 2, 0, envs_per_task=2, seed=1, progress=False, goals="fixed")
-    _, goals = cs.make_task_env(tasks[0], 0)
+    _, goals = genv.make_task_env(tasks[0], 0)
     import pickle
 
     for e in range(2):
@@ -469,9 +470,9 @@ def test_success_is_success_at_any_step_not_the_last():
     agent = SolveThenLeave()
     raw = ev.run_episodes(agent, ["reach-v3"], 2, 0, envs_per_task=2, seed=1, progress=False)["tasks"]["reach-v3"]
     assert raw["success"] == [True, True]
-    env, goals = cs.make_task_env("reach-v3", 0)
+    env, goals = genv.make_task_env("reach-v3", 0)
     for i, rv in enumerate(raw["rand_vec"]):
-        cs.replay_reset(env, goals, np.array(rv))
+        genv.replay_reset(env, goals, np.array(rv))
         infos = [env.step(a[i].astype(np.float32))[4] for a in agent.actions]
         assert any(x["success"] for x in infos[:100]) and not infos[-1]["success"], f"episode {i}"
 
@@ -600,7 +601,7 @@ def test_mtdt_sees_no_prompt(policies):
     # the deployed MTDT agent acts the same with altered prompts
     policy, pck = tp.load_policy(str(policies("mtdt").path))
     pck_other = {**pck, "prompts": {k: v + 1 for k, v in pck["prompts"].items()}}
-    env, goals = cs.make_task_env("reach-v3", 0)
+    env, goals = genv.make_task_env("reach-v3", 0)
     env.set_task(goals[0])
     obs = env.reset()[0][None]
     a, b = ev.SeqAgent(policy, pck), ev.SeqAgent(policy, pck_other)
@@ -664,7 +665,7 @@ def test_evaluate_missing_checkpoint_is_one_error_line(tmp_path, skills_a, polic
 
 
 # ----------------------------------------------------------------------------------------------
-# 6. --aggregate: mean and std over seeds
+# 6. scripts/report.py --aggregate: mean and std over seeds
 # ----------------------------------------------------------------------------------------------
 def test_aggregate_mean_and_std_by_hand(tmp_path):
     import tyro
@@ -688,9 +689,10 @@ def test_aggregate_mean_and_std_by_hand(tmp_path):
     for name, r in (("a.json", a), ("b.json", b)):
         (tmp_path / name).write_text(json.dumps(r))
     out = tmp_path / "agg"
-    ev.main(
+    report.main(
         tyro.cli(
-            ev.Args, args=["--aggregate", str(tmp_path / "a.json"), str(tmp_path / "b.json"), "--output-dir", str(out)]
+            report.Args,
+            args=["--aggregate", str(tmp_path / "a.json"), str(tmp_path / "b.json"), "--output-dir", str(out)],
         )
     )
     res = json.loads((out / "results.json").read_text())
@@ -709,12 +711,12 @@ def test_aggregate_mean_and_std_by_hand(tmp_path):
     # a file that is not a results.json: one GoSkillError line
     (tmp_path / "bad.json").write_text(json.dumps({"tasks": {}}))
     with pytest.raises(gu.GoSkillError, match="mean_success_rate") as e:
-        ev.aggregate([str(tmp_path / "a.json"), str(tmp_path / "bad.json")])
+        report.aggregate([str(tmp_path / "a.json"), str(tmp_path / "bad.json")])
     assert "\n" not in str(e.value)
 
 
 # ----------------------------------------------------------------------------------------------
-# 7. --plot: the bar chart of the comparison and the table behind it
+# 7. scripts/report.py --plot: the bar chart of the comparison and the table behind it
 # ----------------------------------------------------------------------------------------------
 def test_plot_writes_chart_and_table(tmp_path):
     import tyro
@@ -740,7 +742,7 @@ def test_plot_writes_chart_and_table(tmp_path):
         (tmp_path / q / m / "results.json").write_text(json.dumps(r))
         paths.append(str(tmp_path / q / m / "results.json"))
     out = tmp_path / "out"
-    ev.main(tyro.cli(ev.Args, args=["--plot", *paths, "--output-dir", str(out)]))
+    report.main(tyro.cli(report.Args, args=["--plot", *paths, "--output-dir", str(out)]))
     assert (out / "comparison.png").stat().st_size > 1000
     rows = {line.split("|")[1].strip(): line for line in (out / "comparison.md").read_text().splitlines()[2:]}
     assert set(rows) == {"go-skill", "mtdt"}
@@ -752,7 +754,7 @@ def test_plot_writes_chart_and_table(tmp_path):
     # a file that is not a results.json: one GoSkillError line naming it
     (tmp_path / "bad.json").write_text("[1, 2]")
     with pytest.raises(gu.GoSkillError, match="bad.json: key 'tasks'"):
-        ev.main(tyro.cli(ev.Args, args=["--plot", str(tmp_path / "bad.json"), "--output-dir", str(out)]))
+        report.main(tyro.cli(report.Args, args=["--plot", str(tmp_path / "bad.json"), "--output-dir", str(out)]))
 
 
 @pytest.mark.slow

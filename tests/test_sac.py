@@ -2,7 +2,7 @@
 update step against a plain re-implementation of CleanRL's (two nn.Linear critics,
 torch.distributions, for-loop Adam, parameter-by-parameter Polyak update).
 
-The fast SAC of collect_sac.py computes the same algorithm differently (README, "SAC speed");
+The fast SAC of collect_sac.py computes the same algorithm differently (docs/data.md, "SAC speed");
 these tests fail if a change of the computation changes the algorithm.
 """
 
@@ -77,7 +77,7 @@ def two_linear_critics(twin) -> list[nn.Sequential]:
 
 
 def test_twin_q_is_two_independent_critics():
-    TwinQ, _ = cs.sac_networks()
+    TwinQ = cs.TwinQ
     torch.manual_seed(0)
     twin = TwinQ()
     q1, q2 = two_linear_critics(twin)

@@ -118,16 +118,16 @@ def test_skill_atlas_shows_every_skill_in_use(skills_a, dataset, tmp_path):
 
 
 RENDER_IN_TURN = """
-import collect_sac as cs
+import goskill_env as genv
 envs = []
 for task in ("reach-v3", "window-open-v3"):
-    env, goals = cs.make_task_env(task, 0, render_size=48)
+    env, goals = genv.make_task_env(task, 0, render_size=48)
     env.set_task(goals[0])
     env.reset()
     envs.append(env)
-a1 = cs.render_frame(envs[0])
-b = cs.render_frame(envs[1])
-a2 = cs.render_frame(envs[0])
+a1 = genv.render_frame(envs[0])
+b = genv.render_frame(envs[1])
+a2 = genv.render_frame(envs[0])
 print("same", bool((a1 == a2).all()), "different", bool((a1 != b).any()))
 """
 
