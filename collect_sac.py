@@ -580,7 +580,7 @@ def collect_sac(task: str, args: Args, position: int = 0) -> tuple[dict, dict]:
     d = empty_episodes(n_ep, len(env._last_rand_vec))
     agent = SAC(args, device)
     ckpt = SACCheckpoint(args.data_dir, task)
-    start = resume_sac(task, args, ckpt, agent, d, rng, samplers)
+    start = resume_sac(task=task, args=args, ckpt=ckpt, agent=agent, d=d, rng=rng, samplers=samplers)
     saved_episodes = start // EPISODE_LEN
     replay = Replay(d, device)
     writer = make_writer(args, f"{task}__{args.exp_name}__{args.seed}")
@@ -621,7 +621,9 @@ def collect_sac(task: str, args: Args, position: int = 0) -> tuple[dict, dict]:
             sps = (step - start) / (time.time() - t0)
             print(f"[{task}] step {step}: eval success {sr:.2f} return {ret:.0f} ({sps:.1f} steps/s)", flush=True)
         if step % EPISODE_LEN == 0 and step % args.checkpoint_every == 0 and step < total:
-            saved_episodes = ckpt.save(agent, d, step, saved_episodes, rng_states(rng, samplers), args)
+            saved_episodes = ckpt.save(
+                agent=agent, d=d, step=step, saved_episodes=saved_episodes, rngs=rng_states(rng, samplers), args=args
+            )
         if step % 100 == 0:
             bar.update(100)
         if args.stop_after is not None and step - start >= args.stop_after:

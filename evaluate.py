@@ -13,7 +13,7 @@ Paper: Sec. 3.3 and Figure 4 (deployment), Sec. 4 (protocol).
 
 Protocol (paper Sec. 4, appendix A): the random-goal setting. For each task, --episodes-per-task
 full 500-step episodes, each on a fresh object and goal position drawn by the env's own RNG from
-the "eval" seed stream (`collect_sac.task_seed(..., "eval")`), disjoint from the data's stream;
+the "eval" seed stream (`goskill_env.task_seed(..., "eval")`), disjoint from the data's stream;
 results.json records every episode's `rand_vec`. `--goals fixed` is MetaWorld's convention instead
 (episode e on the e mod 50-th pre-sampled goal). Success = success at any step; return = sum of
 the 500 rewards (the paper's metric). Each episode gets its own prompt: the tail of one of the
@@ -21,6 +21,9 @@ task's best episodes, drawn by --seed. All episodes of all tasks of a wave step 
 batched forward per env step.
 
 Run:  python evaluate.py --skill-checkpoint checkpoints/skills.pt --policy-checkpoint checkpoints/policy.pt
+Builds on the two loaders (`extract_skills.load_skill_model`, `train_policy.load_policy`) and stage 2's
+skill-usage plot; envs and start positions: goskill_env.py (the same envs as the data's).
+
 Summaries of several runs (mean +- std over seeds, the Figure 5 chart): scripts/report.py (the old
 `evaluate.py --aggregate / --plot` commands still run it).
 """
@@ -334,7 +337,15 @@ def run_episodes(
                 for j, k in enumerate(live):
                     if k % n_env < recorder.episodes:
                         s_j = None if skill is None else int(skill[j])
-                        recorder.add(env_tasks[k], k % n_env, samplers[k].env, step, s_j, ret[j], success[j])
+                        recorder.add(
+                            task=env_tasks[k],
+                            episode=k % n_env,
+                            env=samplers[k].env,
+                            step=step,
+                            skill=s_j,
+                            ret=ret[j],
+                            success=success[j],
+                        )
             rew = np.zeros(len(live))
             for j, k in enumerate(live):
                 obs[j], rew[j], _, _, info = samplers[k].env.step(actions[j])
@@ -418,7 +429,14 @@ def load_agent(skill_path: str, policy_path: str, device, target_return=None, se
             )
         if skill_ck.get("stage") != "enhance":
             print(f"warning: {skill_path} is the skill model before enhancement (stage {skill_ck.get('stage')!r})")
-    return SeqAgent(policy, policy_ck, skill_model, target_return, device, seed), policy_ck
+    return SeqAgent(
+        policy=policy,
+        policy_ck=policy_ck,
+        skill_model=skill_model,
+        target_return=target_return,
+        device=device,
+        seed=seed,
+    ), policy_ck
 
 
 def evaluate_and_write(agent, policy_ck: dict, tasks: list[str], args, extra: dict, out_dir: str) -> dict:
@@ -427,12 +445,12 @@ def evaluate_and_write(agent, policy_ck: dict, tasks: list[str], args, extra: di
         recorder = VideoRecorder(out_dir, args.video_episodes, args.video_size, args.video_every)
     t_start = time.time()
     raw = run_episodes(
-        agent,
-        tasks,
-        args.episodes_per_task,
-        policy_ck["benchmark_seed"],
-        args.envs_per_task,
-        args.seed,
+        agent=agent,
+        tasks=tasks,
+        episodes_per_task=args.episodes_per_task,
+        benchmark_seed=policy_ck["benchmark_seed"],
+        envs_per_task=args.envs_per_task,
+        seed=args.seed,
         goals=args.goals,
         recorder=recorder,
     )
@@ -457,7 +475,12 @@ def evaluate_and_write(agent, policy_ck: dict, tasks: list[str], args, extra: di
         labels = torch.cat([torch.stack(raw["tasks"][t]["usage"]) for t in tasks])
         task_of = torch.cat([torch.full((len(raw["tasks"][t]["usage"]),), i) for i, t in enumerate(tasks)])
         skill_distribution_outputs(
-            labels, task_of[:, None].expand_as(labels)[:, 0], tasks, agent.skill.M, out_dir, "skill_usage_eval"
+            labels=labels,
+            task_of_ep=task_of[:, None].expand_as(labels)[:, 0],
+            tasks=tasks,
+            M=agent.skill.M,
+            out_dir=out_dir,
+            name="skill_usage_eval",
         )
     print(table)
     print(
@@ -492,15 +515,15 @@ def main(args: Args) -> None:
     tasks = resolve_tasks(args.tasks) if args.tasks else policy_ck["tasks"]
     agent.reset(tasks)  # fails early, with one line, on a task the policy has no prompt for
     evaluate_and_write(
-        agent,
-        policy_ck,
-        tasks,
-        args,
-        {
+        agent=agent,
+        policy_ck=policy_ck,
+        tasks=tasks,
+        args=args,
+        extra={
             "skill_checkpoint": args.skill_checkpoint if policy_ck["policy"] == "go-skill" else None,
             "policy_checkpoint": args.policy_checkpoint,
         },
-        args.output_dir,
+        out_dir=args.output_dir,
     )
 
 

@@ -17,6 +17,9 @@ Paper: Sec. 3.1, Algorithm 1, Figure 2.
       decoder(skill, z_{t,<H}, s, a) -> a  (Eq. 7)     decoder alone, action MSE
       loss = action MSE + L_VQ          (Eq. 3)
 
+Imports no stage (task names: goskill_env.py). The causal transformer block is defined here, where the paper
+introduces it for the skill decoder; train_policy.py's policy is the same backbone and imports it.
+
 Run:  python extract_skills.py --tasks mt10 --data-dir data          (paper defaults, a GPU job)
 """
 
@@ -26,7 +29,7 @@ import contextlib
 import os
 import time
 import uuid
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from typing import Literal
 
 import numpy as np
@@ -39,12 +42,14 @@ from goskill_utils import (
     ACT_DIM,
     CKPT_VERSION,
     EPISODE_LEN,
+    OBS_DIM,
     CheckpointError,
     GoSkillError,
     atomic_write,
     build_from_checkpoint,
     check_finite,
     cli,
+    config_from_dict,
     data_fingerprint,
     ensure_writable,
     load_checkpoint,
@@ -312,88 +317,76 @@ class VectorQuantizer(nn.Module):
         return z_q, idx, loss
 
 
+@dataclass
+class SkillModelConfig:
+    """The skill model's sizes and switches (nanoGPT's GPTConfig). A checkpoint stores `asdict(cfg)` as
+    `model_args`; loading fills a field it lacks with the default here (`goskill_utils.config_from_dict`), so
+    these defaults are the layout of checkpoints written before the field existed: the parity options default
+    to this code's first layout, and Args' defaults choose per run. A new model flag = a field here (default:
+    the behaviour before it) and an Args field of the same name (`model_config` copies fields by name)."""
+
+    obs_dim: int = OBS_DIM
+    act_dim: int = ACT_DIM
+    horizon: int = 10
+    n_skills: int = 16
+    skill_dim: int = 64
+    n_layers: int = 6
+    n_heads: int = 8
+    d_model: int = 256
+    dropout: float = 0.1
+    encoder_hidden: int = 256
+    no_reached_goal: bool = False
+    continuous_skills: bool = False
+    action_encoder: bool = False
+    multi_head: bool = False
+    codebook: str = "grad"
+    ema_decay: float = 0.8
+    decoder_embedding: str = "separate"
+    decoder_input_ln: bool = False
+    decoder_positions: str = "token"
+    init: str = "torch"
+
+
 class SkillModel(nn.Module):
     """Goal encoder G, skill codebook F and skill decoder P (Figure 2)."""
 
-    def __init__(
-        self,
-        obs_dim: int,
-        act_dim: int,
-        horizon: int,
-        n_skills: int,
-        skill_dim: int,
-        n_layers: int,
-        n_heads: int,
-        d_model: int,
-        dropout: float,
-        encoder_hidden: int,
-        no_reached_goal: bool,
-        continuous_skills: bool,
-        action_encoder: bool,
-        multi_head: bool,
-        # the parity options; their defaults here are this code's first layout, so that checkpoints written
-        # before they existed rebuild unchanged (Args' defaults choose per run; the official choices are flags)
-        codebook: str = "grad",
-        ema_decay: float = 0.8,
-        decoder_embedding: str = "separate",
-        decoder_input_ln: bool = False,
-        decoder_positions: str = "token",
-        init: str = "torch",
-    ):
+    config_class = SkillModelConfig
+
+    def __init__(self, cfg: SkillModelConfig):
         super().__init__()
-        self.cfg = dict(
-            obs_dim=obs_dim,
-            act_dim=act_dim,
-            horizon=horizon,
-            n_skills=n_skills,
-            skill_dim=skill_dim,
-            n_layers=n_layers,
-            n_heads=n_heads,
-            d_model=d_model,
-            dropout=dropout,
-            encoder_hidden=encoder_hidden,
-            no_reached_goal=no_reached_goal,
-            continuous_skills=continuous_skills,
-            action_encoder=action_encoder,
-            multi_head=multi_head,
-            codebook=codebook,
-            ema_decay=ema_decay,
-            decoder_embedding=decoder_embedding,
-            decoder_input_ln=decoder_input_ln,
-            decoder_positions=decoder_positions,
-            init=init,
-        )
-        self.H, self.M, self.act_dim = horizon, n_skills, act_dim
+        self.cfg = cfg
+        obs_dim, act_dim, horizon, d_model = cfg.obs_dim, cfg.act_dim, cfg.horizon, cfg.d_model
+        self.H, self.M, self.act_dim = horizon, cfg.n_skills, act_dim
         self.use_rg, self.use_vq, self.use_action_encoder, self.multi_head = (
-            not no_reached_goal,
-            not continuous_skills,
-            action_encoder,
-            multi_head,
+            not cfg.no_reached_goal,
+            not cfg.continuous_skills,
+            cfg.action_encoder,
+            cfg.multi_head,
         )
         self.register_buffer("obs_mean", torch.zeros(obs_dim))
         self.register_buffer("obs_std", torch.ones(obs_dim))
         self.register_buffer("act_std", torch.ones(act_dim))  # for the AE encoder input only
         # G: state difference -> z (Eq. 4, 6). AE ablation: a second MLP encodes the actions.
-        self.goal_encoder = mlp(obs_dim, encoder_hidden, skill_dim)
-        self.action_encoder = mlp(horizon * act_dim, encoder_hidden, skill_dim) if action_encoder else None
-        self.vq = VectorQuantizer(n_skills, skill_dim, codebook, ema_decay)
+        self.goal_encoder = mlp(obs_dim, cfg.encoder_hidden, cfg.skill_dim)
+        self.action_encoder = mlp(horizon * act_dim, cfg.encoder_hidden, cfg.skill_dim) if cfg.action_encoder else None
+        self.vq = VectorQuantizer(cfg.n_skills, cfg.skill_dim, cfg.codebook, cfg.ema_decay)
         # the skill and the reached goals are both points of the goal space: official, one embedding for both
-        self.embed_skill = nn.Linear(skill_dim, d_model)
-        self.embed_goal = nn.Linear(skill_dim, d_model) if decoder_embedding == "separate" else None
+        self.embed_skill = nn.Linear(cfg.skill_dim, d_model)
+        self.embed_goal = nn.Linear(cfg.skill_dim, d_model) if cfg.decoder_embedding == "separate" else None
         self.embed_state, self.embed_action = nn.Linear(obs_dim, d_model), nn.Linear(act_dim, d_model)
-        self.embed_step = nn.Embedding(horizon, d_model) if decoder_positions == "timestep" else None
-        self.input_ln = nn.LayerNorm(d_model) if decoder_input_ln else None
+        self.embed_step = nn.Embedding(horizon, d_model) if cfg.decoder_positions == "timestep" else None
+        self.input_ln = nn.LayerNorm(d_model) if cfg.decoder_input_ln else None
         self.tokens_per_step = 3 if self.use_rg else 2
         self.decoder = CausalTransformer(
-            n_layers,
-            n_heads,
+            cfg.n_layers,
+            cfg.n_heads,
             d_model,
-            dropout,
+            cfg.dropout,
             1 + self.tokens_per_step * horizon,
-            positions=decoder_positions == "token",
-            init=init,
+            positions=cfg.decoder_positions == "token",
+            init=cfg.init,
         )
-        self.action_head = nn.Linear(d_model, act_dim * (n_skills if multi_head else 1))
+        self.action_head = nn.Linear(d_model, act_dim * (cfg.n_skills if cfg.multi_head else 1))
 
     @torch.no_grad()
     def set_normalization(self, mean: torch.Tensor, std: torch.Tensor, act_std: torch.Tensor) -> None:
@@ -704,14 +697,14 @@ def label_all_windows(model: SkillModel, data: EpisodeData, args, writer):
     labels, index = index_windows_by_skill(model, data)
     sorted_ep, sorted_t, classes, counts, offsets = index
     skill_distribution_outputs(
-        labels.clamp_min(0),
-        data.task_of_ep,
-        data.tasks,
-        args.n_skills,
-        args.output_dir,
-        "skill_distribution",
-        writer,
-        args.extract_iters,
+        labels=labels.clamp_min(0),
+        task_of_ep=data.task_of_ep,
+        tasks=data.tasks,
+        M=args.n_skills,
+        out_dir=args.output_dir,
+        name="skill_distribution",
+        writer=writer,
+        step=args.extract_iters,
     )
     print(
         f"codes in use over the data: {len(classes)} of {args.n_skills}; windows per code: "
@@ -798,7 +791,9 @@ def run_enhancement(
     model.train()
     t0, bar = time.time(), progress(range(first, total_iters), desc="enhance")
     for step in bar:
-        mse = enhancement_step(model, opt_e, dec_params, data, index, batch, args, gen, amp)
+        mse = enhancement_step(
+            model=model, opt=opt_e, params=dec_params, data=data, index=index, batch=batch, args=args, gen=gen, amp=amp
+        )
         if step % args.log_every == 0 or step == total_iters - 1:
             check_finite(mse, "enhancement (action MSE)", step)
             sps = (step + 1 - first) / (time.time() - t0)
@@ -894,29 +889,10 @@ def load_skill_model(path: str, device="cpu") -> tuple[SkillModel, dict]:
     return model, ck
 
 
-def model_args_from(args: Args, obs_dim: int) -> dict:
-    return dict(
-        obs_dim=obs_dim,
-        act_dim=ACT_DIM,
-        horizon=args.horizon,
-        n_skills=args.n_skills,
-        skill_dim=args.skill_dim,
-        n_layers=args.n_layers,
-        n_heads=args.n_heads,
-        d_model=args.d_model,
-        dropout=args.dropout,
-        encoder_hidden=args.encoder_hidden,
-        no_reached_goal=args.no_reached_goal,
-        continuous_skills=args.continuous_skills,
-        action_encoder=args.action_encoder,
-        multi_head=args.multi_head,
-        codebook=args.codebook,
-        ema_decay=args.ema_decay,
-        decoder_embedding=args.decoder_embedding,
-        decoder_input_ln=args.decoder_input_ln,
-        decoder_positions=args.decoder_positions,
-        init=args.init,
-    )
+def model_config(args: Args, obs_dim: int) -> SkillModelConfig:
+    """This run's SkillModelConfig: every config field from the Args field of the same name."""
+    names = [f.name for f in fields(SkillModelConfig) if f.name not in ("obs_dim", "act_dim")]
+    return SkillModelConfig(obs_dim=obs_dim, act_dim=ACT_DIM, **{n: getattr(args, n) for n in names})
 
 
 def check_args(args: Args) -> None:
@@ -976,8 +952,9 @@ def resume(path: str, model, model_args: dict, tasks: list, fingerprint: dict, o
     this run's (model args, tasks, data) and that its step lies on this run's schedule (never rewound).
     -> (step, stats, checkpoint)."""
     ck = load_checkpoint(path, "skill_model")
-    if ck["model_args"] != model_args or ck["tasks"] != tasks:
-        diff = sorted(k for k in model_args if ck["model_args"].get(k) != model_args[k]) or ["tasks"]
+    saved = asdict(config_from_dict(SkillModelConfig, ck["model_args"], path))  # an older one: fields filled in
+    if saved != model_args or ck["tasks"] != tasks:
+        diff = sorted(k for k in model_args if saved.get(k) != model_args[k]) or ["tasks"]
         raise CheckpointError(f"{path}: field 'model_args' differs from this run's args in {', '.join(diff)}")
     model.load_state_dict(ck["model"])
     if ck.get("data_fingerprint") != fingerprint:
@@ -1068,16 +1045,37 @@ def main(args: Args) -> None:
     fingerprint = data_fingerprint(data_np, args.data_quality)
     mean, std, act_std = pooled_stats(data_np)
     data = EpisodeData(data_np, tasks, mean, std, device)
-    model_args = model_args_from(args, data.obs.shape[-1])
-    model = SkillModel(**model_args).to(device)
+    cfg = model_config(args, data.obs.shape[-1])
+    model, model_args = SkillModel(cfg).to(device), asdict(cfg)
     model.set_normalization(mean, std, act_std)
     opt, sched = make_optimizer(model, args)
     start, stats, ck = 0, {}, None
     if args.resume:
-        start, stats, ck = resume(paths["_last"], model, model_args, tasks, fingerprint, opt, sched, gen, args)
+        start, stats, ck = resume(
+            path=paths["_last"],
+            model=model,
+            model_args=model_args,
+            tasks=tasks,
+            fingerprint=fingerprint,
+            opt=opt,
+            sched=sched,
+            gen=gen,
+            args=args,
+        )
     benchmark_seed = data_np[tasks[0]]["metadata"]["benchmark_seed"]
     skill_set_id = ck["skill_set_id"] if start else uuid.uuid4().hex
-    run = SkillRun(args, tasks, model_args, mean, std, benchmark_seed, fingerprint, skill_set_id, gen, stats)
+    run = SkillRun(
+        args=args,
+        tasks=tasks,
+        model_args=model_args,
+        mean=mean,
+        std=std,
+        benchmark_seed=benchmark_seed,
+        fingerprint=fingerprint,
+        skill_set_id=skill_set_id,
+        gen=gen,
+        stats=stats,
+    )
     writer = make_writer(args, f"{args.exp_name}__{args.seed}__{int(time.time())}")
     n_params = sum(p.numel() for p in model.parameters())
     print(
@@ -1086,7 +1084,9 @@ def main(args: Args) -> None:
 
     # skill extraction: G, codebook and decoder trained together (Algorithm 1, top)
     save = lambda step: save_atomic(run.checkpoint(model, step, "extract", opt, sched), paths["_last"])
-    run_extraction(model, data, args, opt, sched, gen, amp, writer, start, save)
+    run_extraction(
+        model=model, data=data, args=args, opt=opt, sched=sched, gen=gen, amp=amp, writer=writer, start=start, save=save
+    )
     # label every window (stride 1) with its skill: frozen G and codebook
     index, eval_sets = label_all_windows(model, data, args, writer)
     if start <= args.extract_iters:
@@ -1101,7 +1101,20 @@ def main(args: Args) -> None:
         run.checkpoint(model, step, "enhance", opt_e),
         os.path.join(args.output_dir, f"skills_enhance_{step - args.extract_iters}.pt"),
     )
-    opt_e = run_enhancement(model, data, index, eval_sets, args, gen, amp, writer, start, opt_state, save, snapshot)
+    opt_e = run_enhancement(
+        model=model,
+        data=data,
+        index=index,
+        eval_sets=eval_sets,
+        args=args,
+        gen=gen,
+        amp=amp,
+        writer=writer,
+        start=start,
+        opt_state=opt_state,
+        save=save,
+        snapshot=snapshot,
+    )
 
     mse = per_skill_mse(model, data, eval_sets, amp)
     run.stats["mse_per_skill_after_enhancement"] = {str(k): v for k, v in mse.items()}

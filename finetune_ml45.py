@@ -23,6 +23,11 @@ randomly initialised models of the same sizes; the skill model is first extracte
 tasks for --scratch-extract-iters (default 30 % of --iters, the paper's 3:7 split; extra steps
 the fine-tuned run does not get), then decoder and policy train side by side for --iters.
 
+Builds on the steps it runs again on the held-out tasks: stage 2 (the skill model and its config, labelling
+and per-skill index, the frozen encoder + codebook, enhancement steps; extraction for --from-scratch),
+stage 3 (decision sequences, prompts, the sampler, the policy step and checkpoint) and stage 4 (the deployed
+agent and the evaluation).
+
 Run:  python finetune_ml45.py --skill-checkpoint checkpoints/skills.pt --policy-checkpoint checkpoints/policy.pt
 """
 
@@ -46,6 +51,7 @@ from goskill_utils import (
     CheckpointError,
     GoSkillError,
     cli,
+    config_from_dict,
     ensure_writable,
     load_datasets,
     make_writer,
@@ -179,10 +185,12 @@ def from_scratch(
     """--from-scratch: fresh models of the pre-trained sizes, normalised on the held-out data, and skills extracted
     there for --scratch-extract-iters (default 30 % of --iters). -> (skill model, policy, obs mean, obs std)."""
     torch.manual_seed(args.seed)
-    skill_model = es.SkillModel(**skill_ck["model_args"]).to(device)
+    skill_model = es.SkillModel(config_from_dict(es.SkillModelConfig, skill_ck["model_args"], args.skill_checkpoint))
+    skill_model.to(device)
     mean, std, act_std = es.pooled_stats(data)
     skill_model.set_normalization(mean, std, act_std)
-    policy = tp.SeqPolicy(**policy_ck["model_args"]).to(device)
+    policy = tp.SeqPolicy(config_from_dict(tp.PolicyConfig, policy_ck["model_args"], args.policy_checkpoint))
+    policy.to(device)
     n_ex = args.scratch_extract_iters if args.scratch_extract_iters is not None else int(0.3 * args.iters)
     extract_args = dataclasses.replace(
         skill_args,
@@ -194,7 +202,9 @@ def from_scratch(
     )
     ep_data = es.EpisodeData(data, tasks, mean, std, device)
     opt, sched = es.make_optimizer(skill_model, extract_args)  # extract_args: this run's lr and warm-up
-    es.run_extraction(skill_model, ep_data, extract_args, opt, sched, gen, amp, writer)
+    es.run_extraction(
+        model=skill_model, data=ep_data, args=extract_args, opt=opt, sched=sched, gen=gen, amp=amp, writer=writer
+    )
     print(f"from scratch: extracted skills on the held-out tasks for {n_ex} iterations")
     return skill_model, policy, mean, std
 
@@ -223,26 +233,26 @@ class FineTuneRun:
 
     def policy_checkpoint(self, step: int) -> dict:
         return tp.policy_checkpoint(
-            self.policy,
-            self.opt_p,
-            self.sched_p,
-            self.policy_args,
-            self.tasks,
-            self.prompts,
-            self.prompts["target_return"],
-            self.mean,
-            self.std,
-            self.skill_model.H,
-            {"skill_set_id": self.skill_set_id},
-            self.benchmark_seed,
-            step,
-            {"finetune_args": asdict(self.args), "pretrained_policy": self.args.policy_checkpoint},
+            model=self.policy,
+            opt=self.opt_p,
+            sched=self.sched_p,
+            args=self.policy_args,
+            tasks=self.tasks,
+            prompts=self.prompts,
+            target_returns=self.prompts["target_return"],
+            mean=self.mean,
+            std=self.std,
+            horizon=self.skill_model.H,
+            skill_ck={"skill_set_id": self.skill_set_id},
+            benchmark_seed=self.benchmark_seed,
+            step=step,
+            extra={"finetune_args": asdict(self.args), "pretrained_policy": self.args.policy_checkpoint},
         )
 
     def skill_checkpoint(self, step: int) -> dict:
         return {
             **self.skill_ck,
-            "model_args": self.skill_model.cfg,
+            "model_args": asdict(self.skill_model.cfg),
             "model": self.skill_model.state_dict(),
             "obs_mean": self.mean,
             "obs_std": self.std,
@@ -260,18 +270,25 @@ class FineTuneRun:
 
     def agent(self, policy_ck: dict) -> SeqAgent:
         """The deployed pair (evaluation mode; the caller switches back to training); policy_ck: policy_checkpoint."""
-        return SeqAgent(self.policy.eval(), policy_ck, self.skill_model.eval(), None, self.device, self.args.seed)
+        return SeqAgent(
+            policy=self.policy.eval(),
+            policy_ck=policy_ck,
+            skill_model=self.skill_model.eval(),
+            target_return=None,
+            device=self.device,
+            seed=self.args.seed,
+        )
 
     def evaluate(self, step: int) -> dict:
         """One point of the curve: evaluate.py's protocol on the held-out tasks, logged and printed."""
         a = self.args
         raw = run_episodes(
-            self.agent(self.policy_checkpoint(step)),
-            self.tasks,
-            a.episodes_per_task,
-            self.benchmark_seed,
-            a.envs_per_task,
-            a.seed,
+            agent=self.agent(self.policy_checkpoint(step)),
+            tasks=self.tasks,
+            episodes_per_task=a.episodes_per_task,
+            benchmark_seed=self.benchmark_seed,
+            envs_per_task=a.envs_per_task,
+            seed=a.seed,
             goals=a.goals,
         )
         res = summarize(raw["tasks"])
@@ -292,12 +309,27 @@ def prepare_training(run: FineTuneRun, data: dict, policy_ck: dict):
     dec_params = es.freeze_encoder_and_codebook(model)
     run.opt_d = torch.optim.AdamW(dec_params, lr=run.args.lr, weight_decay=run.skill_args.weight_decay)
     seqs = {
-        t: tp.build_sequences(policy_ck["policy"], data[t], model, run.mean, run.std, policy_args.return_scale, model.H)
+        t: tp.build_sequences(
+            kind=policy_ck["policy"],
+            data=data[t],
+            skill_model=model,
+            obs_mean=run.mean,
+            obs_std=run.std,
+            return_scale=policy_args.return_scale,
+            horizon=model.H,
+        )
         for t in run.tasks
     }
     token_table = tp.token_table_of(model)
     run.prompts = tp.make_prompts(seqs, policy_args.prompt_len, policy_args.prompt_top_episodes, token_table)
-    sampler = tp.SequenceSampler(seqs, run.prompts, policy_args.context_len, policy_args.augment, device, token_table)
+    sampler = tp.SequenceSampler(
+        seqs=seqs,
+        prompts=run.prompts,
+        K=policy_args.context_len,
+        augment=policy_args.augment,
+        device=device,
+        token_table=token_table,
+    )
     run.opt_p, run.sched_p = es.make_optimizer(run.policy, policy_args)
     return ep_data, index, dec_params, sampler
 
@@ -310,8 +342,20 @@ def finetune_side_by_side(run: FineTuneRun, ep_data, index, dec_params, sampler,
     curve, t0 = [run.evaluate(0)], time.time()
     model.train(), policy.train()
     for it in range(1, args.iters + 1):
-        mse = es.enhancement_step(model, run.opt_d, dec_params, ep_data, index, dec_batch, run.skill_args, gen, amp)
-        loss = tp.policy_step(policy, run.opt_p, run.sched_p, sampler, run.policy_args, gen, amp)[0]
+        mse = es.enhancement_step(
+            model=model,
+            opt=run.opt_d,
+            params=dec_params,
+            data=ep_data,
+            index=index,
+            batch=dec_batch,
+            args=run.skill_args,
+            gen=gen,
+            amp=amp,
+        )
+        loss = tp.policy_step(
+            model=policy, opt=run.opt_p, sched=run.sched_p, sampler=sampler, args=run.policy_args, gen=gen, amp=amp
+        )[0]
         if it % 50 == 0 or it == 1:
             run.writer.add_scalar("losses/decoder_action_mse", mse.item(), it)
             run.writer.add_scalar("losses/policy_loss", loss.item(), it)
@@ -338,7 +382,9 @@ def write_outputs(run: FineTuneRun, curve: list) -> None:
         "pretrained_policy_checkpoint": args.policy_checkpoint,
         "iters": args.iters,
     }
-    res = evaluate_and_write(run.agent(policy_ck), policy_ck, run.tasks, args, info, out)
+    res = evaluate_and_write(
+        agent=run.agent(policy_ck), policy_ck=policy_ck, tasks=run.tasks, args=args, extra=info, out_dir=out
+    )
     curve.append(curve_point(args.iters, res))
     write_json(
         {"from_scratch": args.from_scratch, "curve": curve, "args": asdict(args)}, os.path.join(out, "curve.json")
@@ -365,27 +411,38 @@ def main(args: Args) -> None:
     skill_set_id = skill_ck["skill_set_id"]
     if args.from_scratch:  # the control: the same sizes, fresh weights, skills extracted on the held-out data
         skill_model, policy, mean, std = from_scratch(
-            args, skill_ck, policy_ck, skill_args, data, tasks, device, gen, amp, writer
+            args=args,
+            skill_ck=skill_ck,
+            policy_ck=policy_ck,
+            skill_args=skill_args,
+            data=data,
+            tasks=tasks,
+            device=device,
+            gen=gen,
+            amp=amp,
+            writer=writer,
         )
         skill_set_id = uuid.uuid4().hex  # a new skill set
     benchmark_seed = data[tasks[0]]["metadata"]["benchmark_seed"]
     run = FineTuneRun(
-        args,
-        tasks,
-        skill_model,
-        policy,
-        skill_ck,
-        skill_args,
-        policy_args,
-        mean,
-        std,
-        skill_set_id,
-        benchmark_seed,
-        device,
-        writer,
+        args=args,
+        tasks=tasks,
+        skill_model=skill_model,
+        policy=policy,
+        skill_ck=skill_ck,
+        skill_args=skill_args,
+        policy_args=policy_args,
+        mean=mean,
+        std=std,
+        skill_set_id=skill_set_id,
+        benchmark_seed=benchmark_seed,
+        device=device,
+        writer=writer,
     )
     ep_data, index, dec_params, sampler = prepare_training(run, data, policy_ck)
-    curve = finetune_side_by_side(run, ep_data, index, dec_params, sampler, gen, amp)
+    curve = finetune_side_by_side(
+        run=run, ep_data=ep_data, index=index, dec_params=dec_params, sampler=sampler, gen=gen, amp=amp
+    )
     write_outputs(run, curve)
     writer.close()
 

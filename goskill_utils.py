@@ -12,6 +12,7 @@ import the models and steps they build on from earlier stage files, as CleanRL's
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import platform
@@ -384,14 +385,28 @@ def load_checkpoint(path: str, kind: str) -> dict:
     return ck
 
 
+def config_from_dict(config_cls, model_args, path: str):
+    """A model config (a dataclass) from a checkpoint's `model_args`. A field the checkpoint lacks takes its
+    default (the checkpoint predates the field; the default is the behaviour it was trained with); a field the
+    config does not know, or a value of the wrong kind, is one error line."""
+    if not isinstance(model_args, dict):
+        raise CheckpointError(f"{path}: field 'model_args': missing or not a dict (not a checkpoint of this code?)")
+    unknown = sorted(set(model_args) - {f.name for f in dataclasses.fields(config_cls)})
+    if unknown:
+        raise CheckpointError(f"{path}: field 'model_args': {', '.join(unknown)} not in {config_cls.__name__}")
+    return config_cls(**model_args)
+
+
 def build_from_checkpoint(cls, ck: dict, path: str) -> torch.nn.Module:
-    """Rebuild a model from a checkpoint's `model_args` and load its `model` weights, with one-line errors."""
+    """Rebuild a model from a checkpoint's `model_args` (its `cls.config_class`) and load its `model` weights,
+    with one-line errors."""
     for key in ("model_args", "model"):
         if not isinstance(ck.get(key), dict):
             raise CheckpointError(f"{path}: field '{key}': missing or not a dict (not a checkpoint of this code?)")
+    cfg = config_from_dict(cls.config_class, ck["model_args"], path)
     try:
-        model = cls(**ck["model_args"])
-    except TypeError as e:
+        model = cls(cfg)
+    except (TypeError, ValueError, RuntimeError) as e:
         raise CheckpointError(f"{path}: field 'model_args': does not fit {cls.__name__} ({e})") from None
     try:
         model.load_state_dict(ck["model"])

@@ -22,6 +22,10 @@ paper's MH baselines). `--policy bc` is the floor: an MLP state -> action (CORL'
 same loop on the same batches. Prompts (all prompted policies) are the last K* decisions of one of
 the task's best episodes, drawn anew for every sequence and every evaluation episode (Prompt-DT).
 
+Builds on stage 2 (extract_skills.py): the causal transformer block (the same backbone as the skill
+decoder), `label_skills` (the frozen encoder + codebook label every window), `load_skill_model`, the
+optimiser and the state normalisation. Task names: goskill_env.py.
+
 Run:  python train_policy.py --tasks mt10                       (paper defaults, a GPU job)
 """
 
@@ -44,10 +48,12 @@ from goskill_utils import (
     ACT_DIM,
     CKPT_VERSION,
     EPISODE_LEN,
+    OBS_DIM,
     CheckpointError,
     build_from_checkpoint,
     check_finite,
     cli,
+    config_from_dict,
     ensure_writable,
     load_checkpoint,
     load_datasets,
@@ -234,6 +240,28 @@ def make_prompts(seqs: dict[str, dict], prompt_len: int, top: int, token_table: 
 # ----------------------------------------------------------------------------------------------
 # Model
 # ----------------------------------------------------------------------------------------------
+@dataclass
+class PolicyConfig:
+    """The sequence policy's sizes and switches (see extract_skills.SkillModelConfig: stored as `model_args`,
+    missing fields filled with these defaults, which are this code's first layout for the parity options)."""
+
+    obs_dim: int = OBS_DIM
+    token_dim: int = ACT_DIM  # the x of (r, s, x): the skill embedding (GO-Skill) or the action (DT)
+    out_dim: int = ACT_DIM  # skill logits [M], a skill embedding [D] or an action [A]
+    max_timestep: int = EPISODE_LEN
+    n_layers: int = 6
+    n_heads: int = 8
+    d_model: int = 256
+    dropout: float = 0.1
+    context_len: int = 20
+    prompt_len: int = 10
+    use_prompt: bool = True
+    output: str = "action"  # skill_index | skill_embedding | action
+    n_task_heads: int = 1
+    prompt_layernorm: bool = True
+    init: str = "torch"
+
+
 class SeqPolicy(nn.Module):
     """Prompt-DT-style causal transformer over [prompt (r*, s*, x*) x K*, (r, s, x) x K] (Eq. 1, 8).
 
@@ -243,60 +271,29 @@ class SeqPolicy(nn.Module):
     (the paper's MH-MTDT / MH-Prompt-DT baselines), chosen by the task index.
     """
 
-    def __init__(
-        self,
-        obs_dim: int,
-        token_dim: int,
-        out_dim: int,
-        max_timestep: int,
-        n_layers: int,
-        n_heads: int,
-        d_model: int,
-        dropout: float,
-        context_len: int,
-        prompt_len: int,
-        use_prompt: bool,
-        output: str,
-        n_task_heads: int = 1,
-        prompt_layernorm: bool = True,  # defaults of this code's first layout: older checkpoints rebuild unchanged
-        init: str = "torch",
-    ):
+    config_class = PolicyConfig
+
+    def __init__(self, cfg: PolicyConfig):
         super().__init__()
-        self.cfg = dict(
-            obs_dim=obs_dim,
-            token_dim=token_dim,
-            out_dim=out_dim,
-            max_timestep=max_timestep,
-            n_layers=n_layers,
-            n_heads=n_heads,
-            d_model=d_model,
-            dropout=dropout,
-            context_len=context_len,
-            prompt_len=prompt_len,
-            use_prompt=use_prompt,
-            output=output,
-            n_task_heads=n_task_heads,
-            prompt_layernorm=prompt_layernorm,
-            init=init,
-        )
-        self.prompt_layernorm = prompt_layernorm
-        self.use_prompt, self.output, self.K = use_prompt, output, context_len
+        self.cfg = cfg
+        obs_dim, token_dim, d_model, max_timestep = cfg.obs_dim, cfg.token_dim, cfg.d_model, cfg.max_timestep
+        self.prompt_layernorm = cfg.prompt_layernorm
+        self.use_prompt, self.output, self.K = cfg.use_prompt, cfg.output, cfg.context_len
         self.token_dim, self.max_timestep, self.out_dim, self.n_task_heads = (
             token_dim,
             max_timestep,
-            out_dim,
-            n_task_heads,
+            cfg.out_dim,
+            cfg.n_task_heads,
         )
         self.embed_rtg, self.embed_state = nn.Linear(1, d_model), nn.Linear(obs_dim, d_model)
         self.embed_token, self.embed_time = nn.Linear(token_dim, d_model), nn.Embedding(max_timestep, d_model)
-        if use_prompt:
+        if cfg.use_prompt:
             self.prompt_rtg, self.prompt_state = nn.Linear(1, d_model), nn.Linear(obs_dim, d_model)
             self.prompt_token, self.prompt_time = nn.Linear(token_dim, d_model), nn.Embedding(max_timestep, d_model)
         self.embed_ln = nn.LayerNorm(d_model)
-        self.transformer = CausalTransformer(
-            n_layers, n_heads, d_model, dropout, 3 * (context_len + prompt_len * use_prompt), init=init
-        )
-        self.head = nn.Linear(d_model, out_dim * n_task_heads)
+        n_tokens = 3 * (cfg.context_len + cfg.prompt_len * cfg.use_prompt)
+        self.transformer = CausalTransformer(cfg.n_layers, cfg.n_heads, d_model, cfg.dropout, n_tokens, init=cfg.init)
+        self.head = nn.Linear(d_model, cfg.out_dim * cfg.n_task_heads)
 
     @staticmethod
     def embed(layers, rtg, states, tokens, timesteps):
@@ -326,18 +323,28 @@ class SeqPolicy(nn.Module):
         return torch.tanh(out) if self.output == "action" else out
 
 
+@dataclass
+class BCConfig:
+    obs_dim: int = OBS_DIM
+    act_dim: int = ACT_DIM
+    hidden: int = 256
+    n_layers: int = 3
+
+
 class BCPolicy(nn.Module):
     """The behaviour-cloning floor (CORL's BC): an MLP from the (normalised) state to the action, no task id,
     no prompt. It takes the same batches as the sequence policies and predicts at every history position."""
 
-    def __init__(self, obs_dim: int, act_dim: int, hidden: int, n_layers: int):
+    config_class = BCConfig
+
+    def __init__(self, cfg: BCConfig):
         super().__init__()
-        self.cfg = dict(obs_dim=obs_dim, act_dim=act_dim, hidden=hidden, n_layers=n_layers)
+        self.cfg = cfg
         self.output, self.K, self.use_prompt = "action", 1, False
-        self.token_dim, self.max_timestep = act_dim, EPISODE_LEN
-        dims = [obs_dim] + [hidden] * n_layers
-        layers = [m for i in range(n_layers) for m in (nn.Linear(dims[i], dims[i + 1]), nn.ReLU())]
-        self.net = nn.Sequential(*layers, nn.Linear(hidden, act_dim))
+        self.token_dim, self.max_timestep = cfg.act_dim, EPISODE_LEN
+        dims = [cfg.obs_dim] + [cfg.hidden] * cfg.n_layers
+        layers = [m for i in range(cfg.n_layers) for m in (nn.Linear(dims[i], dims[i + 1]), nn.ReLU())]
+        self.net = nn.Sequential(*layers, nn.Linear(cfg.hidden, cfg.act_dim))
 
     def forward(self, hist: tuple, prompt=None, task=None) -> torch.Tensor:
         return torch.tanh(self.net(hist[1]))  # states [B, L, S] -> actions [B, L, A]
@@ -445,7 +452,18 @@ def prepare(args, tasks: list[str], device, skill_ck_path: str | None):
     else:
         mean, std, _ = pooled_stats(data)
     horizon = skill_model.H if skill_model is not None else 1
-    seqs = {t: build_sequences(args.policy, data[t], skill_model, mean, std, args.return_scale, horizon) for t in tasks}
+    seqs = {
+        t: build_sequences(
+            kind=args.policy,
+            data=data[t],
+            skill_model=skill_model,
+            obs_mean=mean,
+            obs_std=std,
+            return_scale=args.return_scale,
+            horizon=horizon,
+        )
+        for t in tasks
+    }
     return data, skill_model, skill_ck, seqs, mean, std, horizon
 
 
@@ -456,32 +474,27 @@ def token_table_of(skill_model) -> torch.Tensor | None:
 
 def build_policy(args, skill_model, obs_dim: int, max_timestep: int, n_tasks: int) -> nn.Module:
     if args.policy == "bc":
-        return BCPolicy(obs_dim, ACT_DIM, args.bc_hidden, args.bc_layers)
+        return BCPolicy(BCConfig(obs_dim=obs_dim, act_dim=ACT_DIM, hidden=args.bc_hidden, n_layers=args.bc_layers))
     if args.policy == "go-skill":
-        token_dim = skill_model.cfg["skill_dim"]
+        token_dim = skill_model.cfg.skill_dim
         output = "skill_index" if skill_model.use_vq else "skill_embedding"
         out_dim = skill_model.M if skill_model.use_vq else token_dim
     else:
         token_dim, out_dim, output = ACT_DIM, ACT_DIM, "action"
-    use_prompt = args.policy in ("go-skill", "prompt-dt", "mh-prompt-dt")
-    n_task_heads = n_tasks if args.policy.startswith("mh-") else 1
-    return SeqPolicy(
-        obs_dim,
-        token_dim,
-        out_dim,
-        max_timestep,
-        args.n_layers,
-        args.n_heads,
-        args.d_model,
-        args.dropout,
-        args.context_len,
-        args.prompt_len,
-        use_prompt,
-        output,
-        n_task_heads,
-        args.prompt_layernorm,
-        args.init,
+    sizes = {n: getattr(args, n) for n in ("n_layers", "n_heads", "d_model", "dropout", "context_len", "prompt_len")}
+    cfg = PolicyConfig(
+        obs_dim=obs_dim,
+        token_dim=token_dim,
+        out_dim=out_dim,
+        max_timestep=max_timestep,
+        use_prompt=args.policy in ("go-skill", "prompt-dt", "mh-prompt-dt"),
+        output=output,
+        n_task_heads=n_tasks if args.policy.startswith("mh-") else 1,
+        prompt_layernorm=args.prompt_layernorm,
+        init=args.init,
+        **sizes,
     )
+    return SeqPolicy(cfg)
 
 
 def policy_step(model, opt, sched, sampler, args, gen, amp):
@@ -519,7 +532,9 @@ def train_steps(
     losses, t0 = [], time.time()
     bar = progress(range(start, start + n_steps), desc=desc)
     for step in bar:
-        loss, pred, target, mask = policy_step(model, opt, sched, sampler, args, gen, amp)
+        loss, pred, target, mask = policy_step(
+            model=model, opt=opt, sched=sched, sampler=sampler, args=args, gen=gen, amp=amp
+        )
         losses.append(loss)
         if writer is not None and (step % args.log_every == 0 or step == start + n_steps - 1):
             check_finite(loss, f"{desc} ({'focal loss' if model.output == 'skill_index' else 'MSE'})", step)
@@ -557,7 +572,7 @@ def policy_checkpoint(
         "format_version": CKPT_VERSION,
         "kind": "policy",
         "policy": args.policy,
-        "model_args": model.cfg,
+        "model_args": asdict(model.cfg),
         "model": model.state_dict(),
         "tasks": tasks,
         "prompts": prompts_eval,
@@ -609,7 +624,8 @@ def resume(last: str, model, opt, sched, gen, args: Args, tasks: list[str], skil
     """--resume: `policy_last.pt` into the model, optimiser, scheduler and RNGs, after checking that it is this
     run's (policy, sizes, tasks, skill set) and not past --iters. -> the step to continue from."""
     ck = load_checkpoint(last, "policy")
-    if ck["model_args"] != model.cfg or ck["tasks"] != tasks or ck["policy"] != args.policy:
+    saved = asdict(config_from_dict(type(model.cfg), ck["model_args"], last))  # an older one: fields filled in
+    if saved != asdict(model.cfg) or ck["tasks"] != tasks or ck["policy"] != args.policy:
         raise CheckpointError(f"{last}: field 'model_args': differs from this run's args (policy, sizes or tasks)")
     if ck["skill_set_id"] != (skill_ck["skill_set_id"] if skill_ck else None):
         raise CheckpointError(
@@ -647,7 +663,9 @@ def main(args: Args) -> None:
     first = seqs[tasks[0]]
     token_table = token_table_of(skill_model)
     prompts = make_prompts(seqs, args.prompt_len, args.prompt_top_episodes, token_table)
-    sampler = SequenceSampler(seqs, prompts, args.context_len, args.augment, device, token_table)
+    sampler = SequenceSampler(
+        seqs=seqs, prompts=prompts, K=args.context_len, augment=args.augment, device=device, token_table=token_table
+    )
     max_timestep = (first["rtg"].shape[1] - 1) // first["stride"] + 1  # decisions per episode
     model = build_policy(args, skill_model, first["states"].shape[-1], max_timestep, len(tasks)).to(device)
     opt, sched = make_optimizer(model, args)
@@ -659,31 +677,46 @@ def main(args: Args) -> None:
         counts = torch.bincount(sampler.targets.flatten(), minlength=skill_model.M)
         print(f"skill labels at decision points: {counts.tolist()}")
 
-    start = resume(last, model, opt, sched, gen, args, tasks, skill_ck) if args.resume else 0
+    start = (
+        resume(last=last, model=model, opt=opt, sched=sched, gen=gen, args=args, tasks=tasks, skill_ck=skill_ck)
+        if args.resume
+        else 0
+    )
 
     writer = make_writer(args, f"{args.exp_name}__{args.seed}__{int(time.time())}")
     ckpt = lambda step: policy_checkpoint(
-        model,
-        opt,
-        sched,
-        args,
-        tasks,
-        prompts,
-        prompts["target_return"],
-        mean,
-        std,
-        horizon,
-        skill_ck,
-        benchmark_seed,
-        step,
-        {"generator": gen.get_state(), "torch_rng": torch.get_rng_state()},
+        model=model,
+        opt=opt,
+        sched=sched,
+        args=args,
+        tasks=tasks,
+        prompts=prompts,
+        target_returns=prompts["target_return"],
+        mean=mean,
+        std=std,
+        horizon=horizon,
+        skill_ck=skill_ck,
+        benchmark_seed=benchmark_seed,
+        step=step,
+        extra={"generator": gen.get_state(), "torch_rng": torch.get_rng_state()},
     )
     t0, step = time.time(), start
     while step < args.iters:
         n = min(args.save_every - step % args.save_every, args.iters - step)
         if args.snapshot_every:
             n = min(n, args.snapshot_every - step % args.snapshot_every)
-        losses = train_steps(model, opt, sched, sampler, args, gen, amp, n, step, writer)
+        losses = train_steps(
+            model=model,
+            opt=opt,
+            sched=sched,
+            sampler=sampler,
+            args=args,
+            gen=gen,
+            amp=amp,
+            n_steps=n,
+            start=step,
+            writer=writer,
+        )
         step += n
         ck = ckpt(step)
         save_atomic(ck, last)

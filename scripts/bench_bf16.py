@@ -50,9 +50,7 @@ def build(size, gen):
         for t in tasks
     }
     mean, std, act_std = es.pooled_stats(raw)
-    model = es.SkillModel(
-        gu.OBS_DIM, gu.ACT_DIM, 10, 16, 64, layers, heads, width, 0.1, hidden, False, False, False, False
-    )
+    model = es.SkillModel(es.SkillModelConfig(n_layers=layers, n_heads=heads, d_model=width, encoder_hidden=hidden))
     model.set_normalization(mean, std, act_std)
     data = es.EpisodeData(raw, tasks, mean, std, "cpu")
     args = SimpleNamespace(
@@ -114,7 +112,7 @@ def learning_curves(data_dir: str, n_steps: int) -> None:
     curves = {}
     for mode in ("fp32", "bf16"):
         torch.manual_seed(1)
-        model = es.SkillModel(gu.OBS_DIM, gu.ACT_DIM, 10, 16, 64, 2, 4, 128, 0.1, 128, False, False, False, False)
+        model = es.SkillModel(es.SkillModelConfig(n_layers=2, n_heads=4, d_model=128, encoder_hidden=128))
         model.set_normalization(mean, std, act_std)
         opt, sched = es.make_optimizer(model, args)
         gen = torch.Generator().manual_seed(1)

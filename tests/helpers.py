@@ -230,16 +230,29 @@ def random_episodes(rng, n_ep: int, reward_high: float | None = None) -> dict:
     return d
 
 
-def tiny_skill_model(seed: int = 0, codebook_std: float = 0.5, **kw):
-    """A tiny SkillModel (1 layer x 32, H 5, 8 codes x 16), the codebook drawn N(0, codebook_std^2) so that
-    windows pick different codes; keyword arguments override the constructor's."""
+def tiny_skill_config(**kw):
+    """A tiny SkillModelConfig (1 layer x 16, encoder 16, H 5, 8 codes x 16); keyword arguments override its fields."""
     import extract_skills as es
 
-    cfg = dict(obs_dim=OBS_DIM, act_dim=ACT_DIM, horizon=5, n_skills=8, skill_dim=16, n_layers=1, n_heads=2)
-    cfg.update(d_model=32, dropout=0.0, encoder_hidden=32, no_reached_goal=False, continuous_skills=False)
-    cfg.update(action_encoder=False, multi_head=False)
+    tiny = dict(horizon=5, n_skills=8, skill_dim=16, n_layers=1, n_heads=2, d_model=16, encoder_hidden=16)
+    return es.SkillModelConfig(**{**tiny, **kw})
+
+
+def tiny_skill_model(seed: int = 0, codebook_std: float = 0.5, **kw):
+    """A tiny SkillModel (1 layer x 32, H 5, 8 codes x 16), the codebook drawn N(0, codebook_std^2) so that
+    windows pick different codes; keyword arguments override the config's fields."""
+    import extract_skills as es
+
     torch.manual_seed(seed)
-    model = es.SkillModel(**{**cfg, **kw})
+    model = es.SkillModel(tiny_skill_config(**{**dict(d_model=32, dropout=0.0, encoder_hidden=32), **kw}))
     with torch.no_grad():
         model.vq.codebook.normal_(0, codebook_std)
     return model
+
+
+def tiny_policy(**kw):
+    """A tiny SeqPolicy (1 layer x 16, 2 heads; a DT over actions unless told otherwise); keyword arguments
+    override the PolicyConfig's fields."""
+    import train_policy as tp
+
+    return tp.SeqPolicy(tp.PolicyConfig(**{**dict(n_layers=1, n_heads=2, d_model=16, dropout=0.1), **kw}))

@@ -279,7 +279,7 @@ def test_from_scratch_trains_a_new_skill_set(scratch, pretrained, heldout):
     # the side-by-side phase) moved away from the fresh init of the same seed, and the codebook was fitted to
     # the held-out data (k-means): its codes lie among the held-out goal embeddings
     torch.manual_seed(1)  # --seed 1: the init of --from-scratch
-    fresh = es.SkillModel(**sc["model_args"]).state_dict()
+    fresh = es.SkillModel(es.SkillModelConfig(**sc["model_args"])).state_dict()
     for k in fresh:
         if k.startswith(("goal_encoder.", "vq.")):
             assert not torch.allclose(fresh[k], sc["model"][k]), f"{k} is still at its fresh initialisation"
@@ -351,7 +351,7 @@ def test_observation_size_mismatch_is_one_error_line(side, pretrained, heldout, 
         model_args = {**ck["model_args"], "obs_dim": OBS_DIM - 1}
         ck.update(
             model_args=model_args,
-            model=es.SkillModel(**model_args).state_dict(),
+            model=es.SkillModel(es.SkillModelConfig(**model_args)).state_dict(),
             obs_mean=torch.zeros(OBS_DIM - 1),
             obs_std=torch.ones(OBS_DIM - 1),
         )

@@ -90,7 +90,7 @@ def test_policy_beats_the_majority_label(learned, dataset):
     }
     table = tp.token_table_of(skill)
     sampler = tp.SequenceSampler(
-        seqs, tp.make_prompts(seqs, policy.cfg["prompt_len"], 5, table), policy.K, True, "cpu", table
+        seqs, tp.make_prompts(seqs, policy.cfg.prompt_len, 5, table), policy.K, True, "cpu", table
     )
     hist, prompt, target, mask, task = sampler.sample(256, torch.Generator().manual_seed(3))
     with torch.no_grad():

@@ -41,6 +41,8 @@ from helpers import (
     run_cli,
     run_stage,
     stage_cmd,
+    tiny_policy,
+    tiny_skill_config,
     with_flag,
 )
 from helpers import H_DEFAULT as H  # the skill horizon of the shared skill runs
@@ -124,7 +126,9 @@ def tiny_agent_parts(kind: str = "go-skill", horizon: int = 4, seed: int = 0, mu
     mean, std = torch.randn(OBS_DIM), torch.rand(OBS_DIM) + 0.5
     skill = None
     if kind == "go-skill":
-        skill = es.SkillModel(OBS_DIM, ACT_DIM, horizon, 6, D, 1, 2, 16, 0.1, 16, False, False, False, multi_head)
+        skill = es.SkillModel(
+            tiny_skill_config(horizon=horizon, n_skills=6, skill_dim=D, dropout=0.1, multi_head=multi_head)
+        )
         with torch.no_grad():
             skill.vq.codebook.normal_()
         with torch.no_grad():
@@ -133,7 +137,8 @@ def tiny_agent_parts(kind: str = "go-skill", horizon: int = 4, seed: int = 0, mu
         token_dim, out_dim, output, max_t = D, 6, "skill_index", (gu.EPISODE_LEN - horizon) // horizon + 1
     else:
         token_dim, out_dim, output, max_t = ACT_DIM, ACT_DIM, "action", gu.EPISODE_LEN
-    policy = tp.SeqPolicy(OBS_DIM, token_dim, out_dim, max_t, 1, 2, 16, 0.1, K, K_star, kind != "mtdt", output).eval()
+    policy = tiny_policy(token_dim=token_dim, out_dim=out_dim, max_timestep=max_t, context_len=K, prompt_len=K_star,
+                         use_prompt=kind != "mtdt", output=output).eval()  # fmt: skip
     prompts = {
         "rtg": torch.rand(n_tasks, top, K_star) * 3,
         "states": torch.randn(n_tasks, top, K_star, OBS_DIM),
@@ -217,7 +222,7 @@ def test_returns_to_go_at_decision_points():
 @pytest.mark.parametrize("horizon", [10, 7])
 def test_build_sequences_go_skill(horizon):
     torch.manual_seed(0)
-    skill = es.SkillModel(OBS_DIM, ACT_DIM, horizon, 6, 8, 1, 2, 16, 0.0, 16, False, False, False, False)
+    skill = es.SkillModel(tiny_skill_config(horizon=horizon, n_skills=6, skill_dim=8, dropout=0.0))
     with torch.no_grad():
         skill.vq.codebook.normal_()
     mean, std = torch.randn(OBS_DIM), torch.rand(OBS_DIM) + 0.5
@@ -332,7 +337,7 @@ def test_mh_deployment_uses_each_envs_task_head():
     input through the other task's head gives another action)."""
     _, pck, _ = tiny_agent_parts("mtdt")
     torch.manual_seed(1)
-    policy = tp.SeqPolicy(OBS_DIM, ACT_DIM, ACT_DIM, gu.EPISODE_LEN, 1, 2, 16, 0.1, 3, 2, False, "action", 2).eval()
+    policy = tiny_policy(context_len=3, prompt_len=2, use_prompt=False, n_task_heads=2).eval()
     agent = ev.SeqAgent(policy, {**pck, "policy": "mh-mtdt"})
     env_tasks = ["push-v3", "reach-v3", "push-v3"]  # task indices 1, 0, 1
     agent.reset(env_tasks)

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-from helpers import ACT_DIM, OBS_DIM, random_episodes, tiny_skill_model
+from helpers import ACT_DIM, OBS_DIM, random_episodes, tiny_policy, tiny_skill_model
 
 import collect_sac as cs
 import extract_skills as es
@@ -102,7 +102,9 @@ def test_phase_augmented_sampler_produces_every_offset(augment):
 
 def test_mh_policy_has_one_head_per_task():
     torch.manual_seed(0)
-    pol = tp.SeqPolicy(OBS_DIM, ACT_DIM, ACT_DIM, 50, 1, 2, 16, 0.0, K, K_STAR, False, "action", n_task_heads=3).eval()
+    pol = tiny_policy(
+        max_timestep=50, dropout=0.0, context_len=K, prompt_len=K_STAR, use_prompt=False, n_task_heads=3
+    ).eval()
     assert pol.head.out_features == 3 * ACT_DIM
     hist = (torch.rand(2, K), torch.randn(2, K, OBS_DIM), torch.rand(2, K, ACT_DIM), torch.arange(K).repeat(2, 1))
     with torch.no_grad():
@@ -120,7 +122,7 @@ def test_mh_policy_has_one_head_per_task():
 
 def test_bc_policy_ignores_everything_but_the_state():
     torch.manual_seed(0)
-    bc = tp.BCPolicy(OBS_DIM, ACT_DIM, 32, 3).eval()
+    bc = tp.BCPolicy(tp.BCConfig(hidden=32, n_layers=3)).eval()
     assert sum(isinstance(m, torch.nn.Linear) for m in bc.net) == 4  # 3 hidden layers + output
     s = torch.randn(2, K, OBS_DIM)
     a = bc((torch.rand(2, K), s, torch.rand(2, K, ACT_DIM), torch.arange(K).repeat(2, 1)), None, None)

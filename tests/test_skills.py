@@ -12,6 +12,7 @@ built once per pytest session and shared with the other test files.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import math
 import os
@@ -304,7 +305,7 @@ ABLATIONS = {
 def test_ablation_model_trains_one_step(name):
     kw = ABLATIONS[name]
     model = tiny_model(**kw).train()
-    H, D = model.H, model.cfg["skill_dim"]
+    H, D = model.H, model.cfg.skill_dim
     obs, act = random_windows(model, B=12)
     assert model.tokens_per_step == (2 if kw.get("no_reached_goal") else 3)
     before = {k: v.detach().clone() for k, v in model.named_parameters()}
@@ -614,7 +615,7 @@ def test_label_skills_indices_and_embeddings(skills_a, dataset):
     act = torch.as_tensor(d["reach-v3"]["actions"])
     starts = torch.arange(0, gu.EPISODE_LEN - model.H + 1)
     idx, emb = es.label_skills(model, obs, act, starts, embeddings=True)
-    assert idx.shape == (EPISODES, len(starts)) and emb.shape == (EPISODES, len(starts), model.cfg["skill_dim"])
+    assert idx.shape == (EPISODES, len(starts)) and emb.shape == (EPISODES, len(starts), model.cfg.skill_dim)
     assert idx.dtype == torch.long and idx.min() >= 0 and idx.max() < model.M
     assert torch.allclose(emb, model.vq.codebook.detach()[idx], atol=1e-6)
     assert len(idx.unique()) > 1
@@ -786,3 +787,36 @@ def test_checkpoint_of_another_format_version(tmp_path, skills_a):
         with pytest.raises(gu.CheckpointError) as e:
             gu.load_checkpoint(str(tmp_path / p), "skill_model")
         assert p in str(e.value) and "\n" not in str(e.value)
+
+
+# ----------------------------------------------------------------------------------------------
+# model configs: a checkpoint written before a config field existed still loads
+# ----------------------------------------------------------------------------------------------
+PARITY_FIELDS = ("codebook", "ema_decay", "decoder_embedding", "decoder_input_ln", "decoder_positions", "init")
+
+
+def test_checkpoint_without_the_newer_config_fields_loads_with_their_defaults():
+    """`model_args` of a checkpoint from before the parity options lacks them: it rebuilds with the config's
+    defaults (the layout it was trained with), weights and all; a field the config does not know is one error
+    line naming the checkpoint. The same for the policy's config."""
+    from helpers import tiny_policy
+
+    import train_policy as tp
+
+    model = tiny_skill_model()
+    args = dataclasses.asdict(model.cfg)
+    old = {k: v for k, v in args.items() if k not in PARITY_FIELDS}
+    loaded = gu.build_from_checkpoint(es.SkillModel, {"model_args": old, "model": model.state_dict()}, "old.pt")
+    assert loaded.cfg == model.cfg
+    assert all(torch.equal(v, model.state_dict()[k]) for k, v in loaded.state_dict().items())
+    # a later layout (the official shared embedding) does not fit the old weights: the defaults matter
+    with pytest.raises(gu.CheckpointError, match=r"old\.pt: field 'model': weights do not match"):
+        later = {**old, "decoder_embedding": "shared"}
+        gu.build_from_checkpoint(es.SkillModel, {"model_args": later, "model": model.state_dict()}, "old.pt")
+    with pytest.raises(gu.CheckpointError, match=r"old\.pt: field 'model_args': n_codes not in SkillModelConfig"):
+        gu.build_from_checkpoint(es.SkillModel, {"model_args": {**args, "n_codes": 8}, "model": {}}, "old.pt")
+
+    policy = tiny_policy(context_len=3, prompt_len=2)
+    old_policy = {k: v for k, v in dataclasses.asdict(policy.cfg).items() if k not in ("prompt_layernorm", "init")}
+    ck = {"model_args": old_policy, "model": policy.state_dict()}
+    assert gu.build_from_checkpoint(tp.SeqPolicy, ck, "old_policy.pt").cfg == policy.cfg
