@@ -998,6 +998,7 @@ class SkillRun:
     skill_set_id: str  # names this goal encoder + codebook; kept across --resume, checked by train_policy.py
     gen: torch.Generator
     stats: dict
+    start: int = 0  # the iteration this invocation starts from (--resume); not in the checkpoints
 
     def checkpoint(self, model: SkillModel, step: int, stage: str, optimizer, scheduler=None) -> dict:
         return {
@@ -1033,14 +1034,17 @@ def extraction_stats(model: SkillModel, data: EpisodeData, index: tuple, eval_se
     }
 
 
-def main(args: Args) -> None:
-    check_args(args)
-    tasks = resolve_tasks(args.tasks)
+def output_paths(args: Args) -> dict:
+    """skills_extract.pt, skills.pt, skills_last.pt (keys "_extract", "", "_last"); --resume needs the last."""
     paths = {k: os.path.join(args.output_dir, f"skills{k}.pt") for k in ("_extract", "", "_last")}
     if args.resume and not os.path.exists(paths["_last"]):
         raise CheckpointError(f"{paths['_last']}: --resume: checkpoint not found (drop --resume to start afresh)")
-    ensure_writable(args.output_dir, "runs")
-    device, amp, gen = setup(args)
+    return paths
+
+
+def start_run(args: Args, tasks: list[str], paths: dict, device, gen) -> tuple:
+    """Data, model and optimiser of a run, and with --resume the state they continue from.
+    -> (SkillRun, model, EpisodeData, optimizer, scheduler, the resumed checkpoint or None)."""
     data_np = load_datasets(args.data_dir, tasks, args.data_quality)
     fingerprint = data_fingerprint(data_np, args.data_quality)
     mean, std, act_std = pooled_stats(data_np)
@@ -1052,82 +1056,80 @@ def main(args: Args) -> None:
     start, stats, ck = 0, {}, None
     if args.resume:
         start, stats, ck = resume(
-            path=paths["_last"],
-            model=model,
-            model_args=model_args,
-            tasks=tasks,
-            fingerprint=fingerprint,
-            opt=opt,
-            sched=sched,
-            gen=gen,
-            args=args,
-        )
-    benchmark_seed = data_np[tasks[0]]["metadata"]["benchmark_seed"]
-    skill_set_id = ck["skill_set_id"] if start else uuid.uuid4().hex
+            path=paths["_last"], model=model, model_args=model_args, tasks=tasks, fingerprint=fingerprint, opt=opt,
+            sched=sched, gen=gen, args=args,
+        )  # fmt: skip
     run = SkillRun(
-        args=args,
-        tasks=tasks,
-        model_args=model_args,
-        mean=mean,
-        std=std,
-        benchmark_seed=benchmark_seed,
-        fingerprint=fingerprint,
-        skill_set_id=skill_set_id,
-        gen=gen,
-        stats=stats,
-    )
-    writer = make_writer(args, f"{args.exp_name}__{args.seed}__{int(time.time())}")
+        args=args, tasks=tasks, model_args=model_args, mean=mean, std=std,
+        benchmark_seed=data_np[tasks[0]]["metadata"]["benchmark_seed"], fingerprint=fingerprint,
+        skill_set_id=ck["skill_set_id"] if start else uuid.uuid4().hex, gen=gen, stats=stats, start=start,
+    )  # fmt: skip
     n_params = sum(p.numel() for p in model.parameters())
     print(
         f"skill model: {n_params / 1e6:.2f}M parameters, {len(tasks)} tasks, {len(data.obs)} episodes, device {device}"
     )
+    return run, model, data, opt, sched, ck
+
+
+def finish(run: SkillRun, model: SkillModel, data: EpisodeData, eval_sets: dict, amp, paths: dict, opts: tuple) -> None:
+    """The per-skill error after enhancement, then the final checkpoint `skills.pt` (also `skills_last.pt`)
+    and `skill_stats.json`. opts: (enhancement optimiser, extraction optimiser, its scheduler)."""
+    mse = per_skill_mse(model, data, eval_sets, amp)
+    run.stats["mse_per_skill_after_enhancement"] = {str(k): v for k, v in mse.items()}
+    args, (opt_e, opt, sched) = run.args, opts
+    total = args.extract_iters + args.enhance_iters
+    if args.enhance_iters:
+        final = run.checkpoint(model, total, "enhance", opt_e)
+    else:
+        final = run.checkpoint(model, total, "extract", opt, sched)
+    save_atomic(final, paths[""])
+    save_atomic(final, paths["_last"])
+    write_json(run.stats, os.path.join(args.output_dir, "skill_stats.json"))
+    print_skill_table(run.stats)
+    print(f"wrote {paths['']}")
+
+
+def main(args: Args) -> None:
+    check_args(args)
+    tasks, paths = resolve_tasks(args.tasks), output_paths(args)
+    ensure_writable(args.output_dir, "runs")
+    device, amp, gen = setup(args)
+    run, model, data, opt, sched, ck = start_run(args, tasks, paths, device, gen)
+    writer = make_writer(args, f"{args.exp_name}__{args.seed}__{int(time.time())}")
 
     # skill extraction: G, codebook and decoder trained together (Algorithm 1, top)
     save = lambda step: save_atomic(run.checkpoint(model, step, "extract", opt, sched), paths["_last"])
     run_extraction(
-        model=model, data=data, args=args, opt=opt, sched=sched, gen=gen, amp=amp, writer=writer, start=start, save=save
+        model=model,
+        data=data,
+        args=args,
+        opt=opt,
+        sched=sched,
+        gen=gen,
+        amp=amp,
+        writer=writer,
+        start=run.start,
+        save=save,
     )
     # label every window (stride 1) with its skill: frozen G and codebook
     index, eval_sets = label_all_windows(model, data, args, writer)
-    if start <= args.extract_iters:
+    if run.start <= args.extract_iters:
         run.stats = extraction_stats(model, data, index, eval_sets, amp)
         save_atomic(run.checkpoint(model, args.extract_iters, "extract", opt, sched), paths["_extract"])
         print(f"wrote {paths['_extract']} (train_policy.py can start now)")
 
     # skill enhancement: decoder only, batches uniform over skill classes (Algorithm 1, bottom)
-    opt_state = ck["optimizer"] if start and ck["stage"] == "enhance" else None
     save = lambda step, opt_e: save_atomic(run.checkpoint(model, step, "enhance", opt_e), paths["_last"])
     snapshot = lambda step, opt_e: save_atomic(
         run.checkpoint(model, step, "enhance", opt_e),
         os.path.join(args.output_dir, f"skills_enhance_{step - args.extract_iters}.pt"),
     )
     opt_e = run_enhancement(
-        model=model,
-        data=data,
-        index=index,
-        eval_sets=eval_sets,
-        args=args,
-        gen=gen,
-        amp=amp,
-        writer=writer,
-        start=start,
-        opt_state=opt_state,
-        save=save,
+        model=model, data=data, index=index, eval_sets=eval_sets, args=args, gen=gen, amp=amp, writer=writer,
+        start=run.start, opt_state=ck["optimizer"] if run.start and ck["stage"] == "enhance" else None, save=save,
         snapshot=snapshot,
-    )
-
-    mse = per_skill_mse(model, data, eval_sets, amp)
-    run.stats["mse_per_skill_after_enhancement"] = {str(k): v for k, v in mse.items()}
-    total_iters = args.extract_iters + args.enhance_iters
-    if args.enhance_iters:
-        final = run.checkpoint(model, total_iters, "enhance", opt_e)
-    else:
-        final = run.checkpoint(model, total_iters, "extract", opt, sched)
-    save_atomic(final, paths[""])
-    save_atomic(final, paths["_last"])
-    write_json(run.stats, os.path.join(args.output_dir, "skill_stats.json"))
-    print_skill_table(run.stats)
-    print(f"wrote {paths['']}")
+    )  # fmt: skip
+    finish(run, model, data, eval_sets, amp, paths=paths, opts=(opt_e, opt, sched))
     report_peak_memory(device)
     writer.close()
 

@@ -434,8 +434,23 @@ def top_episodes(d: dict, fraction: float) -> dict:
     return {k: (v if k == "metadata" else v[keep]) for k, v in d.items()}
 
 
-def prepare(args, tasks: list[str], device, skill_ck_path: str | None):
-    """Data, frozen skill model and sequences for a policy run (shared with finetune_ml45.py)."""
+@dataclass
+class PolicyData:
+    """What a policy run trains on (`prepare`): the datasets, the frozen skill model (GO-Skill) and its
+    checkpoint, every episode's decision sequence, the state normalisation and the decision stride H."""
+
+    data: dict
+    skill_model: nn.Module | None
+    skill_ck: dict | None
+    seqs: dict
+    mean: torch.Tensor
+    std: torch.Tensor
+    horizon: int
+    benchmark_seed: int
+
+
+def prepare(args, tasks: list[str], device, skill_ck_path: str | None) -> PolicyData:
+    """Data, frozen skill model and sequences for a policy run; the skill model must be of this data."""
     data = load_datasets(args.data_dir, tasks, args.data_quality)
     if args.top_fraction < 1.0:
         data = {t: top_episodes(d, args.top_fraction) for t, d in data.items()}
@@ -464,7 +479,16 @@ def prepare(args, tasks: list[str], device, skill_ck_path: str | None):
         )
         for t in tasks
     }
-    return data, skill_model, skill_ck, seqs, mean, std, horizon
+    benchmark_seed = data[tasks[0]]["metadata"]["benchmark_seed"]
+    if skill_ck is not None and skill_ck["benchmark_seed"] != benchmark_seed:
+        raise CheckpointError(
+            f"{skill_ck_path}: field 'benchmark_seed': expected {benchmark_seed} "
+            f"(the data), found {skill_ck['benchmark_seed']}"
+        )
+    return PolicyData(
+        data=data, skill_model=skill_model, skill_ck=skill_ck, seqs=seqs, mean=mean, std=std, horizon=horizon,
+        benchmark_seed=benchmark_seed,
+    )  # fmt: skip
 
 
 def token_table_of(skill_model) -> torch.Tensor | None:
@@ -645,6 +669,44 @@ def resume(last: str, model, opt, sched, gen, args: Args, tasks: list[str], skil
     return int(ck["step"])
 
 
+def build_training(args: Args, run: PolicyData, tasks: list[str], device) -> tuple[dict, SequenceSampler, nn.Module]:
+    """The prompts, the batch sampler and the policy of a run (printed with their sizes)."""
+    first = run.seqs[tasks[0]]
+    token_table = token_table_of(run.skill_model)
+    prompts = make_prompts(run.seqs, args.prompt_len, args.prompt_top_episodes, token_table)
+    sampler = SequenceSampler(
+        seqs=run.seqs, prompts=prompts, K=args.context_len, augment=args.augment, device=device, token_table=token_table
+    )
+    max_timestep = (first["rtg"].shape[1] - 1) // first["stride"] + 1  # decisions per episode
+    model = build_policy(args, run.skill_model, first["states"].shape[-1], max_timestep, len(tasks)).to(device)
+    print(
+        f"policy {args.policy}: {sum(p.numel() for p in model.parameters()) / 1e6:.2f}M parameters, "
+        f"{len(tasks)} tasks, {max_timestep} decisions per episode, phase offsets {sampler.n_offsets}"
+    )
+    if model.output == "skill_index":
+        counts = torch.bincount(sampler.targets.flatten(), minlength=run.skill_model.M)
+        print(f"skill labels at decision points: {counts.tolist()}")
+    return prompts, sampler, model
+
+
+def train_loop(args: Args, model, opt, sched, sampler, gen, amp, start: int, writer, save) -> None:
+    """Algorithm 2 from iteration `start` to --iters, `save(step)` every --save-every and --snapshot-every."""
+    t0, step = time.time(), start
+    while step < args.iters:
+        n = min(args.save_every - step % args.save_every, args.iters - step)
+        if args.snapshot_every:
+            n = min(n, args.snapshot_every - step % args.snapshot_every)
+        losses = train_steps(
+            model=model, opt=opt, sched=sched, sampler=sampler, args=args, gen=gen, amp=amp, n_steps=n, start=step,
+            writer=writer,
+        )  # fmt: skip
+        step += n
+        save(step)
+        print(f"iteration {step}: loss {losses[-100:].mean().item():.4f}")
+    el = time.time() - t0
+    print(f"policy: {args.iters - start} iterations in {el:.0f}s ({el / max(1, args.iters - start):.3f} s/iteration)")
+
+
 def main(args: Args) -> None:
     check_args(args)
     tasks = resolve_tasks(args.tasks)
@@ -653,79 +715,30 @@ def main(args: Args) -> None:
         raise CheckpointError(f"{last}: --resume: checkpoint not found (drop --resume to start afresh)")
     ensure_writable(args.output_dir, "runs")
     device, amp, gen = setup(args)
-    data, skill_model, skill_ck, seqs, mean, std, horizon = prepare(args, tasks, device, args.skill_checkpoint)
-    benchmark_seed = data[tasks[0]]["metadata"]["benchmark_seed"]
-    if skill_ck is not None and skill_ck["benchmark_seed"] != benchmark_seed:
-        raise CheckpointError(
-            f"{args.skill_checkpoint}: field 'benchmark_seed': expected {benchmark_seed} "
-            f"(the data), found {skill_ck['benchmark_seed']}"
-        )
-    first = seqs[tasks[0]]
-    token_table = token_table_of(skill_model)
-    prompts = make_prompts(seqs, args.prompt_len, args.prompt_top_episodes, token_table)
-    sampler = SequenceSampler(
-        seqs=seqs, prompts=prompts, K=args.context_len, augment=args.augment, device=device, token_table=token_table
-    )
-    max_timestep = (first["rtg"].shape[1] - 1) // first["stride"] + 1  # decisions per episode
-    model = build_policy(args, skill_model, first["states"].shape[-1], max_timestep, len(tasks)).to(device)
+    run = prepare(args, tasks, device, args.skill_checkpoint)
+    prompts, sampler, model = build_training(args, run, tasks, device)
     opt, sched = make_optimizer(model, args)
-    print(
-        f"policy {args.policy}: {sum(p.numel() for p in model.parameters()) / 1e6:.2f}M parameters, "
-        f"{len(tasks)} tasks, {max_timestep} decisions per episode, phase offsets {sampler.n_offsets}"
-    )
-    if model.output == "skill_index":
-        counts = torch.bincount(sampler.targets.flatten(), minlength=skill_model.M)
-        print(f"skill labels at decision points: {counts.tolist()}")
-
-    start = (
-        resume(last=last, model=model, opt=opt, sched=sched, gen=gen, args=args, tasks=tasks, skill_ck=skill_ck)
-        if args.resume
-        else 0
-    )
-
+    start = 0
+    if args.resume:
+        start = resume(
+            last=last, model=model, opt=opt, sched=sched, gen=gen, args=args, tasks=tasks, skill_ck=run.skill_ck
+        )
     writer = make_writer(args, f"{args.exp_name}__{args.seed}__{int(time.time())}")
     ckpt = lambda step: policy_checkpoint(
-        model=model,
-        opt=opt,
-        sched=sched,
-        args=args,
-        tasks=tasks,
-        prompts=prompts,
-        target_returns=prompts["target_return"],
-        mean=mean,
-        std=std,
-        horizon=horizon,
-        skill_ck=skill_ck,
-        benchmark_seed=benchmark_seed,
-        step=step,
+        model=model, opt=opt, sched=sched, args=args, tasks=tasks, prompts=prompts,
+        target_returns=prompts["target_return"], mean=run.mean, std=run.std, horizon=run.horizon,
+        skill_ck=run.skill_ck, benchmark_seed=run.benchmark_seed, step=step,
         extra={"generator": gen.get_state(), "torch_rng": torch.get_rng_state()},
-    )
-    t0, step = time.time(), start
-    while step < args.iters:
-        n = min(args.save_every - step % args.save_every, args.iters - step)
-        if args.snapshot_every:
-            n = min(n, args.snapshot_every - step % args.snapshot_every)
-        losses = train_steps(
-            model=model,
-            opt=opt,
-            sched=sched,
-            sampler=sampler,
-            args=args,
-            gen=gen,
-            amp=amp,
-            n_steps=n,
-            start=step,
-            writer=writer,
-        )
-        step += n
+    )  # fmt: skip
+
+    def save(step: int) -> None:
         ck = ckpt(step)
         save_atomic(ck, last)
         if args.snapshot_every and step % args.snapshot_every == 0:
             save_atomic(ck, os.path.join(args.output_dir, f"policy_{step}.pt"))
-        print(f"iteration {step}: loss {losses[-100:].mean().item():.4f}")
-    el = time.time() - t0
-    print(f"policy: {args.iters - start} iterations in {el:.0f}s ({el / max(1, args.iters - start):.3f} s/iteration)")
-    save_atomic(ckpt(step), os.path.join(args.output_dir, "policy.pt"))
+
+    train_loop(args, model, opt, sched, sampler, gen=gen, amp=amp, start=start, writer=writer, save=save)
+    save_atomic(ckpt(max(start, args.iters)), os.path.join(args.output_dir, "policy.pt"))
     print(f"wrote {os.path.join(args.output_dir, 'policy.pt')}")
     report_peak_memory(device)
     writer.close()
