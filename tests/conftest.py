@@ -74,3 +74,22 @@ def policies(tmp_path_factory, dataset, skills_a):
         )
 
     return get
+
+
+HEAVY = {"dataset", "skills_a", "skills_short", "policies", "pretrained", "heldout", "finetuned", "scratch", "scripted"}
+
+
+def pytest_collection_modifyitems(items):
+    """Order for `-n 2`: one test that needs the longest chain of shared builds (data -> skills -> policy) first,
+    then the tests that need no shared build, then the rest (in file order). Each worker takes the next tests
+    in turn, so one worker starts the builds while the other runs the unit tests instead of waiting for them.
+    Every test runs either way; the order changes no result (the tests share nothing else)."""
+
+    def rank(item) -> int:
+        needs = set(getattr(item, "fixturenames", ()))
+        return 1 if not needs & HEAVY else 2
+
+    items.sort(key=rank)
+    first = next((i for i, it in enumerate(items) if "policies" in getattr(it, "fixturenames", ())), None)
+    if first is not None:
+        items.insert(0, items.pop(first))

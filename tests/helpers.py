@@ -164,12 +164,15 @@ def no_tmp_files(folder: Path) -> None:
 
 
 def shared(tmp_path_factory, name: str, cmd: list, build) -> Path:
-    """`build(folder)` once per pytest session, whichever test asks first; later ones reuse it.
+    """`build(folder)` once per pytest session, whichever test asks first; later ones reuse it. Under
+    pytest-xdist (`-n 2`) the workers share one folder above their own temporary folders, so a build is made
+    once, by the first worker that needs it, and the other waits for it (the lock).
 
     The folder records the command it was built with; a request with another command fails
     instead of silently testing something else.
     """
-    root = tmp_path_factory.getbasetemp() / "goskill_shared"
+    base = tmp_path_factory.getbasetemp()
+    root = (base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "goskill_shared"
     root.mkdir(exist_ok=True)
     folder = root / name
     with open(root / f"{name}.lock", "w") as lock:
@@ -194,6 +197,15 @@ def shared(tmp_path_factory, name: str, cmd: list, build) -> Path:
 def save_proc(folder: Path, proc) -> None:
     (folder / "stdout.txt").write_text(proc.stdout)
     (folder / "stderr.txt").write_text(proc.stderr)
+    (folder / "args.json").write_text(json.dumps([str(a) for a in proc.args]))
+
+
+def saved_proc(folder: Path) -> subprocess.CompletedProcess:
+    """The (successful) run that `save_proc` saved in `folder`, as `run_stage` returned it."""
+    args = json.loads((folder / "args.json").read_text())
+    return subprocess.CompletedProcess(
+        args, 0, (folder / "stdout.txt").read_text(), (folder / "stderr.txt").read_text()
+    )
 
 
 def tb_events(run_dir: Path, tag: str, required: bool = True) -> list:

@@ -26,6 +26,9 @@ from helpers import (
     describe,
     run_cli,
     run_stage,
+    save_proc,
+    saved_proc,
+    shared,
     stage_cmd,
     tb_events,
 )  # TIMEOUT: seconds per subprocess
@@ -150,10 +153,11 @@ def assert_episode_structure(d: dict, n: int) -> None:
 @pytest.fixture(scope="session")
 def scripted(tmp_path_factory) -> SimpleNamespace:
     """Scripted collection of two tasks, 3 episodes each, over two worker processes."""
-    root = tmp_path_factory.mktemp("scripted")
+    args = [*SCRIPTED_ARGS, "--num-workers", "2"]
+    build = lambda root: save_proc(root, run_collect([*args, "--data-dir", root / "data"], cwd=root / "cwd"))
+    root = shared(tmp_path_factory, "scripted", args, build)
     data = root / "data"
-    proc = run_collect([*SCRIPTED_ARGS, "--num-workers", "2", "--data-dir", data], cwd=root / "cwd")
-    return SimpleNamespace(data=data, proc=proc, paths={t: data / f"{t}.npz" for t in SCRIPTED_TASKS})
+    return SimpleNamespace(data=data, proc=saved_proc(root), paths={t: data / f"{t}.npz" for t in SCRIPTED_TASKS})
 
 
 @pytest.fixture(scope="module")

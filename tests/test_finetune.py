@@ -25,7 +25,19 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import numpy as np
 import pytest
 import torch
-from helpers import H_DEFAULT, OBS_DIM, assert_one_error_line, describe, no_tmp_files, run_cli, run_stage, with_flag
+from helpers import (
+    H_DEFAULT,
+    OBS_DIM,
+    assert_one_error_line,
+    describe,
+    no_tmp_files,
+    run_cli,
+    run_stage,
+    save_proc,
+    saved_proc,
+    shared,
+    with_flag,
+)
 
 import evaluate as ev
 import extract_skills as es
@@ -60,15 +72,14 @@ BUFFERS = ("obs_mean", "obs_std", "act_std")  # normalisation, not trained
 # ----------------------------------------------------------------------------------------------
 # fixtures: the held-out data, the pre-trained pair and the fine-tuning runs
 # ----------------------------------------------------------------------------------------------
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def heldout(tmp_path_factory) -> Path:
     """Scripted drawer-close, 5 episodes (noise std 1, 0.75, 0.5, 0.25, 0): `<folder>/data/<task>.npz`."""
-    folder = tmp_path_factory.mktemp("heldout")
-    run_stage("collect_sac", [*HELDOUT_ARGS, "--data-dir", folder / "data"], folder)
-    return folder / "data"
+    build = lambda folder: run_stage("collect_sac", [*HELDOUT_ARGS, "--data-dir", folder / "data"], folder)
+    return shared(tmp_path_factory, "heldout", HELDOUT_ARGS, build) / "data"
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def pretrained(skills_a, policies) -> SimpleNamespace:
     """The pre-trained pair: skills_a's final `skills.pt` and the GO-Skill policy trained on its skills."""
     return SimpleNamespace(skill=skills_a.out / "skills.pt", policy=policies("go-skill").path)
@@ -87,6 +98,15 @@ def finetune(cwd: Path, skill, policy, data, args=FT_TINY, *extra) -> SimpleName
     return SimpleNamespace(cwd=cwd, out=cwd / "out", proc=proc)
 
 
+def shared_finetune(tmp_path_factory, name: str, pretrained, heldout, *extra) -> SimpleNamespace:
+    """`finetune` once per session (helpers.shared: one build for all xdist workers)."""
+    build = lambda folder: save_proc(
+        folder, finetune(folder, pretrained.skill, pretrained.policy, heldout, FT_TINY, *extra).proc
+    )
+    folder = shared(tmp_path_factory, name, [pretrained.skill, pretrained.policy, heldout, *FT_TINY, *extra], build)
+    return SimpleNamespace(cwd=folder, out=folder / "out", proc=saved_proc(folder))
+
+
 def finetune_fails(cwd: Path, skill, policy, data, *words, args=FT_TINY) -> str:
     """The run stops with one `error:` line naming `words`, and writes nothing (run in this process:
     `helpers.run_cli`)."""
@@ -98,21 +118,20 @@ def finetune_fails(cwd: Path, skill, policy, data, *words, args=FT_TINY) -> str:
     return line
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def finetuned(tmp_path_factory, pretrained, heldout) -> SimpleNamespace:
     """The pre-trained pair fine-tuned on drawer-close for 20 iterations, evaluated at 0, 10 and 20."""
-    return finetune(tmp_path_factory.mktemp("finetune"), pretrained.skill, pretrained.policy, heldout)
+    return shared_finetune(tmp_path_factory, "finetuned", pretrained, heldout)
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def scratch(tmp_path_factory, pretrained, heldout) -> SimpleNamespace:
     """--from-scratch: 12 extraction iterations on drawer-close, then the same 20 side by side."""
-    return finetune(
-        tmp_path_factory.mktemp("scratch"),
-        pretrained.skill,
-        pretrained.policy,
+    return shared_finetune(
+        tmp_path_factory,
+        "scratch",
+        pretrained,
         heldout,
-        FT_TINY,
         "--from-scratch",
         "--scratch-extract-iters",
         str(SCRATCH_EXTRACT),
