@@ -185,6 +185,7 @@ def test_bad_input_is_one_line_and_writes_nothing(case, tmp_path):
     assert not out.exists() or not any(out.iterdir()), sorted(p.name for p in out.rglob("*"))
 
 
+@pytest.mark.slow
 def test_missing_task_folder_and_existing_output(tmp_path):
     write_official(tmp_path, n=EPISODES)
     out = tmp_path / "imported"

@@ -149,6 +149,7 @@ def test_from_official_refuses_broken_episodes(synthetic):
         op.from_official_trajectories(trajs)
 
 
+@pytest.mark.slow
 def test_script_imports_without_official_code(tmp_path):
     """With transformers, einops, einx, json5 and MTDT unimportable, the script loads, converts and shows
     --help; pointed at a folder that is not a checkout, it stops with one error line naming it."""
