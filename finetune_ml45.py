@@ -411,34 +411,15 @@ def main(args: Args) -> None:
     skill_set_id = skill_ck["skill_set_id"]
     if args.from_scratch:  # the control: the same sizes, fresh weights, skills extracted on the held-out data
         skill_model, policy, mean, std = from_scratch(
-            args=args,
-            skill_ck=skill_ck,
-            policy_ck=policy_ck,
-            skill_args=skill_args,
-            data=data,
-            tasks=tasks,
-            device=device,
-            gen=gen,
-            amp=amp,
-            writer=writer,
-        )
+            args=args, skill_ck=skill_ck, policy_ck=policy_ck, skill_args=skill_args, data=data, tasks=tasks,
+            device=device, gen=gen, amp=amp, writer=writer,
+        )  # fmt: skip
         skill_set_id = uuid.uuid4().hex  # a new skill set
-    benchmark_seed = data[tasks[0]]["metadata"]["benchmark_seed"]
     run = FineTuneRun(
-        args=args,
-        tasks=tasks,
-        skill_model=skill_model,
-        policy=policy,
-        skill_ck=skill_ck,
-        skill_args=skill_args,
-        policy_args=policy_args,
-        mean=mean,
-        std=std,
-        skill_set_id=skill_set_id,
-        benchmark_seed=benchmark_seed,
-        device=device,
-        writer=writer,
-    )
+        args=args, tasks=tasks, skill_model=skill_model, policy=policy, skill_ck=skill_ck, skill_args=skill_args,
+        policy_args=policy_args, mean=mean, std=std, skill_set_id=skill_set_id,
+        benchmark_seed=data[tasks[0]]["metadata"]["benchmark_seed"], device=device, writer=writer,
+    )  # fmt: skip
     ep_data, index, dec_params, sampler = prepare_training(run, data, policy_ck)
     curve = finetune_side_by_side(
         run=run, ep_data=ep_data, index=index, dec_params=dec_params, sampler=sampler, gen=gen, amp=amp
