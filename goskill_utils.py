@@ -388,7 +388,8 @@ def load_checkpoint(path: str, kind: str) -> dict:
 def config_from_dict(config_cls, model_args, path: str):
     """A model config (a dataclass) from a checkpoint's `model_args`. A field the checkpoint lacks takes its
     default (the checkpoint predates the field; the default is the behaviour it was trained with); a field the
-    config does not know, or a value of the wrong kind, is one error line."""
+    config does not know is one error line. Values are not type-checked: one of the wrong kind fails when the
+    model is built (`build_from_checkpoint` turns that into one line too)."""
     if not isinstance(model_args, dict):
         raise CheckpointError(f"{path}: field 'model_args': missing or not a dict (not a checkpoint of this code?)")
     unknown = sorted(set(model_args) - {f.name for f in dataclasses.fields(config_cls)})
