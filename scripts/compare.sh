@@ -37,7 +37,13 @@
 #              policy (and enhancement) iterations and evaluate each on CURVE_EPISODES (default 10) fresh
 #              positions per task with scripts/learning_curve.py -> OUT/results/<q>/<m>/s<seed>/curve.json,
 #              before the run's final 50-episode evaluation
-# A re-run skips finished runs, and the training of a run whose final checkpoints exist.
+#   OVERLAP    1: GO-Skill's policy starts beside its decoder's enhancement as soon as skills_extract.pt is written
+#              (they are independent from then on, as in the official code's interleaved loop): two one-thread
+#              processes, the same checkpoints bit for bit, the policy phase in about half the wall time; use with
+#              JOBS=1 on two cores (default 0: one after the other)
+# A re-run skips finished runs and the training of a run whose final checkpoints exist, and continues (--resume)
+# a training an earlier invocation left unfinished (its skills_last.pt / policy_last.pt): a long curve can be cut
+# into jobs, stopped anywhere and started again with the same command.
 set -euo pipefail
 export OMP_NUM_THREADS=1 PY=${PY:-python} DATA=${DATA:-data/mixed} OUT=${OUT:-bench} ITERS=${ITERS:-2000}
 seeds=("${@:-1 2 3}")
@@ -55,6 +61,8 @@ export OFFICIAL_SKILL="--codebook ema --reseed-every 0 --decoder-embedding share
 export OFFICIAL_POLICY="--policy-loss ce --no-prompt-layernorm --init gpt2"  # the policy's defaults since 2026-12-17
 SNAP=""; [ -n "${SNAPSHOT_EVERY:-}" ] && SNAP="--snapshot-every $SNAPSHOT_EVERY"
 export SNAP CURVE_EPISODES=${CURVE_EPISODES:-10}
+resume_flag() { [ -f "$1" ] && echo --resume || true; }  # an unfinished training of an earlier invocation
+export -f resume_flag
 export FIRST_POLICY="--policy-loss focal --prompt-layernorm --init torch"  # the policy's defaults before
 job() {  # job <quality> <method> <seed>: train and evaluate one run
   local q=$1 m=$2 s=$3 ck=$OUT/ck/$1/$2/s$3 out=$OUT/results/$1/$2/s$3 xs="" xp=""
@@ -98,23 +106,40 @@ job() {  # job <quality> <method> <seed>: train and evaluate one run
     bc-floor|filtered-bc)  # converged, whatever ITERS: 10000 steps of 16 x 10 states per task; filtered BC on
       # each task's top 10 % episodes by return (the standard floor on mixed-quality data)
       { [ -f "$ck/policy.pt" ] || $PY train_policy.py --policy bc $common --context-len 10 --batch-per-task 16 \
-        --iters 10000 --warmup-steps 200 $([ "$m" = filtered-bc ] && echo --top-fraction 0.1) $SNAP --output-dir "$ck"; } &&
+        --iters 10000 --warmup-steps 200 $([ "$m" = filtered-bc ] && echo --top-fraction 0.1) $SNAP \
+        $(resume_flag "$ck/policy_last.pt") --output-dir "$ck"; } &&
       curve && $PY evaluate.py --seed "$s" --policy-checkpoint "$ck/policy.pt" --output-dir "$out" ;;
     harmodt)  # ITERS policy steps: Prompt-DT's network, one mask per task (the official HarmoDT values)
-      { [ -f "$ck/policy.pt" ] || $PY baselines/harmodt.py $common $POLICY --iters "$ITERS" $SNAP --output-dir "$ck"; } &&
+      { [ -f "$ck/policy.pt" ] || $PY baselines/harmodt.py $common $POLICY --iters "$ITERS" $SNAP \
+        $(resume_flag "$ck/policy_last.pt") --output-dir "$ck"; } &&
       curve && $PY evaluate.py --seed "$s" --policy-checkpoint "$ck/policy.pt" --output-dir "$out" ;;
     mtdiff-p)  # ITERS denoiser steps; the official context (C = 2 states) and prompt (K* = 20 steps)
       { [ -f "$ck/policy.pt" ] || $PY baselines/mtdiff_p.py $common $POLICY --context-len 2 --prompt-len 20 \
-        --eval-denoise-steps 10 --batch-per-task 8 --iters "$ITERS" $SNAP --output-dir "$ck"; } &&
+        --eval-denoise-steps 10 --batch-per-task 8 --iters "$ITERS" $SNAP $(resume_flag "$ck/policy_last.pt") \
+        --output-dir "$ck"; } &&
       curve && $PY evaluate.py --seed "$s" --policy-checkpoint "$ck/policy.pt" --output-dir "$out" ;;
     prompt-dt|mtdt|mh-prompt-dt|mh-mtdt|bc)  # ITERS policy steps
-      { [ -f "$ck/policy.pt" ] || $PY train_policy.py --policy "$m" $common $POLICY --iters "$ITERS" $SNAP --output-dir "$ck"; } &&
+      { [ -f "$ck/policy.pt" ] || $PY train_policy.py --policy "$m" $common $POLICY --iters "$ITERS" $SNAP \
+        $(resume_flag "$ck/policy_last.pt") --output-dir "$ck"; } &&
       curve && $PY evaluate.py --seed "$s" --policy-checkpoint "$ck/policy.pt" --output-dir "$out" ;;
     *)  # k-means after 1/6 of extraction (100 of 600 at 2000 iterations)
-      { [ -f "$ck/skills.pt" ] || $PY extract_skills.py $common $SKILL $xs --extract-iters "$ex" --enhance-iters "$both" \
-        --kmeans-init-step $((ex / 6)) $SNAP --output-dir "$ck"; } &&
+      local xpid=""
+      if [ ! -f "$ck/skills.pt" ]; then
+        $PY extract_skills.py $common $SKILL $xs --extract-iters "$ex" --enhance-iters "$both" \
+          --kmeans-init-step $((ex / 6)) $SNAP $(resume_flag "$ck/skills_last.pt") --output-dir "$ck" &
+        xpid=$!
+        if [ "${OVERLAP:-0}" = 1 ]; then  # the policy needs only the frozen encoder + codebook: start it now
+          while [ ! -f "$ck/skills_extract.pt" ] && kill -0 $xpid 2> /dev/null; do sleep 5; done
+          [ -f "$ck/skills_extract.pt" ] || { wait $xpid; return 1; }
+        else
+          wait $xpid || return 1
+          xpid=""
+        fi
+      fi
       { [ -f "$ck/policy.pt" ] || $PY train_policy.py $common $POLICY $xp --iters "$policy_iters" $SNAP \
-        --skill-checkpoint "$ck/skills_extract.pt" --output-dir "$ck"; } &&
+        $(resume_flag "$ck/policy_last.pt") --skill-checkpoint "$ck/skills_extract.pt" --output-dir "$ck"; } ||
+        { [ -z "$xpid" ] || kill $xpid; return 1; }
+      { [ -z "$xpid" ] || wait $xpid; } &&
       curve && $PY evaluate.py --seed "$s" --skill-checkpoint "$ck/skills.pt" --policy-checkpoint "$ck/policy.pt" --output-dir "$out" ;;
   esac
 }
