@@ -48,6 +48,7 @@ from goskill_utils import (
     pick_device,
     require,
     require_counts,
+    require_same_skill_set,
     write_json,
     write_text,
 )
@@ -331,11 +332,7 @@ def load_agent(skill_path: str, policy_path: str, device, target_return=None, se
     skill_model = None
     if policy_ck["policy"] == "go-skill":
         skill_model, skill_ck = load_skill_model(skill_path, device)
-        if skill_ck["skill_set_id"] != policy_ck["skill_set_id"]:
-            raise CheckpointError(
-                f"{policy_path}: field 'skill_set_id': expected {skill_ck['skill_set_id']} (the skill set "
-                f"of {skill_path}), found {policy_ck['skill_set_id']}: trained on another skill checkpoint"
-            )
+        require_same_skill_set(policy_ck, policy_path, skill_ck["skill_set_id"], skill_path)
         if skill_ck.get("stage") != "enhance":
             print(f"warning: {skill_path} is the skill model before enhancement (stage {skill_ck.get('stage')!r})")
     return SeqAgent(

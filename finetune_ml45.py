@@ -52,11 +52,13 @@ from goskill_utils import (
     GoSkillError,
     cli,
     config_from_dict,
+    data_fingerprint,
     ensure_writable,
     load_datasets,
     make_writer,
     require,
     require_counts,
+    require_same_skill_set,
     save_atomic,
     setup,
     write_json,
@@ -141,11 +143,7 @@ def check_inputs(args: Args, tasks: list[str], skill_ck: dict, policy_ck: dict, 
             f"{args.policy_checkpoint}: field 'policy': expected 'go-skill', found "
             f"{policy_ck['policy']!r} (this stage fine-tunes the skill decoder and the skill policy)"
         )
-    if policy_ck["skill_set_id"] != skill_ck["skill_set_id"]:
-        raise CheckpointError(
-            f"{args.policy_checkpoint}: field 'skill_set_id': expected {skill_ck['skill_set_id']} "
-            f"(the skills of {args.skill_checkpoint}), found {policy_ck['skill_set_id']}"
-        )
+    require_same_skill_set(policy_ck, args.policy_checkpoint, skill_ck["skill_set_id"], args.skill_checkpoint)
     overlap = sorted(set(tasks) & (set(skill_ck["tasks"]) | set(policy_ck["tasks"])))
     if overlap:
         msg = f"{args.policy_checkpoint}: field 'tasks': held-out task(s) {', '.join(overlap)} were in pre-training"
@@ -217,13 +215,14 @@ class FineTuneRun:
     tasks: list
     skill_model: es.SkillModel
     policy: tp.SeqPolicy
-    skill_ck: dict  # the pre-trained skill checkpoint: its fields are kept in the fine-tuned one
     skill_args: es.Args
     policy_args: tp.Args
     mean: torch.Tensor
     std: torch.Tensor
     skill_set_id: str
     benchmark_seed: int
+    fingerprint: dict  # the held-out data (goskill_utils.data_fingerprint)
+    gen: torch.Generator
     device: torch.device
     writer: object
     prompts: dict = None
@@ -250,23 +249,15 @@ class FineTuneRun:
         )
 
     def skill_checkpoint(self, step: int) -> dict:
-        return {
-            **self.skill_ck,
-            "model_args": asdict(self.skill_model.cfg),
-            "model": self.skill_model.state_dict(),
-            "obs_mean": self.mean,
-            "obs_std": self.std,
-            "tasks": self.tasks,
-            "benchmark_seed": self.benchmark_seed,
-            "stage": "enhance",
-            "skill_set_id": self.skill_set_id,
-            "args": asdict(self.skill_args),
-            "data_quality": "near-optimal",
-            "step": step,
-            "optimizer": self.opt_d.state_dict(),
-            "finetune_args": asdict(self.args),
-            "pretrained_skills": self.args.skill_checkpoint,
-        }
+        """Stage 2's checkpoint (extract_skills.SkillRun) of the fine-tuned decoder on the held-out data, plus
+        where it was fine-tuned from."""
+        run = es.SkillRun(
+            args=self.skill_args, tasks=self.tasks, model_args=asdict(self.skill_model.cfg), mean=self.mean,
+            std=self.std, benchmark_seed=self.benchmark_seed, fingerprint=self.fingerprint,
+            skill_set_id=self.skill_set_id, gen=self.gen, stats={},
+        )  # fmt: skip
+        origin = {"finetune_args": asdict(self.args), "pretrained_skills": self.args.skill_checkpoint}
+        return {**run.checkpoint(self.skill_model, step, "enhance", self.opt_d), **origin}
 
     def agent(self, policy_ck: dict) -> SeqAgent:
         """The deployed pair (evaluation mode; the caller switches back to training); policy_ck: policy_checkpoint."""
@@ -416,9 +407,10 @@ def main(args: Args) -> None:
         )  # fmt: skip
         skill_set_id = uuid.uuid4().hex  # a new skill set
     run = FineTuneRun(
-        args=args, tasks=tasks, skill_model=skill_model, policy=policy, skill_ck=skill_ck, skill_args=skill_args,
+        args=args, tasks=tasks, skill_model=skill_model, policy=policy, skill_args=skill_args,
         policy_args=policy_args, mean=mean, std=std, skill_set_id=skill_set_id,
-        benchmark_seed=data[tasks[0]]["metadata"]["benchmark_seed"], device=device, writer=writer,
+        benchmark_seed=data[tasks[0]]["metadata"]["benchmark_seed"], fingerprint=data_fingerprint(data, "near-optimal"),
+        gen=gen, device=device, writer=writer,
     )  # fmt: skip
     ep_data, index, dec_params, sampler = prepare_training(run, data, policy_ck)
     curve = finetune_side_by_side(

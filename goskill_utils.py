@@ -470,6 +470,16 @@ def load_checkpoint(path: str, kind: str) -> dict:
     return ck
 
 
+def require_same_skill_set(policy_ck: dict, policy_path: str, skill_set_id: str | None, skill_path: str) -> None:
+    """A GO-Skill policy acts only through the skills it was trained on: its `skill_set_id` must name the skill
+    checkpoint's goal encoder + codebook (`skill_set_id`; None for a flat policy)."""
+    if policy_ck["skill_set_id"] != skill_set_id:
+        raise CheckpointError(
+            f"{policy_path}: field 'skill_set_id': expected {skill_set_id} (the skills of {skill_path}), "
+            f"found {policy_ck['skill_set_id']}: trained on another skill checkpoint"
+        )
+
+
 def config_from_dict(config_cls, model_args, path: str):
     """A model config (a dataclass) from a checkpoint's `model_args`. A field the checkpoint lacks takes its
     default (the checkpoint predates the field; the default is the behaviour it was trained with); a field the

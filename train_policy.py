@@ -62,6 +62,7 @@ from goskill_utils import (
     report_peak_memory,
     require,
     require_counts,
+    require_same_skill_set,
     restore_generator,
     save_atomic,
     setup,
@@ -664,11 +665,7 @@ def resume(last: str, model, opt, sched, gen, args: Args, tasks: list[str], skil
     saved = asdict(config_from_dict(type(model.cfg), ck["model_args"], last))  # an older one: fields filled in
     if saved != asdict(model.cfg) or ck["tasks"] != tasks or ck["policy"] != args.policy:
         raise CheckpointError(f"{last}: field 'model_args': differs from this run's args (policy, sizes or tasks)")
-    if ck["skill_set_id"] != (skill_ck["skill_set_id"] if skill_ck else None):
-        raise CheckpointError(
-            f"{last}: field 'skill_set_id': expected {skill_ck['skill_set_id'] if skill_ck else None} "
-            f"(the skills of {args.skill_checkpoint}), found {ck['skill_set_id']}"
-        )
+    require_same_skill_set(ck, last, skill_ck["skill_set_id"] if skill_ck else None, args.skill_checkpoint)
     if int(ck["step"]) > args.iters:
         raise CheckpointError(
             f"{last}: field 'step': {ck['step']} is past --iters {args.iters}; resume with --iters >= {ck['step']}"

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Is a change behaviour-neutral? Runs the same tiny pipeline (scripted data; a SAC run stopped and resumed; skill
-# extraction and enhancement; the GO-Skill policy; an evaluation) in a checkout of REV and in this tree, one
+# extraction and enhancement; the GO-Skill policy; an evaluation; fine-tuning on a held-out task) in a checkout of REV and in this tree, one
 # thread each, and compares what they wrote: every dataset array and metadata field (except run times and the
 # output folder), every checkpoint's weights, every JSON file (except times, paths and the random skill-set id)
 # and every printed table. Exits 1 on any difference. About 2-3 min on this project's 2-core CPU.
@@ -28,6 +28,11 @@ pipeline() {  # pipeline <tree> <out>
     --warmup-steps 5 --skill-checkpoint "$O/ck/skills_extract.pt" --output-dir "$O/ck" > "$O/policy.out" 2>&1
   "$PY" evaluate.py --skill-checkpoint "$O/ck/skills.pt" --policy-checkpoint "$O/ck/policy.pt" --tasks reach-v3 \
     --episodes-per-task 2 --envs-per-task 2 --output-dir "$O/ev" > "$O/eval.out" 2>&1
+  "$PY" collect_sac.py --behavior scripted --tasks pick-place --episodes-per-task 4 --random-episodes 1 \
+    --data-dir "$O/held" > "$O/collect_held.out" 2>&1
+  "$PY" finetune_ml45.py --skill-checkpoint "$O/ck/skills.pt" --policy-checkpoint "$O/ck/policy.pt" --tasks pick-place \
+    --data-dir "$O/held" --expert-fraction 0.5 --iters 10 --warmup-steps 2 --eval-every 5 --episodes-per-task 1 \
+    --envs-per-task 1 --output-dir "$O/ft" > "$O/finetune.out" 2>&1
   cd - > /dev/null
 }
 pipeline "$TMP/old-tree" "$TMP/old"
