@@ -699,32 +699,60 @@ def build_training(args: Args, run: PolicyData, tasks: list[str], device) -> tup
     return prompts, sampler, model
 
 
-def train_loop(args: Args, model, opt, sched, sampler, gen, amp, start: int, writer, save) -> None:
-    """Algorithm 2 from iteration `start` to --iters, `save(step)` every --save-every and --snapshot-every."""
+def train_loop(
+    args, model, opt, sched, sampler, gen, amp, start: int, writer, save, name="policy", hook=None, hook_every=0
+) -> None:
+    """Algorithm 2 from iteration `start` to --iters; `save(step)` every --save-every and --snapshot-every and at
+    the end; `hook(step)` every `hook_every` iterations, before that step's save (HarmoDT's mask update)."""
     t0, step = time.time(), start
     while step < args.iters:
-        n = min(args.save_every - step % args.save_every, args.iters - step)
-        if args.snapshot_every:
-            n = min(n, args.snapshot_every - step % args.snapshot_every)
+        every = [e for e in (args.save_every, args.snapshot_every, hook_every) if e]
+        n = min(args.iters, *(step + e - step % e for e in every)) - step
         losses = train_steps(
             model=model, opt=opt, sched=sched, sampler=sampler, args=args, gen=gen, amp=amp, n_steps=n, start=step,
             writer=writer,
         )  # fmt: skip
         step += n
-        save(step)
-        print(f"iteration {step}: loss {losses[-100:].mean().item():.4f}")
+        if hook_every and step % hook_every == 0:
+            hook(step)
+        if (
+            step % args.save_every == 0
+            or (args.snapshot_every and step % args.snapshot_every == 0)
+            or step == args.iters
+        ):
+            save(step)
+            print(f"iteration {step}: loss {losses[-100:].mean().item():.4f}")
     el = time.time() - t0
-    print(f"policy: {args.iters - start} iterations in {el:.0f}s ({el / max(1, args.iters - start):.3f} s/iteration)")
+    print(f"{name}: {args.iters - start} iterations in {el:.0f}s ({el / max(1, args.iters - start):.3f} s/iteration)")
+
+
+def start_run(args) -> tuple[str, torch.device, object, torch.Generator]:
+    """The opening of a policy run (this file's and the baselines'): `policy_last.pt` present if --resume, the
+    output folders writable, then device, autocast and generator (goskill_utils.setup). -> (last, device, amp, gen)"""
+    last = os.path.join(args.output_dir, "policy_last.pt")
+    if args.resume and not os.path.exists(last):
+        raise CheckpointError(f"{last}: --resume: checkpoint not found (drop --resume to start afresh)")
+    ensure_writable(args.output_dir, "runs")
+    return (last, *setup(args))
+
+
+def checkpoint_saver(ckpt, last: str, args):
+    """save(step) for train_loop: ckpt(step) to `last` (policy_last.pt), and to policy_<step>.pt at
+    --snapshot-every."""
+
+    def save(step: int) -> None:
+        ck = ckpt(step)
+        save_atomic(ck, last)
+        if args.snapshot_every and step % args.snapshot_every == 0:
+            save_atomic(ck, os.path.join(args.output_dir, f"policy_{step}.pt"))
+
+    return save
 
 
 def main(args: Args) -> None:
     check_args(args)
     tasks = resolve_tasks(args.tasks)
-    last = os.path.join(args.output_dir, "policy_last.pt")
-    if args.resume and not os.path.exists(last):
-        raise CheckpointError(f"{last}: --resume: checkpoint not found (drop --resume to start afresh)")
-    ensure_writable(args.output_dir, "runs")
-    device, amp, gen = setup(args)
+    last, device, amp, gen = start_run(args)
     run = prepare(args, tasks, device, args.skill_checkpoint)
     prompts, sampler, model = build_training(args, run, tasks, device)
     opt, sched = make_optimizer(model, args)
@@ -740,13 +768,7 @@ def main(args: Args) -> None:
         skill_ck=run.skill_ck, benchmark_seed=run.benchmark_seed, step=step,
         extra={"generator": gen.get_state(), "torch_rng": torch.get_rng_state()},
     )  # fmt: skip
-
-    def save(step: int) -> None:
-        ck = ckpt(step)
-        save_atomic(ck, last)
-        if args.snapshot_every and step % args.snapshot_every == 0:
-            save_atomic(ck, os.path.join(args.output_dir, f"policy_{step}.pt"))
-
+    save = checkpoint_saver(ckpt, last, args)
     train_loop(args, model, opt, sched, sampler, gen=gen, amp=amp, start=start, writer=writer, save=save)
     save_atomic(ckpt(max(start, args.iters)), os.path.join(args.output_dir, "policy.pt"))
     print(f"wrote {os.path.join(args.output_dir, 'policy.pt')}")

@@ -50,15 +50,12 @@ import train_policy as tp  # noqa: E402 (after the sys.path line above)
 from extract_skills import make_optimizer  # noqa: E402
 from goskill_env import resolve_tasks  # noqa: E402
 from goskill_utils import (  # noqa: E402
-    CheckpointError,
     cli,
-    ensure_writable,
     make_writer,
     report_peak_memory,
     require,
     require_counts,
     save_atomic,
-    setup,
 )
 
 
@@ -229,11 +226,7 @@ def check_args(args: Args) -> None:
 def main(args: Args) -> None:
     check_args(args)
     tasks = resolve_tasks(args.tasks)
-    last = os.path.join(args.output_dir, "policy_last.pt")
-    if args.resume and not os.path.exists(last):
-        raise CheckpointError(f"{last}: --resume: checkpoint not found (drop --resume to start afresh)")
-    ensure_writable(args.output_dir, "runs")
-    device, amp, gen = setup(args)
+    last, device, amp, gen = tp.start_run(args)
     run = tp.prepare(args, tasks, device, None)
     # the network, prompts and sampler of --policy prompt-dt (mtdt with --no-prompt): the same initial weights
     base = replace(args, policy="prompt-dt" if args.prompt else "mtdt")
@@ -255,33 +248,20 @@ def main(args: Args) -> None:
         extra={"generator": gen.get_state(), "torch_rng": torch.get_rng_state()},
     )  # fmt: skip
 
-    t0, step = time.time(), start
-    while step < args.iters:
-        every = (args.save_every, args.mask_interval, args.snapshot_every or args.iters)
-        n = min(args.iters, *(step + e - step % e for e in every)) - step
-        # inner level: SeqPolicy's training step on the baselines' batches (every task, --batch-per-task each).
-        # Deviation: the official code trains on one task per iteration, in turn, and puts back the weights outside
-        # its mask after each step (so AdamW cannot move them); here a weight moves when a task of the batch uses it
-        losses = tp.train_steps(
-            model=model, opt=opt, sched=sched, sampler=sampler, args=args, gen=gen, amp=amp, n_steps=n, start=step,
-            writer=writer,
-        )  # fmt: skip
-        step += n
-        if step % args.mask_interval == 0:  # outer level
-            k = mask_changes(step, args)
-            if k > 0:
-                grads = task_gradients(model, sampler, args, gen, amp)
-                model.masks.copy_(harmony_update(model.masks, grads, k, args.harmony_gamma))
-            writer.add_scalar("charts/mask_changes", k, step)
-        snapshot = args.snapshot_every and step % args.snapshot_every == 0
-        if step % args.save_every == 0 or snapshot or step == args.iters:
-            ck = ckpt(step)
-            save_atomic(ck, last)
-            if snapshot:
-                save_atomic(ck, os.path.join(args.output_dir, f"policy_{step}.pt"))
-            print(f"iteration {step}: loss {losses[-100:].mean().item():.4f}")
-    el = time.time() - t0
-    print(f"harmodt: {args.iters - start} iterations in {el:.0f}s ({el / max(1, args.iters - start):.3f} s/iteration)")
+    def outer_level(step: int) -> None:  # every --mask-interval: move the masks towards each task's harmony subspace
+        k = mask_changes(step, args)
+        if k > 0:
+            grads = task_gradients(model, sampler, args, gen, amp)
+            model.masks.copy_(harmony_update(model.masks, grads, k, args.harmony_gamma))
+        writer.add_scalar("charts/mask_changes", k, step)
+
+    # inner level: SeqPolicy's training loop on the baselines' batches (every task, --batch-per-task each).
+    # Deviation: the official code trains on one task per iteration, in turn, and puts back the weights outside
+    # its mask after each step (so AdamW cannot move them); here a weight moves when a task of the batch uses it
+    tp.train_loop(
+        args, model, opt, sched, sampler, gen=gen, amp=amp, start=start, writer=writer,
+        save=tp.checkpoint_saver(ckpt, last, args), name="harmodt", hook=outer_level, hook_every=args.mask_interval,
+    )  # fmt: skip
     save_atomic(ckpt(max(start, args.iters)), os.path.join(args.output_dir, "policy.pt"))
     print(f"wrote {os.path.join(args.output_dir, 'policy.pt')}")
     report_peak_memory(device)

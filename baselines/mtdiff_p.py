@@ -47,17 +47,14 @@ from goskill_utils import (  # noqa: E402
     ACT_DIM,
     EPISODE_LEN,
     OBS_DIM,
-    CheckpointError,
     check_finite,
     cli,
-    ensure_writable,
     load_checkpoint,
     make_writer,
     progress,
     require,
     require_counts,
     save_atomic,
-    setup,
 )
 
 
@@ -391,11 +388,7 @@ def ema_step(ema: nn.Module, model: nn.Module, step: int, args: Args) -> None:
 def main(args: Args) -> None:
     check_args(args)
     tasks = resolve_tasks(args.tasks)
-    last = os.path.join(args.output_dir, "policy_last.pt")
-    if args.resume and not os.path.exists(last):
-        raise CheckpointError(f"{last}: --resume: checkpoint not found (drop --resume to start afresh)")
-    ensure_writable(args.output_dir, "runs")
-    device, amp, gen = setup(args)
+    last, device, amp, gen = tp.start_run(args)
     # Deviation: states z-scored and actions as stored (MetaWorld's are in [-1, 1]); official: both min-max
     # scaled to [-1, 1] (SafeLimitsNormalizer)
     run = tp.prepare(args, tasks, device, None)  # DT data: per-step states, actions, return-to-go
