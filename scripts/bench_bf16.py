@@ -18,6 +18,7 @@ import argparse
 import os
 import sys
 import time
+from dataclasses import asdict
 from types import SimpleNamespace
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
@@ -53,22 +54,28 @@ def build(size, gen):
     model = es.SkillModel(es.SkillModelConfig(n_layers=layers, n_heads=heads, d_model=width, encoder_hidden=hidden))
     model.set_normalization(mean, std, act_std)
     data = es.EpisodeData(raw, tasks, mean, std, "cpu")
-    args = SimpleNamespace(
-        lr=3e-4,
-        weight_decay=1e-4,
-        warmup_steps=10,
-        grad_clip=1.0,
-        vq_alpha=0.25,
-        no_resampling=False,
-        batch_per_task=8,
-        focal_gamma=2.0,
-        policy="go-skill",
-        n_layers=layers,
-        n_heads=heads,
-        d_model=width,
-        dropout=0.1,
-        context_len=K,
-        prompt_len=K_star,
+    args = SimpleNamespace(  # every stage-2 and stage-3 default, then the sizes measured here
+        **{
+            **asdict(es.Args()),
+            **asdict(tp.Args()),
+            **dict(
+                lr=3e-4,
+                weight_decay=1e-4,
+                warmup_steps=10,
+                grad_clip=1.0,
+                vq_alpha=0.25,
+                no_resampling=False,
+                batch_per_task=8,
+                focal_gamma=2.0,
+                policy="go-skill",
+                n_layers=layers,
+                n_heads=heads,
+                d_model=width,
+                dropout=0.1,
+                context_len=K,
+                prompt_len=K_star,
+            ),
+        }
     )
     starts = torch.arange(0, gu.EPISODE_LEN - 10 + 1)
     labels, _ = es.label_skills(model, data.obs, data.act, starts, normalized=True)
@@ -93,8 +100,8 @@ def build(size, gen):
 
     steps = {
         "extraction": extraction,
-        "enhancement": lambda amp: es.enhancement_step(
-            model, opt_d, dec_params, data, index, N_TASKS * 16, args, gen, amp
+        "enhancement": lambda amp, batch=N_TASKS * 16: es.enhancement_step(
+            model, opt_d, dec_params, data, index, batch, args, gen, amp
         ),
         "policy": lambda amp: tp.policy_step(policy, opt_p, sched_p, sampler, args, gen, amp),
     }
