@@ -1115,7 +1115,9 @@ def main(args: Args) -> None:
     index, eval_sets = label_all_windows(model, data, args, writer)
     if run.start <= args.extract_iters:
         run.stats = extraction_stats(model, data, index, eval_sets, amp)
-        save_atomic(run.checkpoint(model, args.extract_iters, "extract", opt, sched), paths["_extract"])
+        extracted = run.checkpoint(model, args.extract_iters, "extract", opt, sched)
+        save_atomic(extracted, paths["_last"])  # first: a run stopped from here on resumes with these skills
+        save_atomic(extracted, paths["_extract"])
         print(f"wrote {paths['_extract']} (train_policy.py can start now)")
 
     # skill enhancement: decoder only, batches uniform over skill classes (Algorithm 1, bottom)

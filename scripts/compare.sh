@@ -40,10 +40,11 @@
 #   OVERLAP    1: GO-Skill's policy starts beside its decoder's enhancement as soon as skills_extract.pt is written
 #              (they are independent from then on, as in the official code's interleaved loop): two one-thread
 #              processes, the same checkpoints bit for bit, the policy phase in about half the wall time; use with
-#              JOBS=1 on two cores (default 0: one after the other)
+#              JOBS=1 on two cores (default 0: one after the other; with JOBS=2 the cores are already busy)
 # A re-run skips finished runs and the training of a run whose final checkpoints exist, and continues (--resume)
-# a training an earlier invocation left unfinished (its skills_last.pt / policy_last.pt): a long curve can be cut
-# into jobs, stopped anywhere and started again with the same command.
+# a training an earlier invocation left unfinished from its last save (skills_last.pt: every 5000 iterations and
+# at the end of extraction; policy_last.pt: every 5000 and at every snapshot): a long curve can be cut into jobs,
+# stopped anywhere and started again with the same command.
 set -euo pipefail
 export OMP_NUM_THREADS=1 PY=${PY:-python} DATA=${DATA:-data/mixed} OUT=${OUT:-bench} ITERS=${ITERS:-2000}
 seeds=("${@:-1 2 3}")
@@ -63,6 +64,7 @@ SNAP=""; [ -n "${SNAPSHOT_EVERY:-}" ] && SNAP="--snapshot-every $SNAPSHOT_EVERY"
 export SNAP CURVE_EPISODES=${CURVE_EPISODES:-10}
 resume_flag() { [ -f "$1" ] && echo --resume || true; }  # an unfinished training of an earlier invocation
 export -f resume_flag
+[ "${OVERLAP:-0}" = 1 ] && [ "${JOBS:-2}" != 1 ] && echo "warning: OVERLAP=1 runs two processes per GO-Skill job: use JOBS=1 on two cores"
 export FIRST_POLICY="--policy-loss focal --prompt-layernorm --init torch"  # the policy's defaults before
 job() {  # job <quality> <method> <seed>: train and evaluate one run
   local q=$1 m=$2 s=$3 ck=$OUT/ck/$1/$2/s$3 out=$OUT/results/$1/$2/s$3 xs="" xp=""
@@ -123,23 +125,23 @@ job() {  # job <quality> <method> <seed>: train and evaluate one run
         $(resume_flag "$ck/policy_last.pt") --output-dir "$ck"; } &&
       curve && $PY evaluate.py --seed "$s" --policy-checkpoint "$ck/policy.pt" --output-dir "$out" ;;
     *)  # k-means after 1/6 of extraction (100 of 600 at 2000 iterations)
-      local xpid=""
-      if [ ! -f "$ck/skills.pt" ]; then
-        $PY extract_skills.py $common $SKILL $xs --extract-iters "$ex" --enhance-iters "$both" \
-          --kmeans-init-step $((ex / 6)) $SNAP $(resume_flag "$ck/skills_last.pt") --output-dir "$ck" &
-        xpid=$!
-        if [ "${OVERLAP:-0}" = 1 ]; then  # the policy needs only the frozen encoder + codebook: start it now
-          while [ ! -f "$ck/skills_extract.pt" ] && kill -0 $xpid 2> /dev/null; do sleep 5; done
-          [ -f "$ck/skills_extract.pt" ] || { wait $xpid; return 1; }
-        else
-          wait $xpid || return 1
-          xpid=""
-        fi
+      local extract="$PY extract_skills.py $common $SKILL $xs --extract-iters $ex --enhance-iters $both \
+        --kmeans-init-step $((ex / 6)) $SNAP $(resume_flag "$ck/skills_last.pt") --output-dir $ck"
+      if [ ! -f "$ck/skills.pt" ] && [ ! -f "$ck/skills_last.pt" ]; then  # a fresh start: nothing of an older
+        rm -f "$ck"/skills_extract.pt "$ck"/skills_enhance_*.pt "$ck"/policy*.pt "$ck"/curve.json  # run is used
+      fi
+      if [ -f "$ck/skills.pt" ]; then :
+      elif [ "${OVERLAP:-0}" = 1 ]; then  # the policy needs only the frozen encoder + codebook: start it beside
+        $extract & XPID=$!  # the enhancement as soon as skills_extract.pt is written (an extraction failure after
+        trap '[ -z "$XPID" ] || kill $XPID 2> /dev/null' EXIT  # that point shows when the policy has finished)
+        while [ ! -f "$ck/skills_extract.pt" ] && kill -0 $XPID 2> /dev/null; do sleep 5; done
+        [ -f "$ck/skills_extract.pt" ] || { wait $XPID; XPID=""; return 1; }
+      else
+        $extract || return 1
       fi
       { [ -f "$ck/policy.pt" ] || $PY train_policy.py $common $POLICY $xp --iters "$policy_iters" $SNAP \
-        $(resume_flag "$ck/policy_last.pt") --skill-checkpoint "$ck/skills_extract.pt" --output-dir "$ck"; } ||
-        { [ -z "$xpid" ] || kill $xpid; return 1; }
-      { [ -z "$xpid" ] || wait $xpid; } &&
+        $(resume_flag "$ck/policy_last.pt") --skill-checkpoint "$ck/skills_extract.pt" --output-dir "$ck"; } || return 1
+      if [ -n "${XPID:-}" ]; then wait $XPID || { XPID=""; return 1; }; XPID=""; fi
       curve && $PY evaluate.py --seed "$s" --skill-checkpoint "$ck/skills.pt" --policy-checkpoint "$ck/policy.pt" --output-dir "$out" ;;
   esac
 }
