@@ -38,10 +38,10 @@ SIZES = {  # name: (layers, width, heads, encoder hidden, policy context K, prom
 N_TASKS = 10  # MT10: extraction batch 10 x 16 windows, policy batch 10 x 8 sequences
 
 
-def build(size, gen):
+def build(size, gen, n_tasks: int = N_TASKS):
     layers, width, heads, hidden, K, K_star = size
     rng = np.random.default_rng(0)
-    tasks = [f"t{i}" for i in range(N_TASKS)]
+    tasks = [f"t{i}" for i in range(n_tasks)]
     raw = {
         t: {
             "observations": rng.normal(size=(4, gu.EPISODE_LEN + 1, gu.OBS_DIM)).astype(np.float32),
@@ -83,7 +83,7 @@ def build(size, gen):
     seqs = {t: tp.build_sequences("go-skill", raw[t], model, mean, std, 1000.0, 10) for t in tasks}
     table = tp.token_table_of(model)
     sampler = tp.SequenceSampler(seqs, tp.make_prompts(seqs, K_star, 5, table), K, True, "cpu", table)
-    policy = tp.build_policy(args, model, gu.OBS_DIM, 50, N_TASKS)
+    policy = tp.build_policy(args, model, gu.OBS_DIM, 50, n_tasks)
     opt_s, _ = es.make_optimizer(model, args)
     opt_p, sched_p = es.make_optimizer(policy, args)
     dec_params = [p for n, p in model.named_parameters() if not n.startswith(("goal_encoder.", "vq."))]
@@ -100,8 +100,8 @@ def build(size, gen):
 
     steps = {
         "extraction": extraction,
-        "enhancement": lambda amp, batch=N_TASKS * 16: es.enhancement_step(
-            model, opt_d, dec_params, data, index, batch, args, gen, amp
+        "enhancement": lambda amp: es.enhancement_step(
+            model, opt_d, dec_params, data, index, n_tasks * 16, args, gen, amp
         ),
         "policy": lambda amp: tp.policy_step(policy, opt_p, sched_p, sampler, args, gen, amp),
     }

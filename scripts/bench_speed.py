@@ -6,9 +6,9 @@ variants round by round so that a busy machine slows both alike:
 
   --compare compile  eager vs `torch.compile(step)` (inductor, the default mode; the compile time is printed
                      apart and not counted in the per-iteration figures)
-  --compare batch    the batch per task as in the quick start vs twice that, as seconds per *sample*: a step of
-                     the double batch against two steps of the single one (the same samples per second of
-                     training; whether the learning is the same at half the steps is not measured here)
+  --compare batch    the quick start's batches vs twice as large (twice the tasks at the same batch per task),
+                     as seconds per *sample*: a step of the double batch against two steps of the single one
+                     (whether the learning is the same at half the steps is not measured here)
 
 Run:  python scripts/bench_speed.py --compare compile [--rounds 5] [--steps 10] [--threads 1]
 """
@@ -25,7 +25,6 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from scripts import bench_bf16  # noqa: E402
 from scripts.bench_bf16 import SIZES, build  # noqa: E402
 
 
@@ -62,11 +61,9 @@ def compare_compile(a) -> None:
 def compare_batch(a) -> None:
     print("| stage | batch x1: s per 2 steps | batch x2: s per step | samples/s gain |\n|---|---|---|---|")
     amp = torch.autocast("cpu", dtype=torch.bfloat16, enabled=False)
-    steps = {}
-    for mult in (1, 2):  # bench_bf16.build batches 16 windows / 8 sequences per task: twice the tasks, twice
-        bench_bf16.N_TASKS = 10 * mult  # every batch (the per-task batch is what the quick start sets)
-        steps[mult] = build(SIZES["quick start (2 x 128)"], torch.Generator().manual_seed(0))[2]
-    bench_bf16.N_TASKS = 10
+    # bench_bf16.build batches 16 windows / 8 sequences per task: twice the tasks doubles every batch
+    steps = {mult: build(SIZES["quick start (2 x 128)"], torch.Generator().manual_seed(0), n_tasks=10 * mult)[2]
+             for mult in (1, 2)}  # fmt: skip
     for stage in steps[1]:
         one, two = steps[1][stage], steps[2][stage]
         one(amp), two(amp)
