@@ -1,5 +1,5 @@
 """The speed scripts run against the current stage code: they build the real training steps
-(`scripts/bench_bf16.build`, which scripts/bench_speed.py uses too), so a changed signature or a new model flag
+(`build` of scripts/bench_bf16.py, which scripts/bench_speed.py uses too), so a changed signature or a new model flag
 breaks them (bench_bf16.py once did, unnoticed). The quick start's size only: the paper's takes minutes."""
 
 from __future__ import annotations
