@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
 # Is a change behaviour-neutral? Runs the same tiny pipeline (scripted data; a SAC run stopped and resumed; skill
-# extraction and enhancement; the GO-Skill policy; an evaluation; fine-tuning on a held-out task) in a checkout of REV and in this tree, one
-# thread each, and compares what they wrote: every dataset array and metadata field (except run times and the
-# output folder), every checkpoint's weights, every JSON file (except times, paths and the random skill-set id)
-# and every printed table. Exits 1 on any difference. About 2-3 min on this project's 2-core CPU.
+# extraction and enhancement; the GO-Skill policy; an evaluation; fine-tuning on a held-out task) in a checkout
+# of REV and in this tree, one thread each, and compares what they wrote: every dataset array and metadata field
+# (except run times and the output folder), every checkpoint's weights, every JSON file (except times, paths and
+# the random skill-set id) and every printed table. Exits 1 on any difference. About 3-4 min on this project's
+# 2-core CPU (3 min 25 s measured beside a training job).
 #   PY=.venv/bin/python bash scripts/same_behaviour.sh <rev>          (e.g. main, HEAD~3, a commit)
 set -euo pipefail
 cd "$(dirname "$0")/.."
