@@ -699,11 +699,19 @@ def build_training(args: Args, run: PolicyData, tasks: list[str], device) -> tup
     return prompts, sampler, model
 
 
+def save_due(step: int, args) -> bool:
+    """Whether iteration `step` (done) is saved: every --save-every and --snapshot-every, and the last."""
+    snapshot = bool(args.snapshot_every) and step % args.snapshot_every == 0
+    return step % args.save_every == 0 or snapshot or step == args.iters
+
+
 def train_loop(
     args, model, opt, sched, sampler, gen, amp, start: int, writer, save, name="policy", hook=None, hook_every=0
 ) -> None:
     """Algorithm 2 from iteration `start` to --iters; `save(step)` every --save-every and --snapshot-every and at
     the end; `hook(step)` every `hook_every` iterations, before that step's save (HarmoDT's mask update)."""
+    if (hook is None) != (hook_every == 0):
+        raise ValueError(f"train_loop: hook and hook_every go together (hook {hook}, hook_every {hook_every})")
     t0, step = time.time(), start
     while step < args.iters:
         every = [e for e in (args.save_every, args.snapshot_every, hook_every) if e]
@@ -715,11 +723,7 @@ def train_loop(
         step += n
         if hook_every and step % hook_every == 0:
             hook(step)
-        if (
-            step % args.save_every == 0
-            or (args.snapshot_every and step % args.snapshot_every == 0)
-            or step == args.iters
-        ):
+        if save_due(step, args):
             save(step)
             print(f"iteration {step}: loss {losses[-100:].mean().item():.4f}")
     el = time.time() - t0

@@ -411,6 +411,7 @@ def main(args: Args) -> None:
         benchmark_seed=run.benchmark_seed, step=step,
         extra={"online_model": model.state_dict(), "generator": gen.get_state(), "torch_rng": torch.get_rng_state()},
     )  # fmt: skip
+    save = tp.checkpoint_saver(ckpt, last, args)
     model.train()
     t0, start = time.time(), step
     bar = progress(range(start, args.iters), desc="mtdiff-p")
@@ -429,15 +430,8 @@ def main(args: Args) -> None:
             writer.add_scalar("losses/diffusion_loss", loss.item(), step)
             writer.add_scalar("charts/iters_per_second", (done - start) / (time.time() - t0), step)
             bar.set_postfix(loss=f"{loss.item():.4f}")
-        save, snapshot = (
-            done % args.save_every == 0 or done == args.iters,
-            args.snapshot_every and done % args.snapshot_every == 0,
-        )
-        ck = ckpt(done) if save or snapshot else None  # built once when both are due
-        if save:
-            save_atomic(ck, last)
-        if snapshot:
-            save_atomic(ck, os.path.join(args.output_dir, f"policy_{done}.pt"))
+        if tp.save_due(done, args):
+            save(done)
     el = time.time() - t0
     print(f"mtdiff-p: {args.iters - start} iterations in {el:.0f}s ({el / max(1, args.iters - start):.3f} s/iteration)")
     save_atomic(ckpt(max(start, args.iters)), os.path.join(args.output_dir, "policy.pt"))

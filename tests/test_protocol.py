@@ -476,3 +476,18 @@ def test_checkpoint_loads_to_cpu_and_moves_with_the_model(tmp_path):
     st = opt2.state[next(iter(model2.parameters()))]
     assert st["exp_avg"].device == next(iter(model2.parameters())).device
     assert st["step"].device.type == "cpu"  # AdamW's step counter stays on the CPU (no per-parameter sync)
+
+
+def test_policy_saves_fall_on_save_every_snapshot_every_and_the_last_step():
+    # train_loop's and MTDiff-P's rule, by hand: --save-every 5, --snapshot-every 3, --iters 10
+    args = SimpleNamespace(save_every=5, snapshot_every=3, iters=10)
+    assert [s for s in range(1, 11) if tp.save_due(s, args)] == [3, 5, 6, 9, 10]
+    args.snapshot_every = 0
+    assert [s for s in range(1, 11) if tp.save_due(s, args)] == [5, 10]
+
+
+def test_train_loop_refuses_a_hook_without_its_period():
+    args = SimpleNamespace(save_every=5, snapshot_every=0, iters=10)
+    for hook, every in ((print, 0), (None, 5)):
+        with pytest.raises(ValueError, match="hook and hook_every"):
+            tp.train_loop(args, None, None, None, None, None, None, 0, None, None, hook=hook, hook_every=every)
