@@ -58,6 +58,7 @@ from goskill_utils import (
     make_writer,
     require,
     require_counts,
+    require_obs_dim,
     require_same_skill_set,
     save_atomic,
     setup,
@@ -150,12 +151,7 @@ def check_inputs(args: Args, tasks: list[str], skill_ck: dict, policy_ck: dict, 
         if not args.allow_pretrain_overlap:
             raise GoSkillError(msg + " (pass --allow-pretrain-overlap to fine-tune anyway)")
         print(f"warning: {msg}")
-    obs_dim = data[tasks[0]]["observations"].shape[-1]
-    if skill_ck["model_args"]["obs_dim"] != obs_dim:
-        raise CheckpointError(
-            f"{args.skill_checkpoint}: field 'model_args.obs_dim': expected {obs_dim} "
-            f"(the data), found {skill_ck['model_args']['obs_dim']}"
-        )
+    require_obs_dim(skill_ck, args.skill_checkpoint, data)
 
 
 def curve_point(step: int, res: dict) -> dict:

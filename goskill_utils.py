@@ -480,6 +480,16 @@ def require_same_skill_set(policy_ck: dict, policy_path: str, skill_set_id: str 
         )
 
 
+def require_obs_dim(skill_ck: dict, skill_path: str, data: dict) -> None:
+    """A skill checkpoint is used only on data with the state size it was trained on (`model_args.obs_dim`)."""
+    obs_dim = next(iter(data.values()))["observations"].shape[-1]
+    if skill_ck["model_args"]["obs_dim"] != obs_dim:
+        raise CheckpointError(
+            f"{skill_path}: field 'model_args.obs_dim': expected {obs_dim} (the data), "
+            f"found {skill_ck['model_args']['obs_dim']}"
+        )
+
+
 def config_from_dict(config_cls, model_args, path: str):
     """A model config (a dataclass) from a checkpoint's `model_args`. A field the checkpoint lacks takes its
     default (the checkpoint predates the field; the default is the behaviour it was trained with); a field the

@@ -62,6 +62,7 @@ from goskill_utils import (
     report_peak_memory,
     require,
     require_counts,
+    require_obs_dim,
     require_same_skill_set,
     restore_generator,
     save_atomic,
@@ -471,12 +472,7 @@ def prepare(args, tasks: list[str], device, skill_ck_path: str | None) -> Policy
     skill_model, skill_ck = None, None
     if args.policy == "go-skill":
         skill_model, skill_ck = load_skill_model(skill_ck_path, device)
-        obs_dim = data[tasks[0]]["observations"].shape[-1]
-        if skill_ck["model_args"]["obs_dim"] != obs_dim:
-            raise CheckpointError(
-                f"{skill_ck_path}: field 'model_args.obs_dim': expected {obs_dim} (the data), "
-                f"found {skill_ck['model_args']['obs_dim']}"
-            )
+        require_obs_dim(skill_ck, skill_ck_path, data)
         mean, std = skill_model.obs_mean.cpu(), skill_model.obs_std.cpu()
     else:
         mean, std, _ = pooled_stats(data)

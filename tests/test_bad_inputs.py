@@ -286,3 +286,14 @@ def test_every_loader_refuses_the_other_checkpoint_kind(case, skills_a, policies
     assert_one_error_line(proc, str(bad), "field 'kind'", f"expected '{expected}'")
     assert not out.exists() or not any(out.iterdir())
     no_tmp_files(out)
+
+
+def test_skills_of_another_state_size_are_refused():
+    # the data's schema fixes 39 state features, so only a checkpoint made for other states (a fork's, another
+    # MetaWorld's) trips this check of train_policy.prepare and finetune_ml45.check_inputs: by hand
+    data = {"reach-v3": {"observations": np.zeros((2, 501, 39), np.float32)}}
+    gu.require_obs_dim({"model_args": {"obs_dim": 39}}, "skills.pt", data)
+    with pytest.raises(
+        gu.CheckpointError, match=r"skills.pt: field 'model_args.obs_dim': expected 39 \(the data\), found 40"
+    ):
+        gu.require_obs_dim({"model_args": {"obs_dim": 40}}, "skills.pt", data)
