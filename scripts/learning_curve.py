@@ -96,16 +96,24 @@ def evaluate_point(run_dir: str, k: int, args: Args) -> dict:
     }
 
 
+def curve_labels(curves: list[dict]) -> list[tuple[str, list]]:
+    """(label, points) per curve: "method (split)", and where two curves share that (the same method at two
+    budgets), each with its last iteration too: "go-skill (near-optimal, to 20000)"."""
+    labels = [f"{c['method']} ({c['data_quality']}" for c in curves]
+    last = [max((q["iteration"] for q in c["points"]), default=0) for c in curves]
+    return [
+        (f"{lab}, to {n})" if labels.count(lab) > 1 else f"{lab})", c["points"])
+        for lab, n, c in zip(labels, last, curves)
+    ]
+
+
 def plot_curves(paths: list[str], out_dir: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    curves = []
-    for p in paths:
-        c = read_curve(p)
-        curves.append((f"{c['method']} ({c['data_quality']})", c["points"]))
+    curves = curve_labels([read_curve(p) for p in paths])
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     for label, pts in curves:
         x = [q["iteration"] for q in pts]

@@ -20,6 +20,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import contextlib
 import fcntl
+import importlib.util
 import io
 import json
 import random
@@ -149,6 +150,15 @@ def assert_one_error_line(proc, *words) -> str:
     for w in words:
         assert w in errors[0], f"{w!r} not in {errors[0]!r}"
     return errors[0]
+
+
+def load_script(name: str):
+    """scripts/<name>.py as a module (registered in sys.modules: its dataclasses look their module up there)."""
+    spec = importlib.util.spec_from_file_location(name, REPO / "scripts" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod
+    spec.loader.exec_module(mod)
+    return mod
 
 
 def with_flag(args: list, flag: str, value: str) -> list:

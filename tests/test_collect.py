@@ -12,7 +12,6 @@ import os
 import platform
 import shutil
 import subprocess
-import sys
 from importlib.metadata import version
 from pathlib import Path
 from types import SimpleNamespace
@@ -20,10 +19,10 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 from helpers import (
-    REPO,
     TIMEOUT,
     assert_one_error_line,
     describe,
+    load_script,
     run_cli,
     run_stage,
     save_proc,
@@ -664,12 +663,7 @@ def test_old_format_file_stops_a_stage_with_one_line(scripted, tmp_path):
 
 def test_data_quality_measures_splits_tail_and_progression():
     """scripts/data_quality.py's per-task numbers on a hand-made task of 10 episodes in collection order."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("data_quality", REPO / "scripts" / "data_quality.py")
-    dq = importlib.util.module_from_spec(spec)
-    sys.modules["data_quality"] = dq  # its Args dataclass looks its module up there
-    spec.loader.exec_module(dq)
+    dq = load_script("data_quality")
     returns = np.array([0.0, 2.0, 1.0, 3.0, 5.0, 4.0, 7.0, 6.0, 9.0, 10.0])  # fifths: 1, 2, 4.5, 6.5, 9.5
     rewards = np.zeros((10, 500))
     rewards[:, 0] = returns

@@ -4,19 +4,13 @@ file that compiles, and every test it names exists. (Running the mutants is long
 
 from __future__ import annotations
 
-import importlib.util
 import re
-import sys
 
-from helpers import REPO
+from helpers import REPO, load_script
 
 
 def load_mutants():
-    spec = importlib.util.spec_from_file_location("mutants", REPO / "scripts" / "mutants.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["mutants"] = mod  # dataclasses look their module up there
-    spec.loader.exec_module(mod)
-    return mod.MUTANTS
+    return load_script("mutants").MUTANTS
 
 
 def test_every_mutant_applies_once_compiles_and_names_existing_tests():

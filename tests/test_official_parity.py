@@ -13,7 +13,6 @@ then OfficialAgent against their own skill_dt_evaluate_episode_rtg on the same (
 
 from __future__ import annotations
 
-import importlib.util
 import os
 import subprocess
 import sys
@@ -22,7 +21,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import numpy as np
 import pytest
-from helpers import ACT_DIM, OBS_DIM, REPO, TASKS, TIMEOUT, assert_one_error_line, stage_cmd
+from helpers import ACT_DIM, OBS_DIM, REPO, TASKS, TIMEOUT, assert_one_error_line, load_script, stage_cmd
 
 import collect_sac as cs
 import goskill_utils as gu
@@ -30,15 +29,7 @@ import goskill_utils as gu
 SCRIPT = REPO / "scripts" / "official_parity.py"
 
 
-def load_script():
-    spec = importlib.util.spec_from_file_location("official_parity", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["official_parity"] = mod  # dataclasses look their module up there
-    spec.loader.exec_module(mod)
-    return mod
-
-
-op = load_script()
+op = load_script("official_parity")
 
 # per-episode reward of the synthetic data (constant over the episode): returns 500 x these
 LEVELS = [3.0, 9.0, 1.0, 9.0, 5.0, 7.0, 2.0, 8.0]

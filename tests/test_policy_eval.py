@@ -36,6 +36,7 @@ from helpers import (
     TASKS,
     TINY,
     assert_one_error_line,
+    load_script,
     no_tmp_files,
     random_episodes,
     run_cli,
@@ -900,3 +901,16 @@ def test_top_fraction_keeps_each_tasks_best_episodes_in_collection_order():
     assert top["metadata"] == {"x": 1}
     assert tp.top_episodes(d, 0.01)["observations"].ravel().tolist() == [3]  # at least one episode
     assert tp.top_episodes(d, 1.0)["observations"].ravel().tolist() == [0, 1, 2, 3, 4]
+
+
+def test_curves_of_one_method_at_two_budgets_get_their_budget_in_the_label():
+    lc = load_script("learning_curve")
+    pts = lambda *its: [{"iteration": i} for i in its]  # noqa: E731
+    curves = [
+        {"method": "go-skill", "data_quality": "near-optimal", "points": pts(4000, 10000)},
+        {"method": "go-skill", "data_quality": "near-optimal", "points": pts(8000, 20000)},
+        {"method": "bc-floor", "data_quality": "near-optimal", "points": pts(1000, 10000)},
+    ]
+    assert [label for label, _ in lc.curve_labels(curves)] == [
+        "go-skill (near-optimal, to 10000)", "go-skill (near-optimal, to 20000)", "bc-floor (near-optimal)",
+    ]  # fmt: skip
