@@ -7,7 +7,7 @@ unmutated code is reused); the mutant is killed when a test fails, and the repor
 marked `neutral` is one that does not change behaviour at test scale, kept in the list with the measured
 evidence in its note; every other survivor makes this script exit 1.
 
-    python scripts/mutants.py                 # all mutants, one after another (about 25 min on 2 cores)
+    python scripts/mutants.py                 # all mutants, one after another (about 3 min)
     python scripts/mutants.py --only decoder-ignores-skill rtg-never-decremented
     python scripts/mutants.py --list
 
