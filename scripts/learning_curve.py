@@ -99,12 +99,13 @@ def evaluate_point(run_dir: str, k: int, args: Args) -> dict:
 def curve_labels(curves: list[dict]) -> list[tuple[str, list]]:
     """(label, points) per curve: "method (split)", and where two curves share that (the same method at two
     budgets), each with its last iteration too: "go-skill (near-optimal, to 20000)"."""
-    labels = [f"{c['method']} ({c['data_quality']}" for c in curves]
-    last = [max((q["iteration"] for q in c["points"]), default=0) for c in curves]
-    return [
-        (f"{lab}, to {n})" if labels.count(lab) > 1 else f"{lab})", c["points"])
-        for lab, n, c in zip(labels, last, curves)
-    ]
+    keys = [(c["method"], c["data_quality"]) for c in curves]
+    out = []
+    for (method, quality), c in zip(keys, curves):
+        last = max((q["iteration"] for q in c["points"]), default=0)
+        budget = f", to {last}" if keys.count((method, quality)) > 1 else ""
+        out.append((f"{method} ({quality}{budget})", c["points"]))
+    return out
 
 
 def plot_curves(paths: list[str], out_dir: str) -> None:
