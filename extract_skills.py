@@ -1100,17 +1100,9 @@ def main(args: Args) -> None:
     # skill extraction: G, codebook and decoder trained together (Algorithm 1, top)
     save = lambda step: save_atomic(run.checkpoint(model, step, "extract", opt, sched), paths["_last"])
     run_extraction(
-        model=model,
-        data=data,
-        args=args,
-        opt=opt,
-        sched=sched,
-        gen=gen,
-        amp=amp,
-        writer=writer,
-        start=run.start,
+        model=model, data=data, args=args, opt=opt, sched=sched, gen=gen, amp=amp, writer=writer, start=run.start,
         save=save,
-    )
+    )  # fmt: skip
     # label every window (stride 1) with its skill: frozen G and codebook
     index, eval_sets = label_all_windows(model, data, args, writer)
     if run.start <= args.extract_iters:

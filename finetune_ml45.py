@@ -227,22 +227,14 @@ class FineTuneRun:
     sched_p: object = None
 
     def policy_checkpoint(self, step: int) -> dict:
+        """Stage 3's checkpoint (train_policy.policy_checkpoint) of the fine-tuned policy, plus where it came from."""
         return tp.policy_checkpoint(
-            model=self.policy,
-            opt=self.opt_p,
-            sched=self.sched_p,
-            args=self.policy_args,
-            tasks=self.tasks,
-            prompts=self.prompts,
-            target_returns=self.prompts["target_return"],
-            mean=self.mean,
-            std=self.std,
-            horizon=self.skill_model.H,
-            skill_ck={"skill_set_id": self.skill_set_id},
-            benchmark_seed=self.benchmark_seed,
-            step=step,
+            model=self.policy, opt=self.opt_p, sched=self.sched_p, args=self.policy_args, tasks=self.tasks,
+            prompts=self.prompts, target_returns=self.prompts["target_return"], mean=self.mean, std=self.std,
+            horizon=self.skill_model.H, skill_ck={"skill_set_id": self.skill_set_id},
+            benchmark_seed=self.benchmark_seed, step=step,
             extra={"finetune_args": asdict(self.args), "pretrained_policy": self.args.policy_checkpoint},
-        )
+        )  # fmt: skip
 
     def skill_checkpoint(self, step: int) -> dict:
         """Stage 2's checkpoint (extract_skills.SkillRun) of the fine-tuned decoder on the held-out data, plus
@@ -362,13 +354,10 @@ def write_outputs(run: FineTuneRun, curve: list) -> None:
     save_atomic(run.skill_checkpoint(args.iters), paths["skills"])
     save_atomic(policy_ck, paths["policy"])
     info = {
-        "skill_checkpoint": paths["skills"],
-        "policy_checkpoint": paths["policy"],
-        "from_scratch": args.from_scratch,
-        "pretrained_skill_checkpoint": args.skill_checkpoint,
-        "pretrained_policy_checkpoint": args.policy_checkpoint,
+        "skill_checkpoint": paths["skills"], "policy_checkpoint": paths["policy"], "from_scratch": args.from_scratch,
+        "pretrained_skill_checkpoint": args.skill_checkpoint, "pretrained_policy_checkpoint": args.policy_checkpoint,
         "iters": args.iters,
-    }
+    }  # fmt: skip
     res = evaluate_and_write(
         agent=run.agent(policy_ck), policy_ck=policy_ck, tasks=run.tasks, args=args, extra=info, out_dir=out
     )
