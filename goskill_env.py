@@ -180,7 +180,7 @@ class VideoRecorder:
         for j, (task, episode, env) in enumerate(envs):
             if episode < self.episodes:
                 s_j = None if skills is None else int(skills[j])
-                self.add(task, episode, env, step, s_j, ret[j], success[j])
+                self.add(task, episode, env, step, skill=s_j, ret=ret[j], success=success[j])
 
     def add(self, task: str, episode: int, env, step: int, skill: int | None, ret: float, success: bool) -> None:
         from PIL import Image, ImageDraw

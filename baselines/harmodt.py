@@ -239,7 +239,9 @@ def main(args: Args) -> None:
     opt, sched = make_optimizer(model, args)
     # Deviation: the shared settings are train_policy's, as for every baseline here (official: lr 1e-4, warm-up
     # 1e4, gradient clip 0.25, 1e6 iterations)
-    start = tp.resume(last, model, opt, sched, gen, args, tasks, None) if args.resume else 0
+    start = 0
+    if args.resume:
+        start = tp.resume(last=last, model=model, opt=opt, sched=sched, gen=gen, args=args, tasks=tasks, skill_ck=None)
     writer = make_writer(args, f"{args.exp_name}__{args.seed}__{int(time.time())}")
     ckpt = lambda step: tp.policy_checkpoint(
         model=model, opt=opt, sched=sched, args=args, tasks=tasks, prompts=prompts,

@@ -278,7 +278,9 @@ class Policy(nn.Module):
         noise = torch.randn_like(actions)
         x = q_sample(self.schedule, actions, k, noise)
         keep = (torch.rand(B, device=actions.device) >= return_drop).float()
-        eps = self.denoise(x, k, states, rtg, keep, prompt_states, prompt_actions)
+        eps = self.denoise(
+            x, k, states=states, rtg=rtg, keep=keep, prompt_states=prompt_states, prompt_actions=prompt_actions
+        )
         weight = torch.ones(H, A, device=actions.device)
         weight[0] = action_weight
         return (F.huber_loss(eps.float(), noise, reduction="none", delta=1.0) * weight).mean()
@@ -300,8 +302,9 @@ class Policy(nn.Module):
         for i, k in enumerate(steps):
             kk = torch.full((2 * B,), k, device=x.device)
             eps_c, eps_u = self.denoise(
-                two(x), kk, two(states), two(rtg), keep, two(prompt_states), two(prompt_actions)
-            ).chunk(2)
+                two(x), kk, states=two(states), rtg=two(rtg), keep=keep, prompt_states=two(prompt_states),
+                prompt_actions=two(prompt_actions),
+            ).chunk(2)  # fmt: skip
             eps = eps_u + cfg.guidance * (eps_c - eps_u)
             if cfg.eval_denoise_steps:
                 x = ddim_step(s, x, k, steps[i + 1] if i + 1 < len(steps) else -1, eps)

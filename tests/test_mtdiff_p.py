@@ -105,7 +105,9 @@ def test_planner_denoise_calls_shape_and_seed(ddim, monkeypatch):
     hist, prompt = _deploy_inputs()
     calls = []
     real = policy.denoise
-    monkeypatch.setattr(policy, "denoise", lambda x, k, *a: calls.append((x.shape[0], k[0].item())) or real(x, k, *a))
+    monkeypatch.setattr(
+        policy, "denoise", lambda x, k, **kw: calls.append((x.shape[0], k[0].item())) or real(x, k, **kw)
+    )
     torch.manual_seed(5)
     a = policy(hist, prompt)
     assert a.shape == (3, 1, ACT_DIM) and a.abs().max() <= 1
@@ -121,7 +123,7 @@ def test_planner_follows_the_guided_noise(monkeypatch):
     is x^0 from eps_u + w (eps_c - eps_u), i.e. the guidance weight and the return mask are wired."""
     policy = _tiny_policy(eval_denoise_steps=1, guidance=1.5)
     hist, prompt = _deploy_inputs(B=2)
-    fake = lambda x, k, states, rtg, keep, *a: torch.full_like(x, 0.2) * keep.view(-1, 1, 1) - 0.1
+    fake = lambda x, k, keep, **kw: torch.full_like(x, 0.2) * keep.view(-1, 1, 1) - 0.1
     monkeypatch.setattr(policy, "denoise", fake)
     torch.manual_seed(3)
     x = torch.randn(2, 4, ACT_DIM)
