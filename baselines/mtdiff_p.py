@@ -255,16 +255,23 @@ class Policy(nn.Module):
     def schedule(self) -> dict[str, torch.Tensor]:
         return {n: getattr(self, n) for n in vp_schedule(1)}
 
-    def denoise(self, x, k, states, rtg, keep, prompt_states, prompt_actions) -> torch.Tensor:
-        """Noisy actions x [B, H', A] at steps k [B] -> predicted noise [B, H', A]. states [B, C, S], rtg [B],
-        keep [B] (1: the return condition is given, 0: dropped), prompt [B, K*, S] and [B, K*, A]."""
-        e_k = self.embed_step(k)[:, None]  # [B, 1, d]
+    def conditions(self, states, rtg, prompt_states, prompt_actions) -> tuple[torch.Tensor, ...]:
+        """The condition tokens before the step scaling, the same at every denoising step of a plan (so planning
+        embeds them once, not once per step and guidance half): states [B, C, S], rtg [B], prompt [B, K*, S]
+        and [B, K*, A] -> (return [B, 1, d], prompt [B, K*, d], states [B, C, d])."""
         # Deviation: R_t is train_policy's undiscounted return-to-go / --return-scale, and at deployment the target
         # of the other baselines (the best episode's return, minus what was earned); official: the discounted
         # (0.99) return-to-go divided by the steps left, and a constant 9 at test time
-        e_r = self.embed_return(rtg[:, None])[:, None] * keep.view(-1, 1, 1)  # [B, 1, d], zero when dropped
-        prompt = self.embed_prompt(torch.cat([prompt_states, prompt_actions], -1))  # [B, K*, d]
-        tokens = torch.cat([e_k, e_r, prompt, self.embed_state(states), self.embed_action(x)], 1)  # [B, n, d]
+        e_r = self.embed_return(rtg[:, None])[:, None]
+        prompt = self.embed_prompt(torch.cat([prompt_states, prompt_actions], -1))
+        return e_r, prompt, self.embed_state(states)
+
+    def denoise(self, x, k, keep, cond) -> torch.Tensor:
+        """Noisy actions x [B, H', A] at steps k [B] -> predicted noise [B, H', A]. keep [B] (1: the return
+        condition is given, 0: dropped), cond: `conditions(...)` of the same B rows."""
+        e_k = self.embed_step(k)[:, None]  # [B, 1, d]
+        e_r = cond[0] * keep.view(-1, 1, 1)  # [B, 1, d], zero when dropped
+        tokens = torch.cat([e_k, e_r, cond[1], cond[2], self.embed_action(x)], 1)  # [B, n, d]
         # official Tasksmeta.forward: every token is scaled by the step embedding and shifted by the return's
         tokens = e_k * tokens + e_r + self.pos[:, : tokens.shape[1]]
         h = self.transformer(self.embed_ln(tokens))
@@ -278,9 +285,7 @@ class Policy(nn.Module):
         noise = torch.randn_like(actions)
         x = q_sample(self.schedule, actions, k, noise)
         keep = (torch.rand(B, device=actions.device) >= return_drop).float()
-        eps = self.denoise(
-            x, k, states=states, rtg=rtg, keep=keep, prompt_states=prompt_states, prompt_actions=prompt_actions
-        )
+        eps = self.denoise(x, k, keep, self.conditions(states, rtg, prompt_states, prompt_actions))
         weight = torch.ones(H, A, device=actions.device)
         weight[0] = action_weight
         return (F.huber_loss(eps.float(), noise, reduction="none", delta=1.0) * weight).mean()
@@ -295,16 +300,14 @@ class Policy(nn.Module):
         x = torch.randn(B, cfg.eval_horizon, cfg.act_dim, device=states.device)
         keep = torch.cat([torch.ones(B), torch.zeros(B)]).to(states.device)
         two = lambda v: torch.cat([v, v])
+        cond = tuple(two(c) for c in self.conditions(states, rtg, prompt_states, prompt_actions))
         if cfg.eval_denoise_steps:
             steps = ddim_steps(cfg.n_diffusion_steps, cfg.eval_denoise_steps)
         else:
             steps = list(range(cfg.n_diffusion_steps - 1, -1, -1))
         for i, k in enumerate(steps):
             kk = torch.full((2 * B,), k, device=x.device)
-            eps_c, eps_u = self.denoise(
-                two(x), kk, states=two(states), rtg=two(rtg), keep=keep, prompt_states=two(prompt_states),
-                prompt_actions=two(prompt_actions),
-            ).chunk(2)  # fmt: skip
+            eps_c, eps_u = self.denoise(two(x), kk, keep, cond).chunk(2)
             eps = eps_u + cfg.guidance * (eps_c - eps_u)
             if cfg.eval_denoise_steps:
                 x = ddim_step(s, x, k, steps[i + 1] if i + 1 < len(steps) else -1, eps)

@@ -106,7 +106,7 @@ def test_planner_denoise_calls_shape_and_seed(ddim, monkeypatch):
     calls = []
     real = policy.denoise
     monkeypatch.setattr(
-        policy, "denoise", lambda x, k, **kw: calls.append((x.shape[0], k[0].item())) or real(x, k, **kw)
+        policy, "denoise", lambda x, k, keep, cond: calls.append((x.shape[0], k[0].item())) or real(x, k, keep, cond)
     )
     torch.manual_seed(5)
     a = policy(hist, prompt)
@@ -118,12 +118,37 @@ def test_planner_denoise_calls_shape_and_seed(ddim, monkeypatch):
     assert not torch.equal(policy(hist, prompt), a)  # another draw of x^K: another plan
 
 
+def test_planner_embeds_the_conditions_once_with_the_same_plan():
+    """plan() embeds the return, prompt and states once for all steps and both guidance halves; the plan is the
+    one of a planner that embeds them again at every step from the inputs (DDIM 3 and DDPM)."""
+    for ddim in (3, 0):
+        policy = _tiny_policy(eval_denoise_steps=ddim).eval()
+        hist, prompt = _deploy_inputs(L=2)
+        rtg, states = hist[0][:, -1], hist[1][:, -policy.K :]
+        two = lambda v: torch.cat([v, v])
+        B, s = states.shape[0], policy.schedule
+        torch.manual_seed(11)
+        got = policy.plan(states, rtg, prompt[1], prompt[2])
+        torch.manual_seed(11)
+        x = torch.randn(B, policy.cfg.eval_horizon, ACT_DIM)
+        keep = torch.cat([torch.ones(B), torch.zeros(B)])
+        steps = md.ddim_steps(8, ddim) if ddim else list(range(7, -1, -1))
+        with torch.no_grad():
+            for i, k in enumerate(steps):
+                cond = policy.conditions(two(states), two(rtg), two(prompt[1]), two(prompt[2]))  # every step
+                eps_c, eps_u = policy.denoise(two(x), torch.full((2 * B,), k), keep, cond).chunk(2)
+                eps = eps_u + policy.cfg.guidance * (eps_c - eps_u)
+                nxt = steps[i + 1] if i + 1 < len(steps) else -1
+                x = md.ddim_step(s, x, k, nxt, eps) if ddim else md.ddpm_step(s, x, k, eps, policy.cfg.noise_scale)
+        torch.testing.assert_close(got, x)
+
+
 def test_planner_follows_the_guided_noise(monkeypatch):
     """A fake denoiser whose conditional and unconditional predictions differ: the plan of a one-step DDIM
     is x^0 from eps_u + w (eps_c - eps_u), i.e. the guidance weight and the return mask are wired."""
     policy = _tiny_policy(eval_denoise_steps=1, guidance=1.5)
     hist, prompt = _deploy_inputs(B=2)
-    fake = lambda x, k, keep, **kw: torch.full_like(x, 0.2) * keep.view(-1, 1, 1) - 0.1
+    fake = lambda x, k, keep, cond: torch.full_like(x, 0.2) * keep.view(-1, 1, 1) - 0.1
     monkeypatch.setattr(policy, "denoise", fake)
     torch.manual_seed(3)
     x = torch.randn(2, 4, ACT_DIM)
