@@ -132,7 +132,8 @@ def test_planner_embeds_the_conditions_once_with_the_same_plan():
         torch.manual_seed(11)
         x = torch.randn(B, policy.cfg.eval_horizon, ACT_DIM)
         keep = torch.cat([torch.ones(B), torch.zeros(B)])
-        steps = md.ddim_steps(8, ddim) if ddim else list(range(7, -1, -1))
+        K = policy.cfg.n_diffusion_steps
+        steps = md.ddim_steps(K, ddim) if ddim else list(range(K - 1, -1, -1))
         with torch.no_grad():
             for i, k in enumerate(steps):
                 cond = policy.conditions(two(states), two(rtg), two(prompt[1]), two(prompt[2]))  # every step
