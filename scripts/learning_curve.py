@@ -114,17 +114,26 @@ def plot_curves(paths: list[str], out_dir: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    curves = curve_labels([read_curve(p) for p in paths])
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-    for label, pts in curves:
+    raw = [read_curve(p) for p in paths]
+    curves = curve_labels(raw)
+    splits = sorted({c["data_quality"] for c in raw})  # one row of panels per data split
+    fig, axes = plt.subplots(len(splits), 2, figsize=(11, 4 * len(splits)), squeeze=False)
+    methods = list(dict.fromkeys(c["method"] for c in raw))  # one colour per method in both rows
+    seen: list = []  # a method's second curve in a row (another budget) is dashed
+    for c, (label, pts) in zip(raw, curves):
+        row = axes[splits.index(c["data_quality"])]
+        style = dict(color=f"C{methods.index(c['method']) % 10}", marker="o", ms=3, label=label,
+                     ls="--" if (c["method"], c["data_quality"]) in seen else "-")  # fmt: skip
+        seen.append((c["method"], c["data_quality"]))
         x = [q["iteration"] for q in pts]
-        axes[0].plot(x, [q["success"] for q in pts], marker="o", ms=3, label=label)
-        axes[1].plot(x, [q["return"] for q in pts], marker="o", ms=3, label=label)
-    for ax, name in zip(axes, ("mean success rate", "mean return")):
-        ax.set_xlabel("iterations (GO-Skill: extraction, then policy + decoder)")
-        ax.set_ylabel(name)
-        ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8)
+        row[0].plot(x, [q["success"] for q in pts], **style)
+        row[1].plot(x, [q["return"] for q in pts], **style)
+    for split, row in zip(splits, axes):
+        for ax, name in zip(row, ("mean success rate", "mean return")):
+            ax.set_xlabel("iterations (GO-Skill: extraction, then policy + decoder)")
+            ax.set_ylabel(f"{name} ({split})")
+            ax.grid(alpha=0.3)
+        row[0].legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(os.path.join(out_dir, "learning_curves.png"), dpi=120)
     # one column per iteration any curve has (GO-Skill's points start after extraction); blank where a curve has none

@@ -914,3 +914,25 @@ def test_curves_of_one_method_at_two_budgets_get_their_budget_in_the_label():
     assert [label for label, _ in lc.curve_labels(curves)] == [
         "go-skill (near-optimal, to 10000)", "go-skill (near-optimal, to 20000)", "bc-floor (near-optimal)",
     ]  # fmt: skip
+
+
+def test_curve_plot_has_one_row_per_split_and_a_table_row_per_curve(tmp_path):
+    """--plot: both splits' curves in one figure (a row of success and return panels per split), every curve a
+    row of learning_curves.md with its success at each of its iterations and blanks elsewhere."""
+    import matplotlib.pyplot as plt
+
+    lc = load_script("learning_curve")
+    paths = []
+    for i, (method, quality, its) in enumerate(
+        [("bc-floor", "near-optimal", (2000, 4000)), ("mtdt", "sub-optimal", (2000, 6000))]
+    ):
+        pts = [{"iteration": k, "success": 0.1 * (i + 1), "return": 100.0} for k in its]
+        path = tmp_path / f"c{i}.json"
+        path.write_text(json.dumps({"format_version": lc.CURVE_VERSION, "method": method,
+                                    "data_quality": quality, "points": pts}))  # fmt: skip
+        paths.append(str(path))
+    lc.plot_curves(paths, str(tmp_path))
+    assert plt.imread(tmp_path / "learning_curves.png").shape[0] == 2 * 4 * 120  # two rows of 4-inch panels
+    rows = (tmp_path / "learning_curves.md").read_text().splitlines()
+    assert rows[0] == "| success at iteration | 2000 | 4000 | 6000 |"
+    assert rows[2:] == ["| bc-floor (near-optimal) | 0.100 | 0.100 |  |", "| mtdt (sub-optimal) | 0.200 |  | 0.200 |"]
