@@ -332,6 +332,23 @@ def test_sac_stop_and_resume_is_bit_exact(sac):
     assert not ck.exists()
 
 
+@pytest.mark.slow
+def test_sac_shorter_run_is_the_first_episodes_of_the_longer_one(sac, tmp_path):
+    """--total-timesteps only ends the loop: a run of half the steps holds, bit for bit, the first half of the
+    longer run's episodes (its Sub-Optimal split), although their evaluations fall at other steps (docs/data.md)."""
+    assert sac.full.proc.returncode == 0, describe(sac.full.proc)
+    args = [a if a != "1500" else "1000" for a in SAC_ARGS]
+    short = run_collect([*args, "--data-dir", tmp_path / "data"], cwd=tmp_path)
+    assert short.returncode == 0, describe(short)
+    assert "step 1000: eval success" in short.stdout and "step 750: eval success" in short.stdout
+    (whole, _), (half, meta) = raw_arrays(sac.full.path), raw_arrays(tmp_path / "data/reach-v3.npz")
+    assert sorted(half) == sorted(whole) and meta["args"]["total_timesteps"] == 1000
+    for key in whole:
+        assert half[key].shape[0] == 2 and whole[key].shape[0] == 3, key
+        assert half[key].dtype == whole[key].dtype and np.array_equal(half[key], whole[key][:2]), f"key {key!r}"
+    assert not np.array_equal(whole["actions"][1], whole["actions"][2])  # the episodes differ: not a vacuous match
+
+
 # ----------------------------------------------------------------------------------------------
 # 4. bad input: one line naming the problem, no traceback
 # ----------------------------------------------------------------------------------------------
