@@ -116,9 +116,10 @@ class Args:
     vq_alpha: float | None = None
     """alpha of Eq. 3, the commitment weight. Default: 1.0 on a per-dimension mean for --codebook ema (official,
     with the action loss also a per-dimension mean); 0.25 on the squared L2 summed over dims for grad (VQ-VAE's)"""
-    decoder_embedding: Literal["shared", "separate"] = "separate"
+    decoder_embedding: Literal["shared", "separate"] = "shared"
     """shared: one linear embedding for the skill and the reached goals z_{t,h}, which live in the same goal
-    space (official); separate: one each"""
+    space (official; the default since 2026-12-20, docs/implementation.md item 9); separate: one each (this
+    code's first layout)"""
     decoder_input_ln: bool = False
     """LayerNorm over the decoder's input tokens (official); --no-decoder-input-ln: none"""
     decoder_positions: Literal["timestep", "token"] = "token"
@@ -170,6 +171,11 @@ class Args:
     """Table 2: enhancement samples windows uniformly instead of uniformly per skill class"""
     multi_head: bool = False
     """MH-GO-Skill (Sec. 5.2): one action head per skill code in the decoder"""
+
+
+# Args of runs saved before --decoder-embedding existed (and before its default moved to the official "shared"):
+# what those runs trained with, for reading their stored args
+LEGACY_SKILL_ARGS = {"decoder_embedding": "separate"}
 
 
 # ----------------------------------------------------------------------------------------------

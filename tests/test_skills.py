@@ -816,6 +816,12 @@ def test_checkpoint_without_the_newer_config_fields_loads_with_their_defaults():
     with pytest.raises(gu.CheckpointError, match=r"old\.pt: field 'model_args': n_codes not in SkillModelConfig"):
         gu.build_from_checkpoint(es.SkillModel, {"model_args": {**args, "n_codes": 8}, "model": {}}, "old.pt")
 
+    # the default layout moved to the shared embedding (2026-12-20): a new run builds it, an old run's stored
+    # args (without the field) still read as the separate layout it trained with
+    assert es.model_config(es.Args(), 39).decoder_embedding == "shared"
+    old_run_args = {k: v for k, v in dataclasses.asdict(es.Args()).items() if k != "decoder_embedding"}
+    assert es.Args(**{**es.LEGACY_SKILL_ARGS, **old_run_args}).decoder_embedding == "separate"
+
     policy = tiny_policy(context_len=3, prompt_len=2)
     old_policy = {k: v for k, v in dataclasses.asdict(policy.cfg).items() if k not in ("prompt_layernorm", "init")}
     ck = {"model_args": old_policy, "model": policy.state_dict()}
