@@ -120,8 +120,9 @@ class Args:
     """shared: one linear embedding for the skill and the reached goals z_{t,h}, which live in the same goal
     space (official; the default since 2026-12-20, docs/implementation.md item 9); separate: one each (this
     code's first layout)"""
-    decoder_input_ln: bool = False
-    """LayerNorm over the decoder's input tokens (official); --no-decoder-input-ln: none"""
+    decoder_input_ln: bool = True
+    """LayerNorm over the decoder's input tokens (official; the default since 2026-12-21, docs/implementation.md
+    item 9); --no-decoder-input-ln: none (this code's first layout)"""
     decoder_positions: Literal["timestep", "token"] = "token"
     """timestep: a learned embedding of the step h in the window added to the step's tokens, none on the skill
     token (official); token: a learned position embedding per token of the 1 + 3H"""
@@ -173,9 +174,9 @@ class Args:
     """MH-GO-Skill (Sec. 5.2): one action head per skill code in the decoder"""
 
 
-# Args of runs saved before --decoder-embedding existed (and before its default moved to the official "shared"):
-# what those runs trained with, for reading their stored args
-LEGACY_SKILL_ARGS = {"decoder_embedding": "separate"}
+# Args of runs saved before --decoder-embedding and --decoder-input-ln existed (and before their defaults moved to
+# the official layout): what those runs trained with, for reading their stored args
+LEGACY_SKILL_ARGS = {"decoder_embedding": "separate", "decoder_input_ln": False}
 
 
 # ----------------------------------------------------------------------------------------------

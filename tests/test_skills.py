@@ -816,11 +816,15 @@ def test_checkpoint_without_the_newer_config_fields_loads_with_their_defaults():
     with pytest.raises(gu.CheckpointError, match=r"old\.pt: field 'model_args': n_codes not in SkillModelConfig"):
         gu.build_from_checkpoint(es.SkillModel, {"model_args": {**args, "n_codes": 8}, "model": {}}, "old.pt")
 
-    # the default layout moved to the shared embedding (2026-12-20): a new run builds it, an old run's stored
-    # args (without the field) still read as the separate layout it trained with
+    # the default layout moved to the shared embedding (2026-12-20) and the input LayerNorm (2026-12-21): a new run
+    # builds them, an old run's stored args (without the fields) still read as the layout it trained with
     assert es.model_config(es.Args(), 39).decoder_embedding == "shared"
-    old_run_args = {k: v for k, v in dataclasses.asdict(es.Args()).items() if k != "decoder_embedding"}
-    assert es.Args(**{**es.LEGACY_SKILL_ARGS, **old_run_args}).decoder_embedding == "separate"
+    assert es.model_config(es.Args(), 39).decoder_input_ln is True
+    for field, before in (("decoder_embedding", "separate"), ("decoder_input_ln", False)):
+        old_run_args = {k: v for k, v in dataclasses.asdict(es.Args()).items() if k != field}
+        assert getattr(es.Args(**{**es.LEGACY_SKILL_ARGS, **old_run_args}), field) == before
+        # and a run saved after the field existed keeps what it stored
+        assert getattr(es.Args(**{**es.LEGACY_SKILL_ARGS, **dataclasses.asdict(es.Args())}), field) != before
 
     policy = tiny_policy(context_len=3, prompt_len=2)
     old_policy = {k: v for k, v in dataclasses.asdict(policy.cfg).items() if k not in ("prompt_layernorm", "init")}
