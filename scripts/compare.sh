@@ -22,7 +22,8 @@
 #              the official code's choices (docs/implementation.md, "Parity"): official-choices (all of them),
 #              official-skill (the skill-model side), official-policy (the policy side), one at a time:
 #              ema-codebook shared-embedding (the default since 2026-12-20) input-ln (the default since
-#              2026-12-21) timestep-positions gpt2-init;
+#              2026-12-21) timestep-positions gpt2-init; gpt2-ema (the two single swaps that tied, together,
+#              on top of the defaults);
 #              single swaps back on the skill model's side: separate-embedding, no-input-ln (the first layout's);
 #              Figure 6 (one factor at a time): h5 h20 (skill horizon H), m8 m32 (codebook size M), z32 z128 (code
 #              size |Z|), te10 te50 (extraction share t_e of ITERS);
@@ -88,6 +89,7 @@ job() {  # job <quality> <method> <seed>: train and evaluate one run
     no-input-ln) xs="--no-decoder-input-ln" ;;  # the skill model's first layout: no input LayerNorm
     timestep-positions) xs="--decoder-positions timestep" ;;
     gpt2-init) xs="--init gpt2" xp="--init gpt2" ;; history-ln) xp="--no-prompt-layernorm" ;;
+    gpt2-ema) xs="--init gpt2 --codebook ema --reseed-every 0" xp="--init gpt2" ;;  # the two ties together
     go-skill-equal-steps) ex=$((ITERS / 4)) both=$((ITERS / 4)) ;;
     # Figure 6, one factor at a time (the default is H 10, M 16, |Z| 64, t_e 30 %): scripts/hparam_sweep.sh
     h5) xs="--horizon 5" ;;                     h20) xs="--horizon 20" ;;
