@@ -107,10 +107,10 @@ class Args:
     """dropout in the decoder"""
     encoder_hidden: int = 256
     """hidden width of the goal-encoder MLP"""
-    codebook: Literal["ema", "grad"] = "grad"
+    codebook: Literal["ema", "grad"] = "ema"
     """ema: the official codebook, codes are exponential moving averages of the goals assigned to them (decay
-    --ema-decay), the encoder pulled by a commitment term alone; grad: Eq. 3 as written, codes trained by the
-    gradient of ||sg[z] - e||^2"""
+    --ema-decay), the encoder pulled by a commitment term alone (the default since 2026-12-21, with --init gpt2:
+    docs/implementation.md item 9); grad: Eq. 3 as written, codes trained by the gradient of ||sg[z] - e||^2"""
     ema_decay: float = 0.8
     """--codebook ema: decay of the moving averages (official: 0.8)"""
     vq_alpha: float | None = None
@@ -126,9 +126,9 @@ class Args:
     decoder_positions: Literal["timestep", "token"] = "token"
     """timestep: a learned embedding of the step h in the window added to the step's tokens, none on the skill
     token (official); token: a learned position embedding per token of the 1 + 3H"""
-    init: Literal["gpt2", "torch"] = "torch"
-    """gpt2: transformer-block Linear weights N(0, 0.02), biases 0 (official, via HF GPT-2); torch: PyTorch's
-    default initialisation"""
+    init: Literal["gpt2", "torch"] = "gpt2"
+    """gpt2: transformer-block Linear weights N(0, 0.02), biases 0 (official, via HF GPT-2; the default since
+    2026-12-21); torch: PyTorch's default initialisation"""
 
     # optimisation
     lr: float = 3e-4
@@ -147,10 +147,10 @@ class Args:
     """skill enhancement iterations"""
     kmeans_init_step: int = 500
     """extraction steps with continuous goals before the codebook is set by k-means on them"""
-    reseed_every: int = 500
+    reseed_every: int = 0
     """re-seed codes unused over this many extraction steps with current goal embeddings; never within the
     last this many steps of extraction, so every saved code is one the model trained against. 0: never
-    (official)"""
+    (official; the default since 2026-12-21, with the EMA codebook; before: 500, and 100 in the quick start)"""
     log_every: int = 100
     """TensorBoard interval"""
     save_every: int = 5000
@@ -174,9 +174,9 @@ class Args:
     """MH-GO-Skill (Sec. 5.2): one action head per skill code in the decoder"""
 
 
-# Args of runs saved before --decoder-embedding and --decoder-input-ln existed (and before their defaults moved to
-# the official layout): what those runs trained with, for reading their stored args
-LEGACY_SKILL_ARGS = {"decoder_embedding": "separate", "decoder_input_ln": False}
+# Args of runs saved before the parity options existed (2026-12-15; their defaults moved to the official choices
+# since): what those runs trained with, for reading their stored args
+LEGACY_SKILL_ARGS = {"decoder_embedding": "separate", "decoder_input_ln": False, "codebook": "grad", "init": "torch"}
 
 
 # ----------------------------------------------------------------------------------------------

@@ -21,10 +21,11 @@
 #              entropy, the official trainer's) no-augment;
 #              the official code's choices (docs/implementation.md, "Parity"): official-choices (all of them),
 #              official-skill (the skill-model side), official-policy (the policy side), one at a time:
-#              ema-codebook shared-embedding (the default since 2026-12-20) input-ln (the default since
-#              2026-12-21) timestep-positions gpt2-init; gpt2-ema (the two single swaps that tied, together,
-#              on top of the defaults);
-#              single swaps back on the skill model's side: separate-embedding, no-input-ln (the first layout's);
+#              on top of the defaults of 2026-12-20 (PREV_SKILL below: shared embedding, gradient codebook):
+#              ema-codebook input-ln (the defaults of 2026-12-21 morning) timestep-positions gpt2-init,
+#              separate-embedding (the defaults before 2026-12-20), shared-embedding = no-input-ln (2026-12-20's);
+#              gpt2-ema: the defaults since 2026-12-21 (= go-skill: input LayerNorm, EMA codebook without
+#              re-seeding, GPT-2 init); single swaps back from them: grad-codebook, torch-init;
 #              Figure 6 (one factor at a time): h5 h20 (skill horizon H), m8 m32 (codebook size M), z32 z128 (code
 #              size |Z|), te10 te50 (extraction share t_e of ITERS);
 #              first-policy: the policy's first defaults (focal loss, LayerNorm over the prompt too, PyTorch init);
@@ -58,7 +59,10 @@ if [ "$DATA" = data/mixed ] && [ ! -f data/mixed/reach-v3.npz ]; then  # the qui
 elif [ "$DATA" = data ] && [ ! -f data/reach-v3.npz ]; then  # the first quick start's near-expert scripted data
   $PY collect_sac.py --behavior scripted --tasks mt10 --episodes-per-task 50 --num-workers 2
 fi
-export SKILL="--n-layers 2 --d-model 128 --n-heads 4 --encoder-hidden 128 --warmup-steps 100 --reseed-every 100"
+export SKILL="--n-layers 2 --d-model 128 --n-heads 4 --encoder-hidden 128 --warmup-steps 100"
+# the skill model's defaults of 2026-12-20 (the shared embedding, no input LayerNorm, the gradient codebook re-seeded
+# every 100 steps, PyTorch init): the single swaps below were measured on top of them, and keep them
+export PREV_SKILL="--codebook grad --reseed-every 100 --init torch --no-decoder-input-ln"
 export POLICY="--n-layers 2 --d-model 128 --n-heads 4 --context-len 10 --prompt-len 5 --warmup-steps 100"
 export OFFICIAL_SKILL="--codebook ema --reseed-every 0 --decoder-embedding shared --decoder-input-ln \
   --decoder-positions timestep --init gpt2"
@@ -82,14 +86,15 @@ job() {  # job <quality> <method> <seed>: train and evaluate one run
     no-augment) xp="--no-augment" ;;
     official-choices) xs=$OFFICIAL_SKILL xp=$OFFICIAL_POLICY ;;
     official-skill) xs=$OFFICIAL_SKILL ;;      official-policy) xp=$OFFICIAL_POLICY ;;
-    ema-codebook) xs="--codebook ema --reseed-every 0" ;;
-    shared-embedding) xs="--decoder-embedding shared" ;;  # = the default since 2026-12-20
-    separate-embedding) xs="--decoder-embedding separate" ;;  # the skill model's first layout
-    input-ln) xs="--decoder-input-ln" ;;  # = the default since 2026-12-21
-    no-input-ln) xs="--no-decoder-input-ln" ;;  # the skill model's first layout: no input LayerNorm
-    timestep-positions) xs="--decoder-positions timestep" ;;
-    gpt2-init) xs="--init gpt2" xp="--init gpt2" ;; history-ln) xp="--no-prompt-layernorm" ;;
-    gpt2-ema) xs="--init gpt2 --codebook ema --reseed-every 0" xp="--init gpt2" ;;  # the two ties together
+    ema-codebook) xs="$PREV_SKILL --codebook ema --reseed-every 0" ;;
+    shared-embedding) xs="$PREV_SKILL --decoder-embedding shared" ;;  # the defaults of 2026-12-20
+    separate-embedding) xs="$PREV_SKILL --decoder-embedding separate" ;;  # the defaults before 2026-12-20
+    input-ln) xs="$PREV_SKILL --decoder-input-ln" ;;  # the defaults of 2026-12-21 morning
+    no-input-ln) xs=$PREV_SKILL ;;  # = shared-embedding
+    timestep-positions) xs="$PREV_SKILL --decoder-positions timestep" ;;
+    gpt2-init) xs="$PREV_SKILL --init gpt2" xp="--init gpt2" ;; history-ln) xp="--no-prompt-layernorm" ;;
+    gpt2-ema) xs="--init gpt2 --codebook ema --reseed-every 0" xp="--init gpt2" ;;  # = the defaults since 2026-12-21
+    grad-codebook) xs="--codebook grad --reseed-every 100" ;;  torch-init) xs="--init torch" ;;  # single swaps back
     go-skill-equal-steps) ex=$((ITERS / 4)) both=$((ITERS / 4)) ;;
     # Figure 6, one factor at a time (the default is H 10, M 16, |Z| 64, t_e 30 %): scripts/hparam_sweep.sh
     h5) xs="--horizon 5" ;;                     h20) xs="--horizon 20" ;;

@@ -33,7 +33,7 @@ for s in ${seeds[@]}; do
     ck=$OUT/ck/$q/s$s run=$OUT/runs/pretrained-$q/s$s log=$OUT/logs/$q-s$s.log
     [ -f "$ck/skills.pt" ] || $PY extract_skills.py --tasks ml45-train --data-dir "$OUT/data" --data-quality "$q" \
       --seed "$s" $SIZES --encoder-hidden 128 --extract-iters $ex --enhance-iters $both --kmeans-init-step $((ex / 6)) \
-      --reseed-every 100 --warmup-steps 100 --batch-per-task 4 --output-dir "$ck" >> "$log" 2>&1
+      --warmup-steps 100 --batch-per-task 4 --output-dir "$ck" >> "$log" 2>&1
     [ -f "$ck/policy.pt" ] || $PY train_policy.py --tasks ml45-train --data-dir "$OUT/data" --data-quality "$q" \
       --seed "$s" $SIZES --context-len 10 --prompt-len 5 --warmup-steps 100 --batch-per-task 2 --iters $both \
       --skill-checkpoint "$ck/skills_extract.pt" --output-dir "$ck" >> "$log" 2>&1

@@ -816,11 +816,14 @@ def test_checkpoint_without_the_newer_config_fields_loads_with_their_defaults():
     with pytest.raises(gu.CheckpointError, match=r"old\.pt: field 'model_args': n_codes not in SkillModelConfig"):
         gu.build_from_checkpoint(es.SkillModel, {"model_args": {**args, "n_codes": 8}, "model": {}}, "old.pt")
 
-    # the default layout moved to the shared embedding (2026-12-20) and the input LayerNorm (2026-12-21): a new run
-    # builds them, an old run's stored args (without the fields) still read as the layout it trained with
-    assert es.model_config(es.Args(), 39).decoder_embedding == "shared"
-    assert es.model_config(es.Args(), 39).decoder_input_ln is True
-    for field, before in (("decoder_embedding", "separate"), ("decoder_input_ln", False)):
+    # the default layout moved to the shared embedding (2026-12-20), the input LayerNorm, the EMA codebook and the
+    # GPT-2 init (2026-12-21): a new run builds them, an old run's stored args (without the fields) still read as
+    # the layout it trained with
+    new = es.model_config(es.Args(), 39)
+    assert (new.decoder_embedding, new.decoder_input_ln, new.codebook, new.init) == ("shared", True, "ema", "gpt2")
+    assert es.Args().reseed_every == 0  # the EMA codebook without re-seeding (official)
+    legacy = (("decoder_embedding", "separate"), ("decoder_input_ln", False), ("codebook", "grad"), ("init", "torch"))
+    for field, before in legacy:
         old_run_args = {k: v for k, v in dataclasses.asdict(es.Args()).items() if k != field}
         assert getattr(es.Args(**{**es.LEGACY_SKILL_ARGS, **old_run_args}), field) == before
         # and a run saved after the field existed keeps what it stored
