@@ -110,7 +110,7 @@ class Args:
     codebook: Literal["ema", "grad"] = "ema"
     """ema: the official codebook, codes are exponential moving averages of the goals assigned to them (decay
     --ema-decay), the encoder pulled by a commitment term alone (the default since 2026-12-21, with --init gpt2:
-    docs/implementation.md item 9); grad: Eq. 3 as written, codes trained by the gradient of ||sg[z] - e||^2"""
+    docs/implementation.md item 6); grad: Eq. 3 as written, codes trained by the gradient of ||sg[z] - e||^2"""
     ema_decay: float = 0.8
     """--codebook ema: decay of the moving averages (official: 0.8)"""
     vq_alpha: float | None = None
