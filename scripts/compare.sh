@@ -30,6 +30,8 @@
 #              size |Z|), te10 te50 (extraction share t_e of ITERS);
 #              first-policy: the policy's first defaults (focal loss, LayerNorm over the prompt too, PyTorch init);
 #              single swaps back: focal prompt-ln
+#              prompt-dt-first-policy, mtdt-first-policy: the flat DTs with the policy's first layout (LayerNorm
+#              over the prompt too, PyTorch init; the DTs' loss is the action MSE either way)
 #              harmodt, mtdiff-p: the paper's two other baselines (baselines/harmodt.py, baselines/mtdiff_p.py;
 #              HarmoDT with the official mask values, MTDiff-P with its official K* = 20, C = 2 and H = 32 and a
 #              10-step DDIM planner at evaluation);
@@ -73,6 +75,7 @@ resume_flag() { [ -f "$1" ] && echo --resume || true; }  # an unfinished trainin
 export -f resume_flag
 [ "${OVERLAP:-0}" = 1 ] && [ "${JOBS:-2}" != 1 ] && echo "warning: OVERLAP=1 runs two processes per GO-Skill job: use JOBS=1 on two cores"
 export FIRST_POLICY="--policy-loss focal --prompt-layernorm --init torch"  # the policy's defaults before
+export FIRST_DT="--prompt-layernorm --init torch"  # the same for the flat DTs (no skill loss)
 job() {  # job <quality> <method> <seed>: train and evaluate one run
   local q=$1 m=$2 s=$3 ck=$OUT/ck/$1/$2/s$3 out=$OUT/results/$1/$2/s$3 xs="" xp=""
   local common="--tasks mt10 --data-dir $DATA --data-quality $q --seed $s"
@@ -133,8 +136,10 @@ job() {  # job <quality> <method> <seed>: train and evaluate one run
         --eval-denoise-steps 10 --batch-per-task 8 --iters "$ITERS" $SNAP $(resume_flag "$ck/policy_last.pt") \
         --output-dir "$ck"; } &&
       curve && $PY evaluate.py --seed "$s" --policy-checkpoint "$ck/policy.pt" --output-dir "$out" ;;
-    prompt-dt|mtdt|mh-prompt-dt|mh-mtdt|bc)  # ITERS policy steps
-      { [ -f "$ck/policy.pt" ] || $PY train_policy.py --policy "$m" $common $POLICY --iters "$ITERS" $SNAP \
+    prompt-dt|mtdt|mh-prompt-dt|mh-mtdt|bc|prompt-dt-first-policy|mtdt-first-policy)  # ITERS policy steps
+      if [ "${m%-first-policy}" != "$m" ]; then xp=$FIRST_DT; fi
+      { [ -f "$ck/policy.pt" ] || $PY train_policy.py --policy "${m%-first-policy}" $common $POLICY $xp \
+        --iters "$ITERS" $SNAP \
         $(resume_flag "$ck/policy_last.pt") --output-dir "$ck"; } &&
       curve && $PY evaluate.py --seed "$s" --policy-checkpoint "$ck/policy.pt" --output-dir "$out" ;;
     *)  # k-means after 1/6 of extraction (100 of 600 at 2000 iterations)
