@@ -75,7 +75,7 @@ resume_flag() { [ -f "$1" ] && echo --resume || true; }  # an unfinished trainin
 export -f resume_flag
 [ "${OVERLAP:-0}" = 1 ] && [ "${JOBS:-2}" != 1 ] && echo "warning: OVERLAP=1 runs two processes per GO-Skill job: use JOBS=1 on two cores"
 export FIRST_POLICY="--policy-loss focal --prompt-layernorm --init torch"  # the policy's defaults before
-export FIRST_DT="--prompt-layernorm --init torch"  # the same for the flat DTs (no skill loss)
+export FIRST_DT="--prompt-layernorm --init torch"  # the same for the flat DTs
 job() {  # job <quality> <method> <seed>: train and evaluate one run
   local q=$1 m=$2 s=$3 ck=$OUT/ck/$1/$2/s$3 out=$OUT/results/$1/$2/s$3 xs="" xp=""
   local common="--tasks mt10 --data-dir $DATA --data-quality $q --seed $s"
@@ -86,6 +86,7 @@ job() {  # job <quality> <method> <seed>: train and evaluate one run
     mh) xs="--multi-head" ;;                   no-focal) xp="--policy-loss ce" ;;  # = the default now
     focal) xp="--policy-loss focal" ;;         prompt-ln) xp="--prompt-layernorm" ;;
     first-policy) xp=$FIRST_POLICY ;;
+    prompt-dt-first-policy|mtdt-first-policy) xp=$FIRST_DT ;;  # the flat DTs: no skill loss to swap
     no-augment) xp="--no-augment" ;;
     official-choices) xs=$OFFICIAL_SKILL xp=$OFFICIAL_POLICY ;;
     official-skill) xs=$OFFICIAL_SKILL ;;      official-policy) xp=$OFFICIAL_POLICY ;;
@@ -137,7 +138,6 @@ job() {  # job <quality> <method> <seed>: train and evaluate one run
         --output-dir "$ck"; } &&
       curve && $PY evaluate.py --seed "$s" --policy-checkpoint "$ck/policy.pt" --output-dir "$out" ;;
     prompt-dt|mtdt|mh-prompt-dt|mh-mtdt|bc|prompt-dt-first-policy|mtdt-first-policy)  # ITERS policy steps
-      if [ "${m%-first-policy}" != "$m" ]; then xp=$FIRST_DT; fi
       { [ -f "$ck/policy.pt" ] || $PY train_policy.py --policy "${m%-first-policy}" $common $POLICY $xp \
         --iters "$ITERS" $SNAP \
         $(resume_flag "$ck/policy_last.pt") --output-dir "$ck"; } &&
