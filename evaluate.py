@@ -335,6 +335,7 @@ def load_agent(skill_path: str, policy_path: str, device, target_return=None, se
         require_same_skill_set(policy_ck, policy_path, skill_ck["skill_set_id"], skill_path)
         if skill_ck.get("stage") != "enhance":
             print(f"warning: {skill_path} is the skill model before enhancement (stage {skill_ck.get('stage')!r})")
+        policy_ck = dict(policy_ck, skill_compute=skill_ck.get("compute"))  # for results.json's "compute"
     return SeqAgent(
         policy=policy,
         policy_ck=policy_ck,
@@ -371,6 +372,8 @@ def evaluate_and_write(agent, policy_ck: dict, tasks: list[str], args, extra: di
         benchmark_seed=policy_ck["benchmark_seed"],
         policy=policy_ck["policy"],
         goals=args.goals,
+        # the training's precision, threads and torch (None: a checkpoint written before 2026-12-22)
+        compute={"policy": policy_ck.get("compute"), "skill_model": policy_ck.get("skill_compute")},
         env_steps_per_second=raw["env_steps_per_second"],
         raw_env_steps_per_second=raw["raw_env_steps_per_second"],
     )

@@ -549,6 +549,21 @@ def native_bf16(device: torch.device) -> bool:
     return bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
 
 
+def compute_record(args) -> dict:
+    """What made a run's numbers besides its args, for its checkpoints and results.json: the effective training
+    precision (bf16 autocast on CUDA and on CPUs with AMX / avx512_bf16, else fp32), the device kind, the CPU
+    threads and the torch version. bf16 and fp32 CPUs give other digits for the same command (docs/results.md),
+    so scripts/report.py refuses to average runs of different precisions."""
+    device = torch.device("cuda" if getattr(args, "cuda", False) and torch.cuda.is_available() else "cpu")
+    bf16 = getattr(args, "bf16", False) and native_bf16(device)
+    return {
+        "precision": "bf16" if bf16 else "fp32",
+        "device": device.type,
+        "threads": torch.get_num_threads(),
+        "torch": str(torch.__version__),  # a plain str: TorchVersion does not load with weights_only=True
+    }
+
+
 def setup(args):
     """Seeds, device and autocast shared by the training stages; prints a one-line device report."""
     random.seed(args.seed)

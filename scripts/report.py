@@ -52,7 +52,14 @@ def aggregate(paths: list[str]) -> dict:
                 f"{p}: key 'tasks': expected the tasks of {paths[0]} ({', '.join(tasks)}), "
                 f"found {', '.join(r['tasks'])}"
             )
-    out = {"tasks": {}, "runs": paths}
+    precision = {p: run_precision(r) for p, r in zip(paths, runs)}
+    kinds = sorted({v for v in precision.values() if v is not None})
+    if len(kinds) > 1:  # bf16 and fp32 CPUs give other digits for the same command: one mean per kind
+        raise GoSkillError(
+            "key 'compute.precision': expected one training precision across the runs, found "
+            + "; ".join(f"{k}: {', '.join(p for p, v in precision.items() if v == k)}" for k in kinds)
+        )
+    out = {"tasks": {}, "runs": paths, "precision": kinds[0] if kinds else None}
     for t in tasks:
         sr = [r["tasks"][t]["success_rate"] for r in runs]
         mr = [r["tasks"][t]["mean_return"] for r in runs]
@@ -67,6 +74,15 @@ def aggregate(paths: list[str]) -> dict:
         vals = [r[key] for r in runs]
         out[key], out[f"{key}_std"] = float(np.mean(vals)), float(np.std(vals))
     return out
+
+
+def run_precision(r: dict) -> str | None:
+    """The training precision of one results.json (an aggregate's own key; a run's from its checkpoints' compute
+    records, "bf16+fp32" if its skill model and policy differ); None for results written before the record."""
+    if "runs" in r:
+        return r.get("precision")
+    found = sorted({c["precision"] for c in (r.get("compute") or {}).values() if c})
+    return "+".join(found) or None
 
 
 def read_results(p: str) -> dict:

@@ -218,6 +218,44 @@ def test_aggregate_with_a_malformed_task_entry_is_one_line(tmp_path):
     assert not (tmp_path / "agg" / "results.json").exists()
 
 
+def test_aggregate_refuses_runs_of_two_training_precisions(tmp_path):
+    import json
+
+    def run(precision):
+        c = None if precision is None else {"precision": precision, "device": "cpu", "threads": 1, "torch": "x"}
+        return {
+            "tasks": {"reach-v3": {"success_rate": 1.0, "mean_return": 10.0, "episodes": 5}},
+            "mean_success_rate": 1.0,
+            "mean_return": 10.0,
+            "compute": {"policy": c, "skill_model": c},
+        }
+
+    for name, p in (("a", "bf16"), ("b", "fp32"), ("c", None), ("d", "fp32")):
+        (tmp_path / f"{name}.json").write_text(json.dumps(run(p)))
+    proc = run_cli(
+        "evaluate",
+        ["--aggregate", tmp_path / "a.json", tmp_path / "b.json", "--output-dir", tmp_path / "agg"],
+        tmp_path,
+    )
+    assert_one_error_line(proc, "compute.precision", "bf16: " + str(tmp_path / "a.json"), str(tmp_path / "b.json"))
+    assert not (tmp_path / "agg" / "results.json").exists()
+    # one precision (a run written before the record counts as unknown, not as a second kind): aggregated
+    proc = run_cli(
+        "evaluate",
+        [
+            "--aggregate",
+            tmp_path / "b.json",
+            tmp_path / "c.json",
+            tmp_path / "d.json",
+            "--output-dir",
+            tmp_path / "agg",
+        ],
+        tmp_path,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads((tmp_path / "agg" / "results.json").read_text())["precision"] == "fp32"
+
+
 @pytest.mark.slow
 def test_truncated_sac_resume_checkpoint_is_one_line(tmp_path):
     ck_dir = tmp_path / "data" / "sac_checkpoints"

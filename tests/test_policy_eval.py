@@ -396,6 +396,12 @@ def test_integration_four_stages(dataset, skills_a, policies, evaluation):
     assert res["mean_return"] == pytest.approx(np.mean([v["mean_return"] for v in res["tasks"].values()]))
     assert res["skill_checkpoint"] == str(evaluation.skill) and res["policy_checkpoint"] == str(evaluation.policy)
     assert res["seed"] == 1
+    # the effective training precision of both checkpoints (bf16 and fp32 CPUs give other digits), in results.json
+    sck = torch.load(evaluation.skill, weights_only=False)
+    for key, ck in (("policy", pck), ("skill_model", sck)):
+        want = "bf16" if ck["args"]["bf16"] and gu.native_bf16(torch.device("cpu")) else "fp32"
+        assert ck["compute"]["precision"] == want and ck["compute"]["device"] == "cpu"
+        assert res["compute"][key] == ck["compute"] and res["compute"][key]["torch"] == str(torch.__version__)
     md = (evaluation.out / "results.md").read_text()
     assert all(t in md for t in TASKS) and "mean" in md
     png = (evaluation.out / "skill_usage_eval.png").read_bytes()
