@@ -177,9 +177,12 @@ def main(args: Args) -> None:
         curve = None
     first = load_checkpoint(os.path.join(args.run_dir, f"policy_{ks[0]}.pt"), "policy")
     if curve is None:
+        skill0 = os.path.join(args.run_dir, f"skills_enhance_{ks[0]}.pt")
+        skill_compute = load_checkpoint(skill0, "skill_model").get("compute") if first["policy"] == "go-skill" else None
         curve = {"format_version": CURVE_VERSION, "method": args.method, "args": asdict(args), "points": [],
                  "policy": first["policy"], "data_quality": first["data_quality"],
-                 "benchmark_seed": first["benchmark_seed"], "training_seed": first["args"]["seed"]}  # fmt: skip
+                 "benchmark_seed": first["benchmark_seed"], "training_seed": first["args"]["seed"],
+                 "compute": {"policy": first.get("compute"), "skill_model": skill_compute}}  # fmt: skip
     done = {q["policy_iteration"] for q in curve["points"]}
     for k in ks:
         if k in done:

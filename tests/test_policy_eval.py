@@ -896,6 +896,7 @@ def test_snapshots_leave_training_unchanged_and_the_curve_deploys_them(skills_a,
     res = json.loads((tmp_path / "eval" / "results.json").read_text())
     assert curve["points"][-1]["success"] == res["mean_success_rate"]
     assert curve["points"][-1]["return"] == pytest.approx(res["mean_return"], rel=1e-9)
+    assert curve["compute"] == res["compute"] and curve["compute"]["policy"]["precision"] in ("bf16", "fp32")
 
 
 def test_top_fraction_keeps_each_tasks_best_episodes_in_collection_order():
