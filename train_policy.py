@@ -560,12 +560,14 @@ def train_steps(
     writer=None,
     desc="policy",
     log_prefix: str = "",
+    total: int | None = None,
 ):
     """The policy's training loop (Algorithm 2); also driven by finetune_ml45.py. Returns the losses as one
-    tensor (kept on the device: no host sync per step; `.item()` only at log time)."""
+    tensor (kept on the device: no host sync per step; `.item()` only at log time). `total`: the run's last
+    iteration, so the progress line counts the whole run, not this stretch between two saves."""
     model.train()
     losses, t0 = [], time.time()
-    bar = progress(range(start, start + n_steps), desc=desc)
+    bar = progress(range(start, start + n_steps), total=total or start + n_steps, desc=desc, initial=start)
     for step in bar:
         loss, pred, target, mask = policy_step(
             model=model, opt=opt, sched=sched, sampler=sampler, args=args, gen=gen, amp=amp
@@ -716,7 +718,7 @@ def train_loop(
         n = min(args.iters, *(step + e - step % e for e in every)) - step
         losses = train_steps(
             model=model, opt=opt, sched=sched, sampler=sampler, args=args, gen=gen, amp=amp, n_steps=n, start=step,
-            writer=writer,
+            writer=writer, total=args.iters,
         )  # fmt: skip
         step += n
         if hook_every and step % hook_every == 0:

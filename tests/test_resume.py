@@ -149,3 +149,21 @@ def test_policy_resume_is_bit_identical(tmp_path, dataset, uninterrupted):
     proc = run_stage("train_policy", [*base, "--iters", "40", "--resume"], tmp_path)
     assert "at iteration 20" in proc.stdout
     assert_same_weights(out / "policy.pt", uninterrupted / "policy" / "policy.pt")
+
+
+def test_progress_line_counts_the_whole_run_across_save_stretches(monkeypatch, capsys):
+    """train_loop trains in stretches between saves: the plain progress line (nohup, cluster logs) must count
+    the run's iterations (4/6 after the save at 3), not restart at each stretch (1/3)."""
+    from types import SimpleNamespace
+
+    import goskill_utils
+    import train_policy as tp
+
+    monkeypatch.setattr(goskill_utils._LogProgress, "EVERY", 0.0)
+    monkeypatch.setattr("sys.stderr.isatty", lambda: False)
+    monkeypatch.setattr(tp, "policy_step", lambda **kw: (torch.zeros(()), None, None, None))
+    args = SimpleNamespace(iters=6, save_every=3, snapshot_every=0, log_every=1)
+    model = torch.nn.Linear(1, 1)
+    tp.train_loop(args, model, None, None, None, None, None, 0, None, save=lambda step: None)
+    lines = [ln.split(" (")[0] for ln in capsys.readouterr().out.splitlines() if "/" in ln.split(" (")[0]]
+    assert lines == [f"policy: {k}/6" for k in range(1, 7)]
