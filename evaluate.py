@@ -346,6 +346,12 @@ def load_agent(skill_path: str, policy_path: str, device, target_return=None, se
     ), policy_ck
 
 
+def compute_of(policy_ck: dict) -> dict:
+    """results.json's `compute`: the training records (precision, threads, torch) of the policy and skill-model
+    checkpoints of a `load_agent` pair (None: a checkpoint written before 2026-12-22)."""
+    return {"policy": policy_ck.get("compute"), "skill_model": policy_ck.get("skill_compute")}
+
+
 def evaluate_and_write(agent, policy_ck: dict, tasks: list[str], args, extra: dict, out_dir: str) -> dict:
     recorder = None
     if getattr(args, "capture_video", False):
@@ -372,8 +378,7 @@ def evaluate_and_write(agent, policy_ck: dict, tasks: list[str], args, extra: di
         benchmark_seed=policy_ck["benchmark_seed"],
         policy=policy_ck["policy"],
         goals=args.goals,
-        # the training's precision, threads and torch (None: a checkpoint written before 2026-12-22)
-        compute={"policy": policy_ck.get("compute"), "skill_model": policy_ck.get("skill_compute")},
+        compute=compute_of(policy_ck),
         env_steps_per_second=raw["env_steps_per_second"],
         raw_env_steps_per_second=raw["raw_env_steps_per_second"],
     )

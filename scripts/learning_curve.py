@@ -27,7 +27,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 import torch  # noqa: E402
 
-from evaluate import load_agent, run_episodes, summarize  # noqa: E402
+from evaluate import compute_of, load_agent, run_episodes, summarize  # noqa: E402
 from goskill_utils import (  # noqa: E402
     GoSkillError,
     cli,
@@ -66,8 +66,8 @@ def snapshots(run_dir: str) -> list[int]:
     return sorted(ks)
 
 
-def evaluate_point(run_dir: str, k: int, args: Args) -> dict:
-    """Deploy snapshot k on fresh positions -> one curve point."""
+def evaluate_point(run_dir: str, k: int, args: Args) -> tuple[dict, dict]:
+    """Deploy snapshot k on fresh positions -> one curve point, and the pair's training records (`compute`)."""
     policy_path = os.path.join(run_dir, f"policy_{k}.pt")
     policy_ck = load_checkpoint(policy_path, "policy")
     skill_path, offset = None, 0
@@ -87,13 +87,14 @@ def evaluate_point(run_dir: str, k: int, args: Args) -> dict:
         args.seed, progress=False,
     )  # fmt: skip
     res = summarize(raw["tasks"])
-    return {
+    point = {
         "iteration": offset + k,
         "policy_iteration": k,
         "success": res["mean_success_rate"],
         "return": res["mean_return"],
         "success_per_task": {t: v["success_rate"] for t, v in res["tasks"].items()},
     }
+    return point, compute_of(policy_ck)
 
 
 def curve_labels(curves: list[dict]) -> list[tuple[str, list]]:
@@ -177,17 +178,15 @@ def main(args: Args) -> None:
         curve = None
     first = load_checkpoint(os.path.join(args.run_dir, f"policy_{ks[0]}.pt"), "policy")
     if curve is None:
-        skill0 = os.path.join(args.run_dir, f"skills_enhance_{ks[0]}.pt")
-        skill_compute = load_checkpoint(skill0, "skill_model").get("compute") if first["policy"] == "go-skill" else None
         curve = {"format_version": CURVE_VERSION, "method": args.method, "args": asdict(args), "points": [],
                  "policy": first["policy"], "data_quality": first["data_quality"],
-                 "benchmark_seed": first["benchmark_seed"], "training_seed": first["args"]["seed"],
-                 "compute": {"policy": first.get("compute"), "skill_model": skill_compute}}  # fmt: skip
+                 "benchmark_seed": first["benchmark_seed"], "training_seed": first["args"]["seed"]}  # fmt: skip
     done = {q["policy_iteration"] for q in curve["points"]}
     for k in ks:
         if k in done:
             continue
-        point = evaluate_point(args.run_dir, k, args)
+        point, compute = evaluate_point(args.run_dir, k, args)
+        curve.setdefault("compute", compute)  # every snapshot of a run has the same records
         curve["points"] = sorted([*curve["points"], point], key=lambda q: q["policy_iteration"])
         write_json(curve, out)
         it, succ, ret = point["iteration"], point["success"], point["return"]
