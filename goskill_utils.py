@@ -542,11 +542,28 @@ def pick_device(want_cuda: bool, prefix: str = ""):
     return torch.device("cuda" if want_cuda and torch.cuda.is_available() else "cpu")
 
 
+def cpu_flags() -> set[str]:
+    """The CPU's feature flags from /proc/cpuinfo (Linux); empty where that cannot be read."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
 def native_bf16(device: torch.device) -> bool:
     """Does this device compute bf16 natively (CUDA compute capability >= 8, or a CPU with AMX / avx512_bf16)?"""
     if device.type == "cuda":
         return torch.cuda.is_bf16_supported(including_emulation=False)
-    return bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    if not (torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()):
+        return False
+    # oneDNN also says yes on any AVX-512 CPU, where it emulates bf16: there bf16 autocast trained at 0.31-0.60x
+    # fp32's speed (docs/results.md, 2026-12-23), so on Linux also ask for the instructions themselves
+    flags = cpu_flags()
+    return not flags or bool(flags & {"avx512_bf16", "amx_bf16"})
 
 
 def compute_record(args) -> dict:

@@ -943,3 +943,15 @@ def test_curve_plot_has_one_row_per_split_and_a_table_row_per_curve(tmp_path):
     rows = (tmp_path / "learning_curves.md").read_text().splitlines()
     assert rows[0] == "| success at iteration | 2000 | 4000 | 6000 |"
     assert rows[2:] == ["| bc-floor (near-optimal) | 0.100 | 0.100 |  |", "| mtdt (sub-optimal) | 0.200 |  | 0.200 |"]
+
+
+def test_native_bf16_needs_the_instructions_not_onednns_word(monkeypatch):
+    """oneDNN reports bf16 on any AVX-512 CPU and emulates it there at 0.3-0.6x fp32's speed (docs/results.md):
+    bf16 autocast is taken only where the CPU has avx512_bf16 or AMX, and never where oneDNN says no."""
+    cpu = torch.device("cpu")
+    onednn = bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    monkeypatch.setattr(gu, "cpu_flags", lambda: {"avx512f", "avx512_vnni"})
+    assert gu.native_bf16(cpu) is False
+    for flag in ("avx512_bf16", "amx_bf16"):
+        monkeypatch.setattr(gu, "cpu_flags", lambda flag=flag: {"avx512f", flag})
+        assert gu.native_bf16(cpu) is onednn
