@@ -566,16 +566,32 @@ def native_bf16(device: torch.device) -> bool:
     return not flags or bool(flags & {"avx512_bf16", "amx_bf16"})
 
 
+def device_name(device: torch.device) -> str:
+    """The GPU's name, or the CPU's model name from /proc/cpuinfo (else `platform.processor()`)."""
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
 def compute_record(args) -> dict:
     """What made a run's numbers besides its args, for its checkpoints and results.json: the effective training
-    precision (bf16 autocast on CUDA and on CPUs with AMX / avx512_bf16, else fp32), the device kind, the CPU
-    threads and the torch version. bf16 and fp32 CPUs give other digits for the same command (docs/results.md),
-    so scripts/report.py refuses to average runs of different precisions."""
+    precision (bf16 autocast on CUDA and on CPUs with AMX / avx512_bf16, else fp32), the device kind and model,
+    the CPU threads and the torch version. bf16 and fp32 CPUs give other digits for the same command, and so do
+    two fp32 CPU models (docs/results.md, 2026-12-23), so scripts/report.py refuses to average runs of different
+    precisions and warns when the device models differ."""
     device = torch.device("cuda" if getattr(args, "cuda", False) and torch.cuda.is_available() else "cpu")
     bf16 = getattr(args, "bf16", False) and native_bf16(device)
     return {
         "precision": "bf16" if bf16 else "fp32",
         "device": device.type,
+        "device_name": device_name(device),
         "threads": torch.get_num_threads(),
         "torch": str(torch.__version__),  # a plain str: TorchVersion does not load with weights_only=True
     }

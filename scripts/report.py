@@ -59,7 +59,10 @@ def aggregate(paths: list[str]) -> dict:
             "key 'compute.precision': expected one training precision across the runs, found "
             + "; ".join(f"{k}: {', '.join(p for p, v in precision.items() if v == k)}" for k in kinds)
         )
-    out = {"tasks": {}, "runs": paths, "precision": kinds[0] if kinds else None}
+    names = sorted({n for r in runs for n in run_device_names(r)})
+    if len(names) > 1:  # fp32 on two CPU models gave other digits too (docs/results.md, 2026-12-23): say so
+        print(f"warning: the runs were trained on {len(names)} device models ({'; '.join(names)}): the mean mixes them")
+    out = {"tasks": {}, "runs": paths, "precision": kinds[0] if kinds else None, "device_names": names}
     for t in tasks:
         sr = [r["tasks"][t]["success_rate"] for r in runs]
         mr = [r["tasks"][t]["mean_return"] for r in runs]
@@ -83,6 +86,13 @@ def run_precision(r: dict) -> str | None:
         return r.get("precision")
     found = sorted({c["precision"] for c in (r.get("compute") or {}).values() if c})
     return "+".join(found) or None
+
+
+def run_device_names(r: dict) -> list[str]:
+    """The device models a results.json's training ran on (an aggregate's own key); [] before the record."""
+    if "runs" in r:
+        return r.get("device_names") or []
+    return sorted({c["device_name"] for c in (r.get("compute") or {}).values() if c and c.get("device_name")})
 
 
 def read_results(p: str) -> dict:

@@ -256,6 +256,33 @@ def test_aggregate_refuses_runs_of_two_training_precisions(tmp_path):
     assert json.loads((tmp_path / "agg" / "results.json").read_text())["precision"] == "fp32"
 
 
+def test_aggregate_warns_when_runs_come_from_two_device_models(tmp_path):
+    import json
+
+    def run(name):
+        c = {"precision": "fp32", "device": "cpu", "threads": 1, "torch": "x"}
+        c = c if name is None else dict(c, device_name=name)
+        return {
+            "tasks": {"reach-v3": {"success_rate": 1.0, "mean_return": 10.0, "episodes": 5}},
+            "mean_success_rate": 1.0,
+            "mean_return": 10.0,
+            "compute": {"policy": c, "skill_model": None},
+        }
+
+    for f, name in (("a", "CPU A"), ("b", "CPU A"), ("c", None), ("d", "CPU B")):
+        (tmp_path / f"{f}.json").write_text(json.dumps(run(name)))
+    agg = tmp_path / "agg" / "results.json"
+    files = [tmp_path / f"{f}.json" for f in "abc"]
+    proc = run_cli("evaluate", ["--aggregate", *files, "--output-dir", tmp_path / "agg"], tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert "device models" not in proc.stdout + proc.stderr  # one model (and a run from before the record)
+    assert json.loads(agg.read_text())["device_names"] == ["CPU A"]
+    proc = run_cli("evaluate", ["--aggregate", *files, tmp_path / "d.json", "--output-dir", tmp_path / "agg"], tmp_path)
+    assert proc.returncode == 0, proc.stderr  # aggregated (one precision), with a warning that names both
+    assert "2 device models (CPU A; CPU B)" in proc.stdout + proc.stderr
+    assert json.loads(agg.read_text())["device_names"] == ["CPU A", "CPU B"]
+
+
 @pytest.mark.slow
 def test_truncated_sac_resume_checkpoint_is_one_line(tmp_path):
     ck_dir = tmp_path / "data" / "sac_checkpoints"
