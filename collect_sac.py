@@ -60,6 +60,7 @@ from goskill_utils import (
     load_datasets,
     load_task_dataset,
     make_writer,
+    native_bf16,
     package_versions,
     pick_device,
     progress,
@@ -136,7 +137,8 @@ class Args:
     """sac: automatic entropy tuning"""
     matmul_precision: Literal["highest", "medium"] = "medium"
     """sac: `medium` lets fp32 matrix products run in bf16 with fp32 accumulation (AMX / avx512_bf16 CPUs,
-    TF32-class GPUs; `torch.set_float32_matmul_precision`), faster, at bf16 rounding of the inputs"""
+    TF32-class GPUs; `torch.set_float32_matmul_precision`), faster, at bf16 rounding of the inputs; a CPU
+    without bf16 instructions runs `highest` (the data's metadata records `sac_matmul_precision`)"""
     eval_every: int = 50_000
     """sac: evaluate the deterministic policy every this many steps (logged to TensorBoard)"""
     eval_episodes: int = 10
@@ -414,8 +416,11 @@ def sac_setup(task: str, args: Args):
     # Denormal floats (Adam's second moments of tiny gradients) are ~100x slower on x86 CPUs; flushing
     # them to zero changes nothing measurable and gives ~1.13x here (docs/data.md, "SAC speed").
     torch.set_flush_denormal(True)
-    torch.set_float32_matmul_precision(args.matmul_precision)
     device = pick_device(args.cuda, f"[{task}] ")
+    # `medium` on a CPU only where bf16 is native: oneDNN takes bf16 products on any AVX-512 CPU and emulates them
+    # where avx512_bf16 / AMX are missing, at 0.66-0.85x `highest`'s update speed there (docs/data.md, "SAC speed")
+    cpu_emulated = device.type == "cpu" and not native_bf16(device)
+    torch.set_float32_matmul_precision("highest" if cpu_emulated else args.matmul_precision)
     print(f"[{task}] SAC device: {device.type}")
     return seed, device
 
@@ -546,7 +551,13 @@ def collect_sac(task: str, args: Args, position: int = 0) -> tuple[dict, dict]:
         f"({learn_sps:.1f} steps/s with gradient updates)"
     )
     writer.close()
-    return d, make_metadata(task, args, sac_steps_per_second=sps, sac_update_steps_per_second=learn_sps)
+    return d, make_metadata(
+        task,
+        args,
+        sac_steps_per_second=sps,
+        sac_update_steps_per_second=learn_sps,
+        sac_matmul_precision=torch.get_float32_matmul_precision(),  # the effective one (see sac_setup)
+    )
 
 
 # ----------------------------------------------------------------------------------------------

@@ -208,3 +208,18 @@ def test_update_equals_cleanrl_step(autotune):
     # the updates did move the networks: the comparison is not between two untouched copies
     assert not torch.allclose(actor.fc1.weight, start_actor.fc1.weight, atol=1e-4)
     assert not torch.allclose(qf1[0].weight, start_q1[0].weight, atol=1e-4)
+
+
+@pytest.mark.parametrize("native", [True, False])
+def test_medium_matmul_precision_only_where_the_cpu_has_bf16(monkeypatch, native):
+    """--matmul-precision medium (default) lets oneDNN compute fp32 products in bf16 on any AVX-512 CPU, emulated
+    (slower) where avx512_bf16 / AMX are missing: there sac_setup keeps `highest`; `highest` stays `highest`."""
+    monkeypatch.setattr(cs, "native_bf16", lambda device: native)
+    before = torch.get_float32_matmul_precision()
+    try:
+        cs.sac_setup("reach-v3", cs.Args(cuda=False))
+        assert torch.get_float32_matmul_precision() == ("medium" if native else "highest")
+        cs.sac_setup("reach-v3", cs.Args(cuda=False, matmul_precision="highest"))
+        assert torch.get_float32_matmul_precision() == "highest"
+    finally:
+        torch.set_float32_matmul_precision(before)
