@@ -417,8 +417,8 @@ def sac_setup(task: str, args: Args):
     # them to zero changes nothing measurable and gives ~1.13x here (docs/data.md, "SAC speed").
     torch.set_flush_denormal(True)
     device = pick_device(args.cuda, f"[{task}] ")
-    # `medium` on a CPU only where bf16 is native: oneDNN takes bf16 products on any AVX-512 CPU and emulates them
-    # where avx512_bf16 / AMX are missing, at 0.66-0.85x `highest`'s update speed there (docs/data.md, "SAC speed")
+    # `medium` on a CPU only where bf16 is native: on an AVX-512 CPU without avx512_bf16 / AMX it gave bit-identical
+    # updates at 0.82-1.00x `highest`'s speed (docs/data.md, "SAC speed")
     cpu_emulated = device.type == "cpu" and not native_bf16(device)
     torch.set_float32_matmul_precision("highest" if cpu_emulated else args.matmul_precision)
     print(f"[{task}] SAC device: {device.type}")
