@@ -218,17 +218,22 @@ def test_aggregate_with_a_malformed_task_entry_is_one_line(tmp_path):
     assert not (tmp_path / "agg" / "results.json").exists()
 
 
+def one_task_results(compute: dict) -> dict:
+    """A results.json of one task and the given `compute` records, for the --aggregate checks."""
+    return {
+        "tasks": {"reach-v3": {"success_rate": 1.0, "mean_return": 10.0, "episodes": 5}},
+        "mean_success_rate": 1.0,
+        "mean_return": 10.0,
+        "compute": compute,
+    }
+
+
 def test_aggregate_refuses_runs_of_two_training_precisions(tmp_path):
     import json
 
     def run(precision):
         c = None if precision is None else {"precision": precision, "device": "cpu", "threads": 1, "torch": "x"}
-        return {
-            "tasks": {"reach-v3": {"success_rate": 1.0, "mean_return": 10.0, "episodes": 5}},
-            "mean_success_rate": 1.0,
-            "mean_return": 10.0,
-            "compute": {"policy": c, "skill_model": c},
-        }
+        return one_task_results({"policy": c, "skill_model": c})
 
     for name, p in (("a", "bf16"), ("b", "fp32"), ("c", None), ("d", "fp32")):
         (tmp_path / f"{name}.json").write_text(json.dumps(run(p)))
@@ -261,13 +266,7 @@ def test_aggregate_warns_when_runs_come_from_two_device_models(tmp_path):
 
     def run(name):
         c = {"precision": "fp32", "device": "cpu", "threads": 1, "torch": "x"}
-        c = c if name is None else dict(c, device_name=name)
-        return {
-            "tasks": {"reach-v3": {"success_rate": 1.0, "mean_return": 10.0, "episodes": 5}},
-            "mean_success_rate": 1.0,
-            "mean_return": 10.0,
-            "compute": {"policy": c, "skill_model": None},
-        }
+        return one_task_results({"policy": c if name is None else dict(c, device_name=name), "skill_model": None})
 
     for f, name in (("a", "CPU A"), ("b", "CPU A"), ("c", None), ("d", "CPU B")):
         (tmp_path / f"{f}.json").write_text(json.dumps(run(name)))
