@@ -419,8 +419,8 @@ def sac_setup(task: str, args: Args):
     device = pick_device(args.cuda, f"[{task}] ")
     # `medium` on a CPU only where bf16 is native: on an AVX-512 CPU without avx512_bf16 / AMX it gave bit-identical
     # updates at 0.82-1.00x `highest`'s speed (docs/data.md, "SAC speed")
-    cpu_emulated = device.type == "cpu" and not native_bf16(device)
-    torch.set_float32_matmul_precision("highest" if cpu_emulated else args.matmul_precision)
+    cpu_without_bf16 = device.type == "cpu" and not native_bf16(device)
+    torch.set_float32_matmul_precision("highest" if cpu_without_bf16 else args.matmul_precision)
     print(f"[{task}] SAC device: {device.type}")
     return seed, device
 

@@ -13,6 +13,7 @@ import the models and steps they build on from earlier stage files, as CleanRL's
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import platform
@@ -542,16 +543,22 @@ def pick_device(want_cuda: bool, prefix: str = ""):
     return torch.device("cuda" if want_cuda and torch.cuda.is_available() else "cpu")
 
 
-def cpu_flags() -> set[str]:
-    """The CPU's feature flags from /proc/cpuinfo (Linux); empty where that cannot be read."""
+@functools.cache
+def cpuinfo_field(name: str) -> str | None:
+    """The first CPU's `name` line of /proc/cpuinfo (Linux), read once per process; None where it cannot be read."""
     try:
         with open("/proc/cpuinfo") as f:
             for line in f:
-                if line.startswith("flags"):
-                    return set(line.split(":", 1)[1].split())
+                if line.startswith(name):
+                    return line.split(":", 1)[1].strip()
     except OSError:
         pass
-    return set()
+    return None
+
+
+def cpu_flags() -> set[str]:
+    """The CPU's feature flags from /proc/cpuinfo (Linux); empty where that cannot be read."""
+    return set((cpuinfo_field("flags") or "").split())
 
 
 def native_bf16(device: torch.device) -> bool:
@@ -570,14 +577,7 @@ def device_name(device: torch.device) -> str:
     """The GPU's name, or the CPU's model name from /proc/cpuinfo (else `platform.processor()`)."""
     if device.type == "cuda":
         return torch.cuda.get_device_name(device)
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
+    return cpuinfo_field("model name") or platform.processor() or "unknown"
 
 
 def compute_record(args) -> dict:

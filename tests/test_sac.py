@@ -212,8 +212,8 @@ def test_update_equals_cleanrl_step(autotune):
 
 @pytest.mark.parametrize("native", [True, False])
 def test_medium_matmul_precision_only_where_the_cpu_has_bf16(monkeypatch, native):
-    """--matmul-precision medium (default) lets oneDNN compute fp32 products in bf16 on any AVX-512 CPU, emulated
-    (slower) where avx512_bf16 / AMX are missing: there sac_setup keeps `highest`; `highest` stays `highest`."""
+    """--matmul-precision medium (default) bought nothing on an AVX-512 CPU without avx512_bf16 / AMX (bit-identical
+    updates, 0.82-1.00x `highest`'s speed): there sac_setup keeps `highest`; `highest` stays `highest`."""
     monkeypatch.setattr(cs, "native_bf16", lambda device: native)
     before = torch.get_float32_matmul_precision()
     try:
