@@ -10,6 +10,10 @@ variants round by round so that a busy machine slows both alike:
                      as seconds per *sample*: a step of the double batch against two steps of the single one
                      (whether the learning is the same at half the steps is not measured here)
 
+  --compare sac-matmul  collect_sac.SAC's update at batch 256 under `torch.set_float32_matmul_precision`
+                     `highest` vs `medium` (updates per second), and whether 20 updates from one start give
+                     bit-identical actors (docs/data.md, "SAC speed")
+
 Run:  python scripts/bench_speed.py --compare compile [--rounds 5] [--steps 10] [--threads 1]
 """
 
@@ -71,16 +75,47 @@ def compare_batch(a) -> None:
         print(f"| {stage} | {med['x1']:.4f} | {med['x2']:.4f} | {med['x1'] / med['x2']:.2f}x |", flush=True)
 
 
+def compare_sac_matmul(a) -> None:
+    import collect_sac as cs
+
+    def agent_and_batch(seed: int):
+        torch.manual_seed(seed)
+        g = torch.Generator().manual_seed(seed)
+        batch = (torch.randn(256, 39, generator=g), torch.rand(256, 4, generator=g) * 2 - 1,
+                 torch.randn(256, generator=g), torch.zeros(256), torch.randn(256, 39, generator=g))  # fmt: skip
+        return cs.SAC(cs.Args(), torch.device("cpu")), batch
+
+    actors = {}
+    for prec in ("highest", "medium"):  # the same start and batches: do the two precisions differ at all?
+        torch.set_float32_matmul_precision(prec)
+        agent, batch = agent_and_batch(0)
+        for step in range(20):
+            agent.update(*batch, step)
+        actors[prec] = torch.cat([w.detach().flatten() for w in agent.actor.parameters()])
+    agent, batch = agent_and_batch(1)
+    counter = iter(range(10**9))
+
+    def update_under(prec):
+        torch.set_float32_matmul_precision(prec)
+        agent.update(*batch, next(counter))
+
+    med = rounds({p: lambda p=p: update_under(p) for p in ("highest", "medium")}, a.rounds, a.steps)
+    diff = (actors["highest"] - actors["medium"]).abs().max().item()
+    print("| highest updates/s | medium updates/s | medium / highest | max abs actor difference after 20 updates |")
+    print(f"|---|---|---|---|\n| {1 / med['highest']:.1f} | {1 / med['medium']:.1f} | "
+          f"{med['highest'] / med['medium']:.2f}x | {diff:.3g} |")  # fmt: skip
+
+
 def main():
     p = argparse.ArgumentParser()
-    p.add_argument("--compare", choices=("compile", "batch"), default="compile")
+    p.add_argument("--compare", choices=("compile", "batch", "sac-matmul"), default="compile")
     p.add_argument("--rounds", type=int, default=5)
     p.add_argument("--steps", type=int, default=10)
     p.add_argument("--threads", type=int, default=1)
     a = p.parse_args()
     torch.set_num_threads(a.threads)
     print(f"torch {torch.__version__}, {a.threads} thread(s), fp32, the quick start's size (2 x 128)")
-    compare_compile(a) if a.compare == "compile" else compare_batch(a)
+    {"compile": compare_compile, "batch": compare_batch, "sac-matmul": compare_sac_matmul}[a.compare](a)
 
 
 if __name__ == "__main__":
