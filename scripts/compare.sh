@@ -15,8 +15,8 @@
 #   QUALITIES  data splits (default near-optimal; "near-optimal sub-optimal" for both)
 #   ITERS      iterations per method (default 2000)
 #   METHODS    default "go-skill bc prompt-dt mtdt mh-prompt-dt mh-mtdt"; more: go-skill-equal-steps;
-#              bc-floor (BC trained to convergence, 10000 steps whatever ITERS), filtered-bc (the same on each
-#              task's top 10 % episodes by return);
+#              bc-floor (BC trained to convergence, FLOOR_ITERS = 10000 steps whatever ITERS), filtered-bc (the
+#              same on each task's top 10 % episodes by return);
 #              ablations (Tables 1, 2): no-vq no-resampling no-rg ae mh focal (Eq. 9; the default is cross-
 #              entropy, the official trainer's) no-augment;
 #              the official code's choices (docs/implementation.md, "Parity"): official-choices (all of them),
@@ -41,6 +41,9 @@
 #              (scripts/official_parity.py; needs OFFICIAL_DIR, a local checkout of DarkDawn233/GoSkill, and
 #              `pip install -r scripts/requirements-official.txt`)
 #   JOBS       one-thread jobs at a time (default 2)
+#   BF16       0: every training in fp32 (--no-bf16), also on a CPU with native bf16 (default 1: bf16 autocast where
+#              the CPU or GPU computes bf16 natively, else fp32); the authors' code trains in fp32 either way
+#   FLOOR_ITERS  the steps of bc-floor and filtered-bc (default 10000: converged; more for their learning curves)
 #   SNAPSHOT_EVERY  learning curves (docs/results.md, "Learning curves"): also write snapshots every this many
 #              policy (and enhancement) iterations and evaluate each on CURVE_EPISODES (default 10) fresh
 #              positions per task with scripts/learning_curve.py -> OUT/results/<q>/<m>/s<seed>/curve.json,
@@ -80,7 +83,7 @@ export FIRST_POLICY="--policy-loss focal --prompt-layernorm --init torch"  # the
 export FIRST_DT="--prompt-layernorm --init torch"  # the same for the flat DTs
 job() {  # job <quality> <method> <seed>: train and evaluate one run
   local q=$1 m=$2 s=$3 ck=$OUT/ck/$1/$2/s$3 out=$OUT/results/$1/$2/s$3 xs="" xp=""
-  local common="--tasks mt10 --data-dir $DATA --data-quality $q --seed $s"
+  local common="--tasks mt10 --data-dir $DATA --data-quality $q --seed $s $([ "${BF16:-1}" = 0 ] && echo --no-bf16)"
   local ex=$((ITERS * 3 / 10)) both=$((ITERS - ITERS * 3 / 10))  # the paper's t_e = 30 %
   case $m in  # the ablations (Tables 1 and 2 of the paper) and the parity swaps, one flag each
     no-rg) xs="--no-reached-goal" ;;           no-vq) xs="--continuous-skills" ;;
@@ -125,10 +128,10 @@ job() {  # job <quality> <method> <seed>: train and evaluate one run
         --data-dir "$DATA" --tasks mt10 --data-quality "$q" --seed "$s" --n-layers 2 --d-model 128 --n-heads 4 \
         --context-len 10 --prompt-len 5 --warmup-steps 100 --extract-iters "$ex" --policy-iters "$both" \
         --output-dir "$out" ;;
-    bc-floor|filtered-bc)  # converged, whatever ITERS: 10000 steps of 16 x 10 states per task; filtered BC on
-      # each task's top 10 % episodes by return (the standard floor on mixed-quality data)
+    bc-floor|filtered-bc)  # converged, whatever ITERS: FLOOR_ITERS (10000) steps of 16 x 10 states per task;
+      # filtered BC on each task's top 10 % episodes by return (the standard floor on mixed-quality data)
       { [ -f "$ck/policy.pt" ] || $PY train_policy.py --policy bc $common --context-len 10 --batch-per-task 16 \
-        --iters 10000 --warmup-steps 200 $([ "$m" = filtered-bc ] && echo --top-fraction 0.1) $SNAP \
+        --iters "${FLOOR_ITERS:-10000}" --warmup-steps 200 $([ "$m" = filtered-bc ] && echo --top-fraction 0.1) $SNAP \
         $(resume_flag "$ck/policy_last.pt") --output-dir "$ck"; } &&
       curve && $PY evaluate.py --seed "$s" --policy-checkpoint "$ck/policy.pt" --output-dir "$out" ;;
     harmodt|harmodt-scaled)  # ITERS policy steps: Prompt-DT's network, one mask per task (official values; -scaled: xp)

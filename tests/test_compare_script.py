@@ -100,3 +100,14 @@ def test_finished_runs_are_skipped_and_seeds_are_passed(tmp_path):
     again = run_compare(tmp_path, "bc", seeds=("1", "2", "3"))  # seeds 1-2 have results.json: only 3 runs
     assert [flag(c, "--seed") for c in by_script(again, "train_policy.py")] == ["3"]
     assert [flag(c, "--seed") for c in by_script(again, "evaluate.py")] == ["3"]
+
+
+def test_bf16_off_and_floor_steps_reach_every_training(tmp_path):
+    calls = run_compare(tmp_path, "go-skill bc-floor prompt-dt", BF16="0", FLOOR_ITERS="20000")
+    trainings = by_script(calls, "extract_skills.py") + by_script(calls, "train_policy.py")
+    assert len(trainings) == 4 and all("--no-bf16" in c for c in trainings)
+    assert not any("--no-bf16" in c for c in by_script(calls, "evaluate.py"))  # evaluation runs in fp32 anyway
+    assert flag(by_method(calls, "train_policy.py")["bc-floor"], "--iters") == "20000"
+    (tmp_path / "default").mkdir()
+    default = run_compare(tmp_path / "default", "bc-floor")
+    assert "--no-bf16" not in default[0] and flag(default[0], "--iters") == "10000"
