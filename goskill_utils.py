@@ -583,8 +583,9 @@ def device_name(device: torch.device) -> str:
 def compute_record(args) -> dict:
     """What made a run's numbers besides its args, for its checkpoints and results.json: the effective training
     precision (bf16 autocast on CUDA and on CPUs with AMX / avx512_bf16, else fp32), the device kind and model,
-    the CPU threads and the torch version. bf16 and fp32 CPUs give other digits for the same command, and so do
-    two fp32 CPU models (docs/results.md, 2026-12-23), so scripts/report.py refuses to average runs of different
+    the kernel level torch dispatches to on a CPU (AVX512, AVX2, ...; two CPUs of one model name can differ), the
+    CPU threads and the torch version. bf16 and fp32 CPUs give other digits for the same command, and so do two
+    fp32 CPU models (docs/results.md, 2026-12-23/24), so scripts/report.py refuses to average runs of different
     precisions and warns when the device models differ."""
     device = torch.device("cuda" if getattr(args, "cuda", False) and torch.cuda.is_available() else "cpu")
     bf16 = getattr(args, "bf16", False) and native_bf16(device)
@@ -592,6 +593,7 @@ def compute_record(args) -> dict:
         "precision": "bf16" if bf16 else "fp32",
         "device": device.type,
         "device_name": device_name(device),
+        "cpu_capability": torch.backends.cpu.get_cpu_capability() if device.type == "cpu" else None,
         "threads": torch.get_num_threads(),
         "torch": str(torch.__version__),  # a plain str: TorchVersion does not load with weights_only=True
     }

@@ -89,10 +89,15 @@ def run_precision(r: dict) -> str | None:
 
 
 def run_device_names(r: dict) -> list[str]:
-    """The device models a results.json's training ran on (an aggregate's own key); [] before the record."""
+    """The device models a results.json's training ran on (an aggregate's own key), each with its CPU kernel level
+    where recorded ("AMD EPYC (AVX512)": two fp32 AMD EPYCs gave other digits, docs/results.md 2026-12-24); []
+    before the record."""
     if "runs" in r:
         return r.get("device_names") or []
-    return sorted({c["device_name"] for c in (r.get("compute") or {}).values() if c and c.get("device_name")})
+    records = [c for c in (r.get("compute") or {}).values() if c and c.get("device_name")]
+    return sorted(
+        {c["device_name"] + (f" ({c['cpu_capability']})" if c.get("cpu_capability") else "") for c in records}
+    )
 
 
 def read_results(p: str) -> dict:

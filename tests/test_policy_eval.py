@@ -402,6 +402,7 @@ def test_integration_four_stages(dataset, skills_a, policies, evaluation):
         want = "bf16" if ck["args"]["bf16"] and gu.native_bf16(torch.device("cpu")) else "fp32"
         assert ck["compute"]["precision"] == want and ck["compute"]["device"] == "cpu"
         assert ck["compute"]["device_name"] == gu.device_name(torch.device("cpu")) != ""
+        assert ck["compute"]["cpu_capability"] == torch.backends.cpu.get_cpu_capability() != ""
         assert res["compute"][key] == ck["compute"] and res["compute"][key]["torch"] == str(torch.__version__)
     md = (evaluation.out / "results.md").read_text()
     assert all(t in md for t in TASKS) and "mean" in md
