@@ -281,8 +281,7 @@ def test_aggregate_warns_when_runs_come_from_two_device_models(tmp_path):
     assert "2 device models (CPU A; CPU B)" in proc.stdout + proc.stderr
     assert json.loads(agg.read_text())["device_names"] == ["CPU A", "CPU B"]
     # one model name, two kernel levels (since 2026-12-24 recorded as compute.cpu_capability): warned too
-    (tmp_path / "e.json").write_text(json.dumps(run("CPU A")))
-    e = json.loads((tmp_path / "e.json").read_text())
+    e = run("CPU A")
     e["compute"]["policy"]["cpu_capability"] = "AVX2"
     (tmp_path / "e.json").write_text(json.dumps(e))
     proc = run_cli("evaluate", ["--aggregate", *files, tmp_path / "e.json", "--output-dir", tmp_path / "agg"], tmp_path)
