@@ -302,13 +302,15 @@ class VectorQuantizer(nn.Module):
 
     @torch.no_grad()
     def ema_step(self, z: torch.Tensor, idx: torch.Tensor, eps: float = 1e-5) -> None:
-        """One EMA update from the batch's goals z [B, D] (fp32) and their codes idx [B]."""
-        onehot = F.one_hot(idx, len(self.codebook)).float()  # [B, M]
-        self.ema_count.mul_(self.decay).add_(onehot.sum(0), alpha=1 - self.decay)
-        self.ema_sum.mul_(self.decay).add_(onehot.t() @ z, alpha=1 - self.decay)
-        n = self.ema_count.sum()
-        smoothed = (self.ema_count + eps) / (n + len(self.codebook) * eps) * n  # Laplace smoothing (official)
-        self.codebook.copy_(self.ema_sum / smoothed[:, None])
+        """One EMA update from the batch's goals z [B, D] and their codes idx [B]. In fp32 even inside
+        autocast (the official codebook is fp32): under bf16 the cluster sums onehot^T z would be bf16."""
+        with torch.autocast(z.device.type, enabled=False):
+            onehot = F.one_hot(idx, len(self.codebook)).float()  # [B, M]
+            self.ema_count.mul_(self.decay).add_(onehot.sum(0), alpha=1 - self.decay)
+            self.ema_sum.mul_(self.decay).add_(onehot.t() @ z.float(), alpha=1 - self.decay)
+            n = self.ema_count.sum()
+            smoothed = (self.ema_count + eps) / (n + len(self.codebook) * eps) * n  # Laplace smoothing (official)
+            self.codebook.copy_(self.ema_sum / smoothed[:, None])
 
     def forward(self, z: torch.Tensor, alpha: float):
         idx = self.nearest(z)

@@ -190,6 +190,26 @@ def test_ema_codebook_update_on_hand_example():
     assert torch.equal(vq.codebook.detach(), before)
 
 
+def test_ema_codebook_update_is_fp32_inside_bf16_autocast():
+    """The training loop calls the quantiser inside bf16 autocast (CUDA, bf16 CPUs): its EMA update must still
+    be the fp32 one (the official codebook is fp32). 20 forwards on the same goals, with and without autocast,
+    give the same codebook within 1e-6; under bf16 the cluster sums alone would differ by ~1e-1."""
+    gen = torch.Generator().manual_seed(0)
+    z = torch.randn(256, 16, generator=gen) * 3.0 + 1.0
+    init = torch.randn(8, 16, generator=gen)
+    books = []
+    for autocast in (False, True):
+        vq = es.VectorQuantizer(8, 16, kind="ema", decay=0.8)
+        vq.set_codes(init, torch.full((8,), 32.0))
+        vq.train()
+        for _ in range(20):
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
+                vq(z, 1.0)
+        books.append(vq.codebook.detach().clone())
+    assert books[0].dtype == books[1].dtype == torch.float32
+    assert (books[0] - books[1]).abs().max().item() <= 1e-6
+
+
 def test_ema_codebook_follows_moving_goals_where_grad_lags():
     """The reason for EMA at small budgets: goals that move as the encoder trains. Two clusters drift
     away; after 20 steps the EMA codes sit on them, gradient codes (Adam, lr 3e-4) have barely moved."""
