@@ -479,6 +479,12 @@ def action_mse(pred: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
     return (pred.float() - act).pow(2).sum(-1).mean(-1)
 
 
+def action_loss_scale(model: SkillModel) -> float:
+    """The factor on the batch's L_MSE in extraction, enhancement and fine-tuning alike: with the EMA codebook
+    1 / A (official: the action loss a mean over action dims, like the commitment term), else 1."""
+    return 1.0 / model.act_dim if model.vq.kind == "ema" else 1.0
+
+
 # ----------------------------------------------------------------------------------------------
 # Data: all tasks' episodes on one device, windows by vectorised indexing
 # ----------------------------------------------------------------------------------------------
@@ -553,6 +559,13 @@ def commitment_weight(args, model: SkillModel) -> float:
     return 1.0 if model.vq.kind == "ema" else 0.25
 
 
+def extraction_loss(model: SkillModel, obs_w: torch.Tensor, act_w: torch.Tensor, alpha: float, quantize: bool):
+    """Algorithm 1, top: the scaled action MSE + L_VQ of one batch of windows. -> (loss, mse, vq_loss, idx, z)."""
+    pred, idx, vq_loss, z = model(obs_w, act_w, alpha, quantize=quantize)
+    mse = action_mse(pred, act_w).mean()
+    return action_loss_scale(model) * mse + vq_loss, mse, vq_loss, idx, z
+
+
 def reseed_due(step: int, args) -> bool:
     """Re-seed dead codes at this extraction step? Every --reseed-every steps after the k-means
     initialisation, but never in the last --reseed-every steps: a code put in then would be saved without
@@ -576,8 +589,6 @@ def run_extraction(
     """
     H, device = model.H, data.device
     alpha = commitment_weight(args, model)
-    # official scales with the EMA codebook: the action loss a mean over action dims, like the commitment term
-    action_scale = 1.0 / model.act_dim if model.vq.kind == "ema" else 1.0
     batch = len(data.tasks) * args.batch_per_task
     model.train()
     usage = torch.zeros(args.n_skills, device=device)  # code counts since the last re-seed
@@ -599,9 +610,7 @@ def run_extraction(
         quantize = step >= args.kmeans_init_step or not model.use_vq
         obs_w, act_w = data.windows(*data.sample_per_task(args.batch_per_task, H, gen), H)  # [B, H+1, S], [B, H, A]
         with amp:
-            pred, idx, vq_loss, z = model(obs_w, act_w, alpha, quantize=quantize)
-            mse = action_mse(pred, act_w).mean()
-            loss = action_scale * mse + vq_loss
+            loss, mse, vq_loss, idx, z = extraction_loss(model, obs_w, act_w, alpha, quantize)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), args.grad_clip)
@@ -769,7 +778,7 @@ def enhancement_step(
         pred = model(obs_w, act_w, 0.0)[0]  # the VQ loss is not used: G and the codebook are frozen
         mse = action_mse(pred, act_w).mean()
     opt.zero_grad(set_to_none=True)
-    mse.backward()
+    (action_loss_scale(model) * mse).backward()  # the extraction's scale
     torch.nn.utils.clip_grad_norm_(params, args.grad_clip)
     opt.step()
     return mse.detach()

@@ -377,6 +377,29 @@ def fake_episode_data(H: int, n_ep: int = 3, seed: int = 0):
     return es.EpisodeData(data, TASKS, torch.zeros(OBS_DIM), torch.ones(OBS_DIM), torch.device("cpu"))
 
 
+@pytest.mark.parametrize("codebook", ["ema", "grad"])
+def test_enhancement_and_extraction_give_the_decoder_one_action_loss_scale(codebook, monkeypatch):
+    """Extraction, enhancement (and fine-tuning, which calls enhancement_step) weight the action MSE alike: on
+    the same windows both put the same gradient on the decoder (with the EMA codebook a per-dimension mean)."""
+    model = tiny_model(codebook=codebook, dropout=0.0).train()
+    data = fake_episode_data(model.H)
+    starts = torch.arange(0, gu.EPISODE_LEN - model.H + 1)
+    labels, _ = es.label_skills(model, data.obs, data.act, starts, normalized=True)
+    index = es.build_skill_index(labels, starts)
+    model.train()
+    obs_w, act_w = data.windows(*data.sample_per_task(4, model.H, torch.Generator().manual_seed(3)), model.H)
+    monkeypatch.setattr(data, "windows", lambda *a: (obs_w, act_w))
+    params = es.freeze_encoder_and_codebook(model)
+    es.extraction_loss(model, obs_w, act_w, 0.25, True)[0].backward()
+    want = [p.grad.clone() for p in params]
+    args = SimpleNamespace(no_resampling=False, grad_clip=1e9)
+    opt = torch.optim.SGD(params, lr=0.0)
+    es.enhancement_step(model, opt, params, data, index, 8, args, torch.Generator(), contextlib.nullcontext())
+    for p, g in zip(params, want):
+        assert torch.allclose(p.grad, g, rtol=1e-5, atol=1e-8)
+    assert es.action_loss_scale(model) == (1 / ACT_DIM if codebook == "ema" else 1.0)
+
+
 @pytest.mark.parametrize("no_resampling", [False, True])
 def test_no_resampling_flag_and_frozen_encoder_in_enhancement(no_resampling, monkeypatch):
     model = tiny_model().train()
