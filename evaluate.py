@@ -82,7 +82,12 @@ class Args:
     envs_per_task: int = 10
     """env instances per task stepped together; episodes run in waves of this many (memory: ~21 MB/env)"""
     target_return: float | None = None
-    """return-to-go at the first decision (default: the return of the task's prompt episode)"""
+    """return-to-go at the first decision (default: the return of the task's best episode in the data,
+    whichever prompt was drawn)"""
+    eval_prompt: Literal["per-episode", "per-task"] = "per-episode"
+    """per-episode: each evaluation episode draws its prompt from the task's prompt pool (the training's
+    --prompt-top-episodes best episodes); per-task: one draw per task, shared by all of that task's episodes
+    (the authors' eval_iteration_multienv, their pool of 4)"""
     aggregate: list[str] = field(default_factory=list)
     """instead of evaluating: `scripts/report.py --aggregate` (mean +- std over seeds)"""
     plot: list[str] = field(default_factory=list)
@@ -107,10 +112,18 @@ class SeqAgent:
     decoder acts in between. DT baselines: H = 1 and the policy's output is the action."""
 
     def __init__(
-        self, policy, policy_ck: dict, skill_model=None, target_return: float | None = None, device="cpu", seed: int = 1
+        self,
+        policy,
+        policy_ck: dict,
+        skill_model=None,
+        target_return: float | None = None,
+        device="cpu",
+        seed: int = 1,
+        eval_prompt: str = "per-episode",
     ):
         self.policy, self.skill, self.device = policy, skill_model, device
         self.prompt_gen = torch.Generator().manual_seed(seed)  # which top episode prompts each evaluation episode
+        self.eval_prompt, self.task_prompt = eval_prompt, {}  # per-task: the task's one draw
         self.H = policy_ck["horizon"] if policy_ck["policy"] == "go-skill" else 1
         self.K, self.scale = policy.K, policy_ck["return_scale"]
         self.mean, self.std = policy_ck["obs_mean"].to(device), policy_ck["obs_std"].to(device)
@@ -124,7 +137,14 @@ class SeqAgent:
         if missing:
             raise CheckpointError(f"policy checkpoint: field 'prompts': no prompt for task(s) {', '.join(missing)}")
         ti = torch.tensor([self.task_index[t] for t in env_tasks])
-        pe = torch.randint(0, self.prompts["rtg"].shape[1], (len(ti),), generator=self.prompt_gen)  # a fresh prompt
+        pool = self.prompts["rtg"].shape[1]
+        if self.eval_prompt == "per-task":  # drawn at the task's first episode, kept for the rest
+            for i in ti.tolist():
+                if i not in self.task_prompt:
+                    self.task_prompt[i] = int(torch.randint(0, pool, (1,), generator=self.prompt_gen))
+            pe = torch.tensor([self.task_prompt[i] for i in ti.tolist()])
+        else:
+            pe = torch.randint(0, pool, (len(ti),), generator=self.prompt_gen)  # a fresh prompt per episode
         self.prompt = tuple(self.prompts[k][ti, pe].to(self.device) for k in ("rtg", "states", "tokens", "timesteps"))
         self.task = ti.to(self.device)  # for the MH baselines' per-task heads
         target = [self.target_return if self.target_return is not None else self.targets[t] for t in env_tasks]
@@ -326,7 +346,9 @@ def markdown_table(res: dict) -> str:
     return "\n".join(lines)
 
 
-def load_agent(skill_path: str, policy_path: str, device, target_return=None, seed: int = 1) -> tuple[SeqAgent, dict]:
+def load_agent(
+    skill_path: str, policy_path: str, device, target_return=None, seed: int = 1, eval_prompt: str = "per-episode"
+) -> tuple[SeqAgent, dict]:
     """Rebuild the deployable agent from the two checkpoints (used by finetune_ml45.py too)."""
     policy, policy_ck = load_policy(policy_path, device)
     skill_model = None
@@ -343,6 +365,7 @@ def load_agent(skill_path: str, policy_path: str, device, target_return=None, se
         target_return=target_return,
         device=device,
         seed=seed,
+        eval_prompt=eval_prompt,
     ), policy_ck
 
 
@@ -425,7 +448,9 @@ def main(args: Args) -> None:
     torch.manual_seed(args.seed)
     device = pick_device(args.cuda)
     print(f"device: {device.type}")
-    agent, policy_ck = load_agent(args.skill_checkpoint, args.policy_checkpoint, device, args.target_return, args.seed)
+    agent, policy_ck = load_agent(
+        args.skill_checkpoint, args.policy_checkpoint, device, args.target_return, args.seed, args.eval_prompt
+    )
     tasks = resolve_tasks(args.tasks) if args.tasks else policy_ck["tasks"]
     agent.reset(tasks)  # fails early, with one line, on a task the policy has no prompt for
     evaluate_and_write(

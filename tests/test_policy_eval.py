@@ -525,6 +525,29 @@ def test_target_return_overrides_the_prompt_target():
     assert torch.allclose(fixed.hist["rtg"][0], torch.full((len(TASKS),), 1234.0 / scale))  # what the policy saw
 
 
+def test_eval_prompt_rules_per_episode_and_per_task():
+    """--eval-prompt per-episode draws a prompt of the task's pool at every reset; per-task draws once per task
+    (the authors' rule) and keeps it for all of the task's episodes, whatever the waves."""
+    policy, pck, skill = tiny_agent_parts("go-skill", 4)
+    pool = pck["prompts"]["rtg"].shape[1]
+    assert pool > 1
+
+    def drawn(agent) -> list[int]:  # which pool entry each env got, per reset
+        ti = [agent.task_index[t] for t in TASKS]
+        rows = []
+        for _ in range(12):
+            agent.reset(TASKS)
+            p = pck["prompts"]["states"][ti]  # [T, pool, K*, S]
+            rows.append([int((p[j] == agent.prompt[1][j]).flatten(1).all(1).nonzero()[0]) for j in range(len(ti))])
+        return rows
+
+    per_task = drawn(ev.SeqAgent(policy, pck, skill, eval_prompt="per-task"))
+    assert all(row == per_task[0] for row in per_task)
+    per_episode = drawn(ev.SeqAgent(policy, pck, skill))
+    assert len({tuple(row) for row in per_episode}) > 1  # 12 resets of 2 tasks: fresh draws
+    assert all(0 <= i < pool for row in per_episode + per_task for i in row)
+
+
 @pytest.mark.slow
 def test_sub_optimal_split_goes_through_the_training_stages(dataset, tmp_path):
     """--data-quality sub-optimal: the skill model and the policy see the first half of every task's episodes in
