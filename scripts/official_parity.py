@@ -143,6 +143,9 @@ class Args:
     """prompt episodes per sequence (their config: prompt_episode 1)"""
     prompt_top_episodes: int = 4
     """the prompt set: this many highest-return episodes per task (their others/get_prompt.py: 4)"""
+    eval_prompt: Literal["per-task", "per-episode"] = "per-task"
+    """per-task: one prompt per task drawn from the prompt set, shared by all of that task's evaluation episodes
+    (their eval_iteration_multienv); per-episode: a fresh draw for every episode (evaluate.py's default rule)"""
     skill_batch_size: int = 16
     """skill-model windows per task per iteration (their config: 16)"""
     policy_batch_size: int = 8
@@ -466,9 +469,10 @@ def train_official(off, args: Args, data: dict, tasks: list[str], variant: dict)
 # ----------------------------------------------------------------------------------------------
 # Evaluation: their deployment loop as an agent of evaluate.run_episodes
 # ----------------------------------------------------------------------------------------------
-def official_eval_prompt(off, run: dict, tasks: list[str], variant: dict) -> list[torch.Tensor]:
-    """Their eval_iteration_multienv's prompt: get_all_prompt (one draw per task from the prompt set, numpy's
-    global RNG), skill codes -> codebook embeddings. [states, skills, rtg, timesteps, mask], batch = tasks."""
+def official_eval_prompt(off, run: dict, tasks: list[str], variant: dict):
+    """Their eval_iteration_multienv's prompt draw: get_all_prompt (draws from each task's prompt set, numpy's
+    global RNG), skill codes -> codebook embeddings. -> draw(n) -> [states, skills, rtg, timesteps, mask], n
+    draws per task, task-major (batch = tasks x n); their evaluation calls draw(1) once; None without prompts."""
     dt_trainer, skill_model, policy = run["dt_trainer"], run["skill_model"], run["policy"]
     if dt_trainer.config["no_prompt"]:
         return None
@@ -483,13 +487,17 @@ def official_eval_prompt(off, run: dict, tasks: list[str], variant: dict) -> lis
         keys=dt_trainer.data_keys,
         interval_length=dt_trainer.skill_length,
     )
-    prompt = list(fn(1, dt_trainer.prompt_episode, dt_trainer.prompt_length))
-    if dt_trainer.embed_skill_encode:
-        with torch.no_grad():
-            prompt[1] = skill_model.vq_codes_to_encodes(prompt[1])
     if policy.no_rtg:
         raise GoSkillError("their config: no_rtg true is not supported by official_parity.py")
-    return prompt
+
+    def draw(n: int) -> list[torch.Tensor]:
+        prompt = list(fn(n, dt_trainer.prompt_episode, dt_trainer.prompt_length))
+        if dt_trainer.embed_skill_encode:
+            with torch.no_grad():
+                prompt[1] = skill_model.vq_codes_to_encodes(prompt[1])
+        return prompt
+
+    return draw
 
 
 class OfficialAgent:
@@ -499,8 +507,12 @@ class OfficialAgent:
     between their decoder (get_action: the states since the decision, right-padded to H) acts. The
     return-to-go starts at the task's target / scale and drops by every reward / scale."""
 
-    def __init__(self, policy, skill_model, prompt, tasks, train_info, variant):
-        self.policy, self.skill_model, self.prompt_all = policy, skill_model, prompt
+    def __init__(self, policy, skill_model, draw_prompt, tasks, train_info, variant, eval_prompt="per-task"):
+        """draw_prompt: official_eval_prompt's draw(n) (None: no prompt). per-task: one draw(1) now, for every
+        episode of the run (their rule); per-episode: a draw(N) at every reset, env j taking its own draw."""
+        self.policy, self.skill_model, self.draw_prompt = policy, skill_model, draw_prompt
+        self.per_episode = eval_prompt == "per-episode"
+        self.prompt_all = None if draw_prompt is None or self.per_episode else draw_prompt(1)
         self.task_index = {t: i for i, t in enumerate(tasks)}
         info = [train_info[t] for t in tasks]
         # their skill_dt_eval_vec_episodes: float32 per-task arrays
@@ -515,7 +527,13 @@ class OfficialAgent:
     def reset(self, env_tasks: list[str]) -> None:
         ti = np.array([self.task_index[t] for t in env_tasks])
         self.N = len(ti)
-        self.prompt = None if self.prompt_all is None else [p[torch.as_tensor(ti)] for p in self.prompt_all]
+        if self.draw_prompt is None:
+            self.prompt = None
+        elif self.per_episode:  # row ti[j] * N + j of draw(N): env j's own draw for its task
+            rows = torch.as_tensor(ti) * self.N + torch.arange(self.N)
+            self.prompt = [p[rows] for p in self.draw_prompt(self.N)]
+        else:
+            self.prompt = [p[torch.as_tensor(ti)] for p in self.prompt_all]
         self.state_mean, self.state_std = self.means[ti].unsqueeze(1), self.stds[ti].unsqueeze(1)
         self.scale = self.scales[ti]
         target = torch.from_numpy(self.targets[ti] / self.scale).reshape(self.N, 1, 1)
@@ -640,8 +658,10 @@ def main(args: Args) -> None:
         f"interleaved (policy + decoder) {t['interleaved_s_per_iter']:.4f} s/iter, labelling {t['labelling_s']:.1f}s"
     )
 
-    prompt = official_eval_prompt(off, run, tasks, variant)
-    agent = OfficialAgent(run["policy"], run["skill_model"], prompt, tasks, run["train_info"], variant)
+    draw = official_eval_prompt(off, run, tasks, variant)
+    agent = OfficialAgent(
+        run["policy"], run["skill_model"], draw, tasks, run["train_info"], variant, eval_prompt=args.eval_prompt
+    )
     policy_ck = {"benchmark_seed": benchmark_seed, "policy": METHOD}
     extra = {
         "method": METHOD,

@@ -222,7 +222,7 @@ def test_agent_matches_their_evaluation_loop(synthetic):
     )
     variant, _ = op.official_variant(off, args, "expert")
     run = op.train_official(off, args, data, tasks, variant)
-    prompt = op.official_eval_prompt(off, run, tasks, variant)
+    prompt = op.official_eval_prompt(off, run, tasks, variant)(1)  # their evaluation's one draw
     info = [run["train_info"][t] for t in tasks]
     targets = np.array([i["env_targets"][0] for i in info], np.float32)  # as their skill_dt_eval_vec_episodes
     scales = np.array([i["scale"] for i in info], np.float32)
@@ -256,7 +256,7 @@ def test_agent_matches_their_evaluation_loop(synthetic):
             prompt=prompt,
         )
     theirs, calls[:] = list(calls), []
-    agent = op.OfficialAgent(run["policy"], run["skill_model"], prompt, tasks, run["train_info"], variant)
+    agent = op.OfficialAgent(run["policy"], run["skill_model"], lambda n: prompt, tasks, run["train_info"], variant)
     agent.reset(tasks)
     obs, ret = env.reset(), np.zeros(len(tasks))
     for _ in range(500):
@@ -274,3 +274,38 @@ def test_agent_matches_their_evaluation_loop(synthetic):
     counts = np.stack([np.bincount(ours[i], minlength=run["policy"].n_codebook) for i in range(len(tasks))])
     np.testing.assert_array_equal(counts, their_skills)
     np.testing.assert_allclose(ret, their_return, rtol=1e-5)
+
+
+def test_official_agent_prompt_rules():
+    """--eval-prompt per-task (their rule): one draw for the run, each env takes its task's row; per-episode: a
+    draw of N per task at every reset, env j taking row task * N + j (its own draw). No authors' code needed:
+    the draw is a stand-in whose rows say which call and row they are."""
+    import types
+
+    import torch
+
+    tasks, calls = ["reach-v3", "push-v3"], []
+
+    def draw(n):
+        calls.append(n)
+        rows = torch.arange(len(tasks) * n, dtype=torch.float32) + 100 * len(calls)
+        return [rows[:, None], rows.long()]
+
+    net = types.SimpleNamespace(skill_length=5, n_codebook=4, vq_size=3, eval=lambda: None)
+    info = {t: {"env_targets": [1.0], "scale": 1.0, "state_mean": np.zeros(OBS_DIM), "state_std": np.ones(OBS_DIM)}
+            for t in tasks}  # fmt: skip
+    variant = {"no_state_normalize": False}
+    envs = ["push-v3", "reach-v3", "push-v3"]
+    agent = op.OfficialAgent(net, net, draw, tasks, info, variant)  # per-task, the default
+    assert calls == [1]
+    for _ in range(3):
+        agent.reset(envs)
+        assert agent.prompt[1].tolist() == [101, 100, 101]
+    calls.clear()
+    agent = op.OfficialAgent(net, net, draw, tasks, info, variant, eval_prompt="per-episode")
+    assert calls == []
+    agent.reset(envs)
+    assert calls == [3] and agent.prompt[1].tolist() == [103, 101, 105]
+    agent.reset(envs)
+    assert calls == [3, 3] and agent.prompt[1].tolist() == [203, 201, 205]
+    assert op.Args.eval_prompt == "per-task"
