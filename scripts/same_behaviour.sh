@@ -47,6 +47,8 @@ import torch
 a, b = sys.argv[1], sys.argv[2]
 VOLATILE = re.compile(r"second|time|skill_set_id|path|dir$|checkpoint|packages")  # JSON keys that may differ
 TIMING = re.compile(r"\d\s*(s|it/s|steps/s)\b|s/iteration|ETA|steps/s|__\d+")  # printed lines with run times
+# the device report's wording (not behaviour): `device: ...`, `[task] SAC device: ...`, the bf16 note, the CUDA fallback
+DEVICE = re.compile(r"^(\[[^\]]*\] )?(SAC )?device: |^note: \w+ has no native bf16|warning: --cuda is on but no usable")
 
 
 def strip(d):
@@ -56,7 +58,8 @@ def strip(d):
 
 
 def lines(path, root):
-    return [x for x in open(path).read().replace(root, "<out>").splitlines() if not TIMING.search(x)]
+    text = open(path).read().replace(root, "<out>").splitlines()
+    return [x for x in text if not TIMING.search(x) and not DEVICE.search(x)]
 
 
 diffs = []
