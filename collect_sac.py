@@ -55,6 +55,7 @@ from goskill_utils import (
     DatasetError,
     GoSkillError,
     cli,
+    device_line,
     empty_episodes,
     ensure_writable,
     load_datasets,
@@ -416,13 +417,15 @@ def sac_setup(task: str, args: Args):
     # Denormal floats (Adam's second moments of tiny gradients) are ~100x slower on x86 CPUs; flushing
     # them to zero changes nothing measurable and gives ~1.13x here (docs/data.md, "SAC speed").
     torch.set_flush_denormal(True)
-    device = pick_device(args.cuda, f"[{task}] ")
-    # `medium` on a CPU only where bf16 is native: on an AVX-512 CPU without avx512_bf16 / AMX it gave bit-identical
-    # updates at 0.82-1.00x `highest`'s speed (docs/data.md, "SAC speed")
-    cpu_without_bf16 = device.type == "cpu" and not native_bf16(device)
-    torch.set_float32_matmul_precision("highest" if cpu_without_bf16 else args.matmul_precision)
-    print(f"[{task}] SAC device: {device.type}")
+    device = pick_device(args.cuda, warn=False)  # main warns once
+    torch.set_float32_matmul_precision(matmul_precision(device, args))
     return seed, device
+
+
+def matmul_precision(device: torch.device, args: Args) -> str:
+    """`medium` on a CPU only where bf16 is native: on an AVX-512 CPU without avx512_bf16 / AMX it gave bit-identical
+    updates at 0.82-1.00x `highest`'s speed (docs/data.md, "SAC speed")."""
+    return "highest" if device.type == "cpu" and not native_bf16(device) else args.matmul_precision
 
 
 def rng_states(rng: np.random.Generator, samplers: dict) -> dict:
@@ -649,6 +652,9 @@ def main(args: Args) -> None:
         if t not in todo:
             print(f"{t}: complete file exists, skipped (--overwrite to re-collect)")
     jobs = [(t, args, i % max(args.num_workers, 1)) for i, t in enumerate(todo)]
+    if args.behavior == "sac" and todo:
+        device = pick_device(args.cuda)
+        print(device_line(device, f"fp32 (matmul precision {matmul_precision(device, args)})", "1 thread per task"))
     t0 = time.time()
     if args.num_workers > 1 and len(jobs) > 1:
         os.environ["OMP_NUM_THREADS"] = "1"

@@ -44,6 +44,7 @@ from goskill_utils import (
     EPISODE_LEN,
     CheckpointError,
     cli,
+    device_line,
     ensure_writable,
     pick_device,
     require,
@@ -447,7 +448,7 @@ def main(args: Args) -> None:
         check_rendering()
     torch.manual_seed(args.seed)
     device = pick_device(args.cuda)
-    print(f"device: {device.type}")
+    print(device_line(device, "fp32"))
     agent, policy_ck = load_agent(
         args.skill_checkpoint, args.policy_checkpoint, device, args.target_return, args.seed, args.eval_prompt
     )

@@ -536,11 +536,27 @@ def restore_generator(gen: torch.Generator, state: torch.Tensor, path: str) -> N
 # ----------------------------------------------------------------------------------------------
 # Run setup: device, seeds, bf16, logging, progress
 # ----------------------------------------------------------------------------------------------
-def pick_device(want_cuda: bool, prefix: str = ""):
-    """CUDA if asked for and usable, else the CPU, with a warning when --cuda falls back (every stage)."""
-    if want_cuda and not torch.cuda.is_available():
-        print(f"{prefix}warning: --cuda is on but no usable CUDA device was found; running on the CPU")
+def cuda_asked() -> bool:
+    """Was --cuda given on the command line (not just the default `cuda=True`)?"""
+    return any(a == "--cuda" or a.startswith("--cuda=") for a in sys.argv[1:])
+
+
+def pick_device(want_cuda: bool, warn: bool = True):
+    """CUDA if asked for and usable, else the CPU; warns of the fallback only when --cuda was given explicitly."""
+    if warn and want_cuda and not torch.cuda.is_available() and cuda_asked():
+        print("warning: --cuda is on but no usable CUDA device was found; running on the CPU")
     return torch.device("cuda" if want_cuda and torch.cuda.is_available() else "cpu")
+
+
+def device_line(device: torch.device, precision: str, threads: str | None = None) -> str:
+    """The one line every stage prints, as CleanRL does: `device: cpu, 2 threads, fp32` (`bf16 autocast`; a CPU
+    or GPU asked for bf16 without native support says `fp32 (no native bf16)`)."""
+    if device.type == "cuda":
+        where = torch.cuda.get_device_name(device)
+    else:
+        n = torch.get_num_threads()
+        where = f"cpu, {threads or (f'{n} thread' + ('s' if n != 1 else ''))}"
+    return f"device: {where}, {precision}"
 
 
 @functools.cache
@@ -610,13 +626,10 @@ def setup(args):
         # all cores unless OMP_NUM_THREADS says otherwise (on a shared machine, spinning threads are slow)
         torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", 0)) or os.cpu_count() or 1)
     use_bf16 = args.bf16 and native_bf16(device)
-    if args.bf16 and not use_bf16:
-        print(f"note: {device.type} has no native bf16; training in fp32")
     amp = torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_bf16)
     gen = torch.Generator(device=device)
     gen.manual_seed(args.seed)
-    name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"cpu, {torch.get_num_threads()} threads"
-    print(f"device: {name}, {'bf16 autocast' if use_bf16 else 'fp32'}")
+    print(device_line(device, "bf16 autocast" if use_bf16 else "fp32" + (" (no native bf16)" if args.bf16 else "")))
     return device, amp, gen
 
 

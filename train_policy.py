@@ -736,6 +736,11 @@ def start_run(args) -> tuple[str, torch.device, object, torch.Generator]:
     last = os.path.join(args.output_dir, "policy_last.pt")
     if args.resume and not os.path.exists(last):
         raise CheckpointError(f"{last}: --resume: checkpoint not found (drop --resume to start afresh)")
+    if args.resume:  # a policy of another skill set is refused before any work (resume checks the rest)
+        skill_set_id = None
+        if args.policy == "go-skill":
+            skill_set_id = load_checkpoint(args.skill_checkpoint, "skill_model")["skill_set_id"]
+        require_same_skill_set(load_checkpoint(last, "policy"), last, skill_set_id, args.skill_checkpoint)
     ensure_writable(args.output_dir, "runs")
     return (last, *setup(args))
 

@@ -140,6 +140,7 @@ def test_policy_resume_against_another_skill_set_is_refused(tmp_path, dataset, p
         tmp_path,
     )
     assert_one_error_line(proc, "policy_last.pt", "skill_set_id")
+    assert proc.stdout.strip() == ""  # refused before any work: no device line, no labelling, no sizes
     assert (out / "policy_last.pt").read_bytes() == before
 
 
@@ -368,3 +369,14 @@ def test_skills_of_another_state_size_are_refused():
         gu.CheckpointError, match=r"skills.pt: field 'model_args.obs_dim': expected 39 \(the data\), found 40"
     ):
         gu.require_obs_dim({"model_args": {"obs_dim": 40}}, "skills.pt", data)
+
+
+def test_cuda_fallback_warns_only_when_cuda_was_asked_for(monkeypatch, capsys):
+    """The default `cuda=True` falls back to the CPU quietly; an explicit --cuda says so, in one line."""
+    monkeypatch.setattr(gu.torch.cuda, "is_available", lambda: False)
+    monkeypatch.setattr(gu.sys, "argv", ["train_policy.py", "--iters", "5"])
+    assert gu.pick_device(True).type == "cpu" and capsys.readouterr().out == ""
+    monkeypatch.setattr(gu.sys, "argv", ["train_policy.py", "--cuda"])
+    assert gu.pick_device(True).type == "cpu"
+    assert capsys.readouterr().out.count("warning: --cuda is on but no usable CUDA device") == 1
+    assert gu.device_line(gu.torch.device("cpu"), "fp32").startswith("device: cpu, ")
