@@ -25,7 +25,7 @@ Every later stage reads the data through `load_datasets` / `load_task_dataset` o
 The envs, task sets and start positions are goskill_env.py's (shared with evaluation). Reading order:
 Args; the scripted behaviour; SAC (networks, agent, replay = dataset); the per-task collection loop; main.
 The resumable SAC checkpoint is goskill_utils.CollectionCheckpoint; the data picture and split tables printed
-after a collection are scripts/data_quality.py's `summarize`.
+after a collection are goskill_report.py's `summarize_datasets`.
 """
 
 from __future__ import annotations
@@ -46,6 +46,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from goskill_env import GoalSampler, make_task_env, resolve_tasks, task_seed
+from goskill_report import summarize_datasets
 from goskill_utils import (
     ACT_DIM,
     EPISODE_LEN,
@@ -667,9 +668,7 @@ def main(args: Args) -> None:
     if todo:
         print(f"collected {len(todo)} task(s) in {time.time() - t0:.1f}s")
 
-    from scripts.data_quality import summarize  # the data picture and the split tables (reporting, not collection)
-
-    summarize(load_datasets(args.data_dir, tasks), args.data_dir)
+    summarize_datasets(load_datasets(args.data_dir, tasks), args.data_dir)  # the data picture and the split tables
 
 
 if __name__ == "__main__":

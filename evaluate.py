@@ -21,11 +21,11 @@ task's best episodes, drawn by --seed. All episodes of all tasks of a wave step 
 batched forward per env step.
 
 Run:  python evaluate.py --skill-checkpoint checkpoints/skills.pt --policy-checkpoint checkpoints/policy.pt
-Builds on the two loaders (`extract_skills.load_skill_model`, `train_policy.load_policy`) and stage 2's
-skill-usage plot; envs and start positions: goskill_env.py (the same envs as the data's).
+Builds on the two loaders (`extract_skills.load_skill_model`, `train_policy.load_policy`); the skill-usage
+plot and the results table: goskill_report.py; envs and start positions: goskill_env.py (the same envs as the data's).
 
-Summaries of several runs (mean +- std over seeds, the Figure 5 chart): scripts/report.py (the old
-`evaluate.py --aggregate / --plot` commands still run it).
+Summaries of several runs (mean +- std over seeds, the Figure 5 chart): scripts/report.py, over goskill_report.py
+(the old `evaluate.py --aggregate / --plot` commands still run it).
 """
 
 from __future__ import annotations
@@ -38,8 +38,9 @@ from typing import Literal
 import numpy as np
 import torch
 
-from extract_skills import load_skill_model, skill_distribution_outputs
+from extract_skills import load_skill_model
 from goskill_env import GoalSampler, VideoRecorder, check_rendering, make_task_env, resolve_tasks, task_seed
+from goskill_report import markdown_table, report, skill_distribution_outputs
 from goskill_utils import (
     EPISODE_LEN,
     CheckpointError,
@@ -327,26 +328,6 @@ def summarize(per_task: dict) -> dict:
     }
 
 
-def markdown_table(res: dict) -> str:
-    lines = ["| task | success rate | mean return | episodes |", "|---|---|---|---|"]
-    for t, v in res["tasks"].items():
-        if "success_rate_std" in v:
-            lines.append(
-                f"| {t} | {v['success_rate']:.3f} ± {v['success_rate_std']:.3f} | "
-                f"{v['mean_return']:.1f} ± {v['mean_return_std']:.1f} | {v['episodes']} |"
-            )
-        else:
-            lines.append(f"| {t} | {v['success_rate']:.3f} | {v['mean_return']:.1f} | {v['episodes']} |")
-    if "mean_success_rate_std" in res:
-        lines.append(
-            f"| **mean** | **{res['mean_success_rate']:.3f} ± {res['mean_success_rate_std']:.3f}** | "
-            f"**{res['mean_return']:.1f} ± {res['mean_return_std']:.1f}** | |"
-        )
-    else:
-        lines.append(f"| **mean** | **{res['mean_success_rate']:.3f}** | **{res['mean_return']:.1f}** | |")
-    return "\n".join(lines)
-
-
 def load_agent(
     skill_path: str, policy_path: str, device, target_return=None, seed: int = 1, eval_prompt: str = "per-episode"
 ) -> tuple[SeqAgent, dict]:
@@ -431,9 +412,7 @@ def evaluate_and_write(agent, policy_ck: dict, tasks: list[str], args, extra: di
 def main(args: Args) -> None:
     ensure_writable(args.output_dir)
     if args.plot or args.aggregate:  # reporting, not evaluation: scripts/report.py (kept here for old commands)
-        from scripts import report
-
-        report.main(report.Args(aggregate=args.aggregate, plot=args.plot, output_dir=args.output_dir))
+        report(args.aggregate, args.plot, [], args.output_dir)
         return
     require_counts(("--episodes-per-task", args.episodes_per_task), ("--envs-per-task", args.envs_per_task))
     if args.capture_video:

@@ -38,6 +38,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from goskill_env import resolve_tasks
+from goskill_report import print_skill_table, skill_distribution_outputs
 from goskill_utils import (
     ACT_DIM,
     CKPT_VERSION,
@@ -45,7 +46,6 @@ from goskill_utils import (
     OBS_DIM,
     CheckpointError,
     GoSkillError,
-    atomic_write,
     build_from_checkpoint,
     check_finite,
     cli,
@@ -848,54 +848,6 @@ def per_skill_mse(model: SkillModel, data: EpisodeData, eval_sets: dict, amp) ->
             out[k] = float(action_mse(model(o, a, 0.0)[0], a).mean())
     model.train()
     return out
-
-
-def skill_distribution_outputs(
-    labels: torch.Tensor,
-    task_of_ep: torch.Tensor,
-    tasks: list[str],
-    M: int,
-    out_dir: str,
-    name: str,
-    writer=None,
-    step: int = 0,
-) -> dict:
-    """Task x skill usage table (paper Figure 7): JSON + heatmap PNG (+ TensorBoard figure)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    counts = np.zeros((len(tasks), M), np.int64)
-    lab = labels.numpy()
-    for i in range(len(tasks)):
-        counts[i] = np.bincount(lab[task_of_ep.cpu().numpy() == i].ravel(), minlength=M)[:M]
-    frac = counts / np.maximum(counts.sum(1, keepdims=True), 1)
-    table = {"tasks": tasks, "n_skills": M, "counts": counts.tolist(), "fraction": frac.round(5).tolist()}
-    write_json(table, os.path.join(out_dir, f"{name}.json"))
-    fig, ax = plt.subplots(figsize=(0.45 * M + 2.5, 0.3 * len(tasks) + 1.5))
-    im = ax.imshow(frac, cmap="viridis", aspect="auto", vmin=0)
-    ax.set_xticks(range(M))
-    ax.set_yticks(range(len(tasks)), [t.removesuffix("-v3") for t in tasks], fontsize=7)
-    ax.set_xlabel("skill")
-    ax.set_title(name.replace("_", " "))
-    fig.colorbar(im, ax=ax, label="fraction of task's windows")
-    fig.tight_layout()
-    atomic_write(os.path.join(out_dir, f"{name}.png"), lambda f: fig.savefig(f, format="png", dpi=120))
-    if writer is not None:
-        writer.add_figure(f"charts/{name}", fig, step)
-    plt.close(fig)
-    return table
-
-
-def print_skill_table(stats: dict) -> None:
-    print("\n| skill | windows | MSE after extraction | MSE after enhancement |\n|---|---|---|---|")
-    for k in sorted(map(int, stats["windows_per_code"])):
-        w, x, e = (
-            stats[key][str(k)]
-            for key in ("windows_per_code", "mse_per_skill_after_extraction", "mse_per_skill_after_enhancement")
-        )
-        print(f"| {k} | {w} | {x:.4f} | {e:.4f} |")
 
 
 # ----------------------------------------------------------------------------------------------
