@@ -31,6 +31,8 @@ Run:  python train_policy.py --tasks mt10                       (paper defaults,
 
 from __future__ import annotations
 
+import importlib
+import inspect
 import math
 import os
 import time
@@ -423,22 +425,34 @@ class SequenceSampler:
 # ----------------------------------------------------------------------------------------------
 # Checkpoint helpers used by evaluate.py and finetune_ml45.py
 # ----------------------------------------------------------------------------------------------
-# Baselines defined in their own files (baselines/): checkpoint "policy" -> the module whose `Policy` class
-# (a `config_class`, and forward(hist, prompt, task) -> actions [B, L, A] as SeqPolicy) evaluate.py deploys.
-EXTERNAL_POLICIES = {"harmodt": "baselines.harmodt", "mtdiff-p": "baselines.mtdiff_p"}
+def policy_source(model: nn.Module) -> dict:
+    """Where a checkpoint's policy class lives: {"policy_module", "policy_class"}, for `policy_class` to import.
+    A baseline in its own file (baselines/, a fork's module) is found this way; this file names none of them.
+    A class of a file run as a script (`__main__`) is named by its path under the repository (baselines.harmodt)."""
+    cls = type(model)
+    module = cls.__module__
+    if module == "__main__":
+        rel = os.path.relpath(inspect.getfile(cls), os.path.dirname(os.path.abspath(__file__)))
+        module = rel.removesuffix(".py").replace(os.sep, ".")
+    return {"policy_module": module, "policy_class": cls.__qualname__}
 
 
-def policy_class(name) -> type:
-    if name in EXTERNAL_POLICIES:
-        import importlib
+# checkpoints written before `policy_module` was recorded: the policy name -> the module of its class
+_OLD_POLICY_MODULES = {"harmodt": "baselines.harmodt", "mtdiff-p": "baselines.mtdiff_p"}
 
-        return importlib.import_module(EXTERNAL_POLICIES[name]).Policy
-    return BCPolicy if name == "bc" else SeqPolicy
+
+def policy_class(ck: dict) -> type:
+    """The class of a policy checkpoint: this file's SeqPolicy / BCPolicy, or the class of the module the
+    checkpoint names (`policy_source`), imported by name (importlib)."""
+    module = ck.get("policy_module") or _OLD_POLICY_MODULES.get(ck.get("policy"), __name__)
+    if module in (__name__, "train_policy"):
+        return BCPolicy if ck.get("policy") == "bc" else SeqPolicy
+    return getattr(importlib.import_module(module), ck.get("policy_class") or "Policy")
 
 
 def load_policy(path: str, device="cpu") -> tuple[nn.Module, dict]:
     ck = load_checkpoint(path, "policy")
-    model = build_from_checkpoint(policy_class(ck.get("policy")), ck, path)
+    model = build_from_checkpoint(policy_class(ck), ck, path)
     model.to(device).eval()
     return model, ck
 
@@ -609,6 +623,7 @@ def policy_checkpoint(
         "format_version": CKPT_VERSION,
         "kind": "policy",
         "policy": args.policy,
+        **policy_source(model),
         "model_args": asdict(model.cfg),
         "model": model.state_dict(),
         "tasks": tasks,

@@ -65,7 +65,7 @@ class Args(tp.Args):
     exp_name: str = "mtdiff_p"
     """the name of this experiment (TensorBoard run name prefix)"""
     policy: Literal["mtdiff-p"] = "mtdiff-p"
-    """fixed: the checkpoint's policy name (train_policy.EXTERNAL_POLICIES maps it to this file's Policy)"""
+    """fixed: the checkpoint's policy name (the checkpoint also names this file's Policy: train_policy.policy_source)"""
     n_layers: int = 4
     """transformer layers (official Tasksmeta: GPT2Config n_layer=4)"""
     n_heads: int = 2
