@@ -353,7 +353,7 @@ def load_agent(
 
 def compute_of(policy_ck: dict) -> dict:
     """results.json's `compute`: the training records (precision, threads, torch) of the policy and skill-model
-    checkpoints of a `load_agent` pair (None: a checkpoint written before 2026-12-22)."""
+    checkpoints of a `load_agent` pair (None: not recorded)."""
     return {"policy": policy_ck.get("compute"), "skill_model": policy_ck.get("skill_compute")}
 
 

@@ -68,6 +68,36 @@ from goskill_utils import (
 
 
 @dataclass
+class SkillModelConfig:
+    """The skill model's sizes and switches (nanoGPT's GPTConfig), and the one place of their defaults: `Args`
+    takes its model flags' defaults from here and `model_config` copies them back by name. A checkpoint stores
+    `asdict(cfg)` as `model_args`. A new model flag = a field here (default: the behaviour before it) and an
+    `Args` field of the same name; changing a default here changes new runs only if they are re-trained: bump
+    goskill_utils.CKPT_VERSION when an existing checkpoint would load into another layout."""
+
+    obs_dim: int = OBS_DIM
+    act_dim: int = ACT_DIM
+    horizon: int = 10
+    n_skills: int = 16
+    skill_dim: int = 64
+    n_layers: int = 6
+    n_heads: int = 8
+    d_model: int = 256
+    dropout: float = 0.1
+    encoder_hidden: int = 256
+    no_reached_goal: bool = False
+    continuous_skills: bool = False
+    action_encoder: bool = False
+    multi_head: bool = False
+    codebook: str = "ema"
+    ema_decay: float = 0.8
+    decoder_embedding: str = "shared"
+    decoder_input_ln: bool = True
+    decoder_positions: str = "token"
+    init: str = "gpt2"
+
+
+@dataclass
 class Args:
     exp_name: str = "extract_skills"
     """the name of this experiment (TensorBoard run name prefix)"""
@@ -92,44 +122,43 @@ class Args:
     """near-optimal: all data; sub-optimal: the first 50 % of each task's transitions"""
 
     # skill model (paper Tables 4 and 5)
-    horizon: int = 10
+    horizon: int = SkillModelConfig.horizon
     """skill horizon H"""
-    n_skills: int = 16
+    n_skills: int = SkillModelConfig.n_skills
     """codebook size M"""
-    skill_dim: int = 64
+    skill_dim: int = SkillModelConfig.skill_dim
     """goal / skill embedding size |Z|"""
-    n_layers: int = 6
+    n_layers: int = SkillModelConfig.n_layers
     """decoder transformer layers"""
-    n_heads: int = 8
+    n_heads: int = SkillModelConfig.n_heads
     """decoder attention heads"""
-    d_model: int = 256
+    d_model: int = SkillModelConfig.d_model
     """decoder width"""
-    dropout: float = 0.1
+    dropout: float = SkillModelConfig.dropout
     """dropout in the decoder"""
-    encoder_hidden: int = 256
+    encoder_hidden: int = SkillModelConfig.encoder_hidden
     """hidden width of the goal-encoder MLP"""
-    codebook: Literal["ema", "grad"] = "ema"
-    """ema: the official codebook, codes are exponential moving averages of the goals assigned to them (decay
-    --ema-decay), the encoder pulled by a commitment term alone (the default since 2026-12-21, with --init gpt2:
-    docs/implementation.md item 6); grad: Eq. 3 as written, codes trained by the gradient of ||sg[z] - e||^2"""
-    ema_decay: float = 0.8
+    codebook: Literal["ema", "grad"] = SkillModelConfig.codebook
+    """ema: codes are moving averages of the goals assigned to them (decay --ema-decay), the encoder pulled by
+    a commitment term alone (official; docs/implementation.md item 6); grad: Eq. 3 as written, codes trained by
+    the gradient of ||sg[z] - e||^2"""
+    ema_decay: float = SkillModelConfig.ema_decay
     """--codebook ema: decay of the moving averages (official: 0.8)"""
     vq_alpha: float | None = None
     """alpha of Eq. 3, the commitment weight. Default: 1.0 on a per-dimension mean for --codebook ema (official,
     with the action loss also a per-dimension mean); 0.25 on the squared L2 summed over dims for grad (VQ-VAE's)"""
-    decoder_embedding: Literal["shared", "separate"] = "shared"
+    decoder_embedding: Literal["shared", "separate"] = SkillModelConfig.decoder_embedding
     """shared: one linear embedding for the skill and the reached goals z_{t,h}, which live in the same goal
-    space (official; the default since 2026-12-20, docs/implementation.md item 9); separate: one each (this
-    code's first layout)"""
-    decoder_input_ln: bool = True
-    """LayerNorm over the decoder's input tokens (official; the default since 2026-12-21, docs/implementation.md
-    item 9); --no-decoder-input-ln: none (this code's first layout)"""
-    decoder_positions: Literal["timestep", "token"] = "token"
+    space (official; docs/implementation.md item 9); separate: one each"""
+    decoder_input_ln: bool = SkillModelConfig.decoder_input_ln
+    """LayerNorm over the decoder's input tokens (official; docs/implementation.md item 9); --no-decoder-input-ln:
+    none"""
+    decoder_positions: Literal["timestep", "token"] = SkillModelConfig.decoder_positions
     """timestep: a learned embedding of the step h in the window added to the step's tokens, none on the skill
     token (official); token: a learned position embedding per token of the 1 + 3H"""
-    init: Literal["gpt2", "torch"] = "gpt2"
-    """gpt2: transformer-block Linear weights N(0, 0.02), biases 0 (official, via HF GPT-2; the default since
-    2026-12-21); torch: PyTorch's default initialisation"""
+    init: Literal["gpt2", "torch"] = SkillModelConfig.init
+    """gpt2: transformer-block Linear weights N(0, 0.02), biases 0 (official, via HF GPT-2); torch: PyTorch's
+    default initialisation"""
 
     # optimisation
     lr: float = 3e-4
@@ -151,7 +180,7 @@ class Args:
     reseed_every: int = 0
     """re-seed codes unused over this many extraction steps with current goal embeddings; never within the
     last this many steps of extraction, so every saved code is one the model trained against. 0: never
-    (official; the default since 2026-12-21, with the EMA codebook; before: 500, and 100 in the quick start)"""
+    (official, with the EMA codebook)"""
     log_every: int = 100
     """TensorBoard interval"""
     save_every: int = 5000
@@ -163,21 +192,16 @@ class Args:
     (scripts/learning_curve.py pairs it with the policy's `policy_<k>.pt`); 0: none"""
 
     # ablations (paper Table 1, Table 2, Sec. 5.2, Figure 6)
-    no_reached_goal: bool = False
+    no_reached_goal: bool = SkillModelConfig.no_reached_goal
     """Table 1 "RG": the decoder sees no reached-goal tokens z_{t,h<H}"""
-    continuous_skills: bool = False
+    continuous_skills: bool = SkillModelConfig.continuous_skills
     """Table 1 "VQ": no codebook; the skill is the continuous goal embedding (policy regresses it)"""
-    action_encoder: bool = False
+    action_encoder: bool = SkillModelConfig.action_encoder
     """Table 1 "AE": skills encoded from the action sub-sequence a_{t:t+H-1} instead of the goal"""
     no_resampling: bool = False
     """Table 2: enhancement samples windows uniformly instead of uniformly per skill class"""
-    multi_head: bool = False
+    multi_head: bool = SkillModelConfig.multi_head
     """MH-GO-Skill (Sec. 5.2): one action head per skill code in the decoder"""
-
-
-# Args of runs saved before the parity options existed (2026-12-15; their defaults moved to the official choices
-# since): what those runs trained with, for reading their stored args
-LEGACY_SKILL_ARGS = {"decoder_embedding": "separate", "decoder_input_ln": False, "codebook": "grad", "init": "torch"}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -325,36 +349,6 @@ class VectorQuantizer(nn.Module):
             loss = (z.detach() - e).pow(2).sum(-1).mean() + alpha * (z - e.detach()).pow(2).sum(-1).mean()
         z_q = z + (e - z).detach()  # straight-through: forward value e, gradient flows to z
         return z_q, idx, loss
-
-
-@dataclass
-class SkillModelConfig:
-    """The skill model's sizes and switches (nanoGPT's GPTConfig). A checkpoint stores `asdict(cfg)` as
-    `model_args`; loading fills a field it lacks with the default here (`goskill_utils.config_from_dict`), so
-    these defaults are the layout of checkpoints written before the field existed: the parity options default
-    to this code's first layout, and Args' defaults choose per run. A new model flag = a field here (default:
-    the behaviour before it) and an Args field of the same name (`model_config` copies fields by name)."""
-
-    obs_dim: int = OBS_DIM
-    act_dim: int = ACT_DIM
-    horizon: int = 10
-    n_skills: int = 16
-    skill_dim: int = 64
-    n_layers: int = 6
-    n_heads: int = 8
-    d_model: int = 256
-    dropout: float = 0.1
-    encoder_hidden: int = 256
-    no_reached_goal: bool = False
-    continuous_skills: bool = False
-    action_encoder: bool = False
-    multi_head: bool = False
-    codebook: str = "grad"
-    ema_decay: float = 0.8
-    decoder_embedding: str = "separate"
-    decoder_input_ln: bool = False
-    decoder_positions: str = "token"
-    init: str = "torch"
 
 
 class SkillModel(nn.Module):
@@ -923,7 +917,7 @@ def resume(path: str, model, model_args: dict, tasks: list, fingerprint: dict, o
     this run's (model args, tasks, data) and that its step lies on this run's schedule (never rewound).
     -> (step, stats, checkpoint)."""
     ck = load_checkpoint(path, "skill_model")
-    saved = asdict(config_from_dict(SkillModelConfig, ck["model_args"], path))  # an older one: fields filled in
+    saved = asdict(config_from_dict(SkillModelConfig, ck["model_args"], path))
     if saved != model_args or ck["tasks"] != tasks:
         diff = sorted(k for k in model_args if saved.get(k) != model_args[k]) or ["tasks"]
         raise CheckpointError(f"{path}: field 'model_args' differs from this run's args in {', '.join(diff)}")

@@ -163,9 +163,9 @@ def curve_point(step: int, res: dict) -> dict:
 def pretrained_args(args: Args, skill_ck: dict, policy_ck: dict):
     """The pre-trained runs' own args (sizes, loss settings, the policy's batch) with this run's lr, seed, data."""
     this_run = dict(lr=args.lr, seed=args.seed, tasks=args.tasks, data_dir=args.data_dir, data_quality="near-optimal")
-    skill_args = dataclasses.replace(es.Args(**{**es.LEGACY_SKILL_ARGS, **skill_ck["args"]}), **this_run)
+    skill_args = dataclasses.replace(es.Args(**skill_ck["args"]), **this_run)
     policy_args = dataclasses.replace(
-        tp.Args(**{**tp.LEGACY_POLICY_ARGS, **policy_ck["args"]}),
+        tp.Args(**policy_ck["args"]),
         **this_run,
         warmup_steps=args.warmup_steps,
         batch_per_task=args.batch_per_task or policy_ck["args"]["batch_per_task"],

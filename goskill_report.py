@@ -268,7 +268,7 @@ def aggregate(paths: list[str]) -> dict:
             + "; ".join(f"{k}: {', '.join(p for p, v in precision.items() if v == k)}" for k in kinds)
         )
     names = sorted({n for r in runs for n in run_device_names(r)})
-    if len(names) > 1:  # fp32 on two CPU models gave other digits too (docs/results.md, 2026-12-23): say so
+    if len(names) > 1:  # fp32 on two CPU models gave other digits too (docs/results.md): say so
         print(f"warning: the runs were trained on {len(names)} device models ({'; '.join(names)}): the mean mixes them")
     out = {"tasks": {}, "runs": paths, "precision": kinds[0] if kinds else None, "device_names": names}
     for t in tasks:
@@ -298,7 +298,7 @@ def run_precision(r: dict) -> str | None:
 
 def run_device_names(r: dict) -> list[str]:
     """The device models a results.json's training ran on (an aggregate's own key), each with its CPU kernel level
-    where recorded ("AMD EPYC (AVX512)": two fp32 AMD EPYCs gave other digits, docs/results.md 2026-12-24); []
+    where recorded ("AMD EPYC (AVX512)": two fp32 AMD EPYCs gave other digits, docs/results.md); []
     before the record."""
     if "runs" in r:
         return r.get("device_names") or []

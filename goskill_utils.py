@@ -33,7 +33,7 @@ EPISODE_LEN = 500  # MetaWorld's max_path_length: step 500 returns truncated=Tru
 OBS_DIM = 39  # 18 current + 18 previous hand/object features + 3 goal
 ACT_DIM = 4
 N_GOALS = 50  # every MetaWorld task has 50 pre-sampled goals
-CKPT_VERSION = 2  # v2: official goal-encoder layout; policy prompts = tails of the top episodes
+CKPT_VERSION = 3  # 3: model configs default to the current layout (official); the policy names its class's module
 
 
 # ----------------------------------------------------------------------------------------------
@@ -463,8 +463,13 @@ def load_checkpoint(path: str, kind: str) -> dict:
     if not os.path.exists(path):
         raise CheckpointError(f"{path}: checkpoint not found")
     ck = read_torch_file(path)
-    if not isinstance(ck, dict) or ck.get("format_version") != CKPT_VERSION:
-        found = ck.get("format_version") if isinstance(ck, dict) else type(ck).__name__
+    found = ck.get("format_version") if isinstance(ck, dict) else type(ck).__name__
+    if isinstance(found, int) and found < CKPT_VERSION:
+        raise CheckpointError(
+            f"{path}: field 'format_version': {found} is older than this code's {CKPT_VERSION} (an earlier model "
+            f"layout); re-train it with this code"
+        )
+    if found != CKPT_VERSION:
         raise CheckpointError(f"{path}: field 'format_version': expected {CKPT_VERSION}, found {found}")
     if ck.get("kind") != kind:
         raise CheckpointError(f"{path}: field 'kind': expected {kind!r}, found {ck.get('kind')!r}")
@@ -493,7 +498,8 @@ def require_obs_dim(skill_ck: dict, skill_path: str, data: dict) -> None:
 
 def config_from_dict(config_cls, model_args, path: str):
     """A model config (a dataclass) from a checkpoint's `model_args`. A field the checkpoint lacks takes its
-    default (the checkpoint predates the field; the default is the behaviour it was trained with); a field the
+    default (a field added since the checkpoint, within its format version: the default is the behaviour before
+    the field, the one it was trained with; a changed default bumps CKPT_VERSION); a field the
     config does not know is one error line. Values are not type-checked: one of the wrong kind fails when the
     model is built (`build_from_checkpoint` turns that into one line too)."""
     if not isinstance(model_args, dict):
@@ -584,7 +590,7 @@ def native_bf16(device: torch.device) -> bool:
     if not (torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()):
         return False
     # oneDNN also says yes on any AVX-512 CPU, where it emulates bf16: there bf16 autocast trained at 0.31-0.60x
-    # fp32's speed (docs/results.md, 2026-12-23), so on Linux also ask for the instructions themselves
+    # fp32's speed (docs/results.md), so on Linux also ask for the instructions themselves
     flags = cpu_flags()
     return not flags or bool(flags & {"avx512_bf16", "amx_bf16"})
 
@@ -601,7 +607,7 @@ def compute_record(args) -> dict:
     precision (bf16 autocast on CUDA and on CPUs with AMX / avx512_bf16, else fp32), the device kind and model,
     the kernel level torch dispatches to on a CPU (AVX512, AVX2, ...; two CPUs of one model name can differ), the
     CPU threads and the torch version. bf16 and fp32 CPUs give other digits for the same command, and so do two
-    fp32 CPU models (docs/results.md, 2026-12-23/24), so scripts/report.py refuses to average runs of different
+    fp32 CPU models (docs/results.md), so scripts/report.py refuses to average runs of different
     precisions and warns when the device models differ."""
     device = torch.device("cuda" if getattr(args, "cuda", False) and torch.cuda.is_available() else "cpu")
     bf16 = getattr(args, "bf16", False) and native_bf16(device)

@@ -74,6 +74,37 @@ from goskill_utils import (
 
 
 @dataclass
+class PolicyConfig:
+    """The sequence policy's sizes and switches, and the one place of their defaults (as
+    extract_skills.SkillModelConfig: `Args` takes its defaults from here, `build_policy` names the fields back;
+    stored in checkpoints as `model_args`)."""
+
+    obs_dim: int = OBS_DIM
+    token_dim: int = ACT_DIM  # the x of (r, s, x): the skill embedding (GO-Skill) or the action (DT)
+    out_dim: int = ACT_DIM  # skill logits [M], a skill embedding [D] or an action [A]
+    max_timestep: int = EPISODE_LEN
+    n_layers: int = 6
+    n_heads: int = 8
+    d_model: int = 256
+    dropout: float = 0.1
+    context_len: int = 20
+    prompt_len: int = 10
+    use_prompt: bool = True
+    output: str = "action"  # skill_index | skill_embedding | action
+    n_task_heads: int = 1
+    prompt_layernorm: bool = False
+    init: str = "gpt2"
+
+
+@dataclass
+class BCConfig:
+    obs_dim: int = OBS_DIM
+    act_dim: int = ACT_DIM
+    hidden: int = 256
+    n_layers: int = 3
+
+
+@dataclass
 class Args:
     exp_name: str = "train_policy"
     """the name of this experiment (TensorBoard run name prefix)"""
@@ -101,17 +132,17 @@ class Args:
     policy: Literal["go-skill", "prompt-dt", "mtdt", "mh-prompt-dt", "mh-mtdt", "bc"] = "go-skill"
     """go-skill: skill-based policy; prompt-dt / mtdt: the flat baselines (action MSE per env step); mh-*: the
     same with one action head per task (paper's MH baselines); bc: an MLP state -> action (the floor)"""
-    n_layers: int = 6
+    n_layers: int = PolicyConfig.n_layers
     """transformer layers (Table 4)"""
-    n_heads: int = 8
+    n_heads: int = PolicyConfig.n_heads
     """attention heads"""
-    d_model: int = 256
+    d_model: int = PolicyConfig.d_model
     """transformer width"""
-    dropout: float = 0.1
+    dropout: float = PolicyConfig.dropout
     """dropout"""
-    context_len: int = 20
+    context_len: int = PolicyConfig.context_len
     """K: decision points (GO-Skill) or env steps (DT baselines) of history"""
-    prompt_len: int = 10
+    prompt_len: int = PolicyConfig.prompt_len
     """K*: prompt length in the same units"""
     prompt_top_episodes: int = 5
     """prompts are the last K* decisions of one of the task's this many best-return episodes, drawn anew for
@@ -119,9 +150,9 @@ class Args:
     augment: bool = True
     """GO-Skill: phase augmentation, decision sequences at every offset 0..H-1 (official `augment: true`);
     --no-augment: decision points at 0, H, 2H, ... only (the paper's text)"""
-    bc_hidden: int = 256
+    bc_hidden: int = BCConfig.hidden
     """--policy bc: hidden width of the MLP"""
-    bc_layers: int = 3
+    bc_layers: int = BCConfig.n_layers
     """--policy bc: hidden layers of the MLP"""
     return_scale: float = 1000.0
     """return-to-go is divided by this"""
@@ -132,10 +163,10 @@ class Args:
     with focal at the quick-start scale over 3 seeds (docs/implementation.md, item 16)"""
     focal_gamma: float = 2.0
     """--policy-loss focal: focusing parameter gamma of Eq. 9 (0 = cross-entropy)"""
-    prompt_layernorm: bool = False
+    prompt_layernorm: bool = PolicyConfig.prompt_layernorm
     """the input LayerNorm also covers the prompt tokens; off (default): the history tokens only (official
     GO-Skill and Prompt-DT code)"""
-    init: Literal["gpt2", "torch"] = "gpt2"
+    init: Literal["gpt2", "torch"] = PolicyConfig.init
     """gpt2: transformer-block Linear weights N(0, 0.02), biases 0 (official, HF GPT-2); torch: PyTorch's default"""
     lr: float = 3e-4
     """AdamW learning rate"""
@@ -161,11 +192,6 @@ class Args:
     top_fraction: float = 1.0
     """train on each task's best this fraction of episodes by return (`--policy bc --top-fraction 0.1`:
     filtered BC, the standard floor on mixed-quality data); 1.0: every episode"""
-
-
-# Args of runs saved before --policy-loss, --prompt-layernorm and --init existed (and before the defaults moved
-# to the official side): what those runs trained with, for reading their stored args
-LEGACY_POLICY_ARGS = {"policy_loss": "focal", "prompt_layernorm": True, "init": "torch"}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -245,28 +271,6 @@ def make_prompts(seqs: dict[str, dict], prompt_len: int, top: int, token_table: 
 # ----------------------------------------------------------------------------------------------
 # Model
 # ----------------------------------------------------------------------------------------------
-@dataclass
-class PolicyConfig:
-    """The sequence policy's sizes and switches (see extract_skills.SkillModelConfig: stored as `model_args`,
-    missing fields filled with these defaults, which are this code's first layout for the parity options)."""
-
-    obs_dim: int = OBS_DIM
-    token_dim: int = ACT_DIM  # the x of (r, s, x): the skill embedding (GO-Skill) or the action (DT)
-    out_dim: int = ACT_DIM  # skill logits [M], a skill embedding [D] or an action [A]
-    max_timestep: int = EPISODE_LEN
-    n_layers: int = 6
-    n_heads: int = 8
-    d_model: int = 256
-    dropout: float = 0.1
-    context_len: int = 20
-    prompt_len: int = 10
-    use_prompt: bool = True
-    output: str = "action"  # skill_index | skill_embedding | action
-    n_task_heads: int = 1
-    prompt_layernorm: bool = True
-    init: str = "torch"
-
-
 class SeqPolicy(nn.Module):
     """Prompt-DT-style causal transformer over [prompt (r*, s*, x*) x K*, (r, s, x) x K] (Eq. 1, 8).
 
@@ -326,14 +330,6 @@ class SeqPolicy(nn.Module):
             B, L = out.shape[:2]
             out = out.view(B, L, self.n_task_heads, self.out_dim)[torch.arange(B, device=out.device), :, task]
         return torch.tanh(out) if self.output == "action" else out
-
-
-@dataclass
-class BCConfig:
-    obs_dim: int = OBS_DIM
-    act_dim: int = ACT_DIM
-    hidden: int = 256
-    n_layers: int = 3
 
 
 class BCPolicy(nn.Module):
@@ -437,22 +433,23 @@ def policy_source(model: nn.Module) -> dict:
     return {"policy_module": module, "policy_class": cls.__qualname__}
 
 
-# checkpoints written before `policy_module` was recorded: the policy name -> the module of its class
-_OLD_POLICY_MODULES = {"harmodt": "baselines.harmodt", "mtdiff-p": "baselines.mtdiff_p"}
-
-
-def policy_class(ck: dict) -> type:
+def policy_class(ck: dict, path: str) -> type:
     """The class of a policy checkpoint: this file's SeqPolicy / BCPolicy, or the class of the module the
     checkpoint names (`policy_source`), imported by name (importlib)."""
-    module = ck.get("policy_module") or _OLD_POLICY_MODULES.get(ck.get("policy"), __name__)
-    if module in (__name__, "train_policy"):
-        return BCPolicy if ck.get("policy") == "bc" else SeqPolicy
-    return getattr(importlib.import_module(module), ck.get("policy_class") or "Policy")
+    module, name = ck.get("policy_module"), ck.get("policy_class")
+    try:
+        if module in (__name__, "train_policy"):
+            return {"SeqPolicy": SeqPolicy, "BCPolicy": BCPolicy}[name]
+        return getattr(importlib.import_module(module), name)
+    except (ImportError, AttributeError, KeyError, TypeError, ValueError) as e:
+        raise CheckpointError(
+            f"{path}: field 'policy_module': {module}.{name} is not an importable policy class ({e!r})"
+        ) from None
 
 
 def load_policy(path: str, device="cpu") -> tuple[nn.Module, dict]:
     ck = load_checkpoint(path, "policy")
-    model = build_from_checkpoint(policy_class(ck), ck, path)
+    model = build_from_checkpoint(policy_class(ck, path), ck, path)
     model.to(device).eval()
     return model, ck
 
@@ -677,7 +674,7 @@ def resume(last: str, model, opt, sched, gen, args: Args, tasks: list[str], skil
     """--resume: `policy_last.pt` into the model, optimiser, scheduler and RNGs, after checking that it is this
     run's (policy, sizes, tasks, skill set) and not past --iters. -> the step to continue from."""
     ck = load_checkpoint(last, "policy")
-    saved = asdict(config_from_dict(type(model.cfg), ck["model_args"], last))  # an older one: fields filled in
+    saved = asdict(config_from_dict(type(model.cfg), ck["model_args"], last))
     if saved != asdict(model.cfg) or ck["tasks"] != tasks or ck["policy"] != args.policy:
         raise CheckpointError(f"{last}: field 'model_args': differs from this run's args (policy, sizes or tasks)")
     require_same_skill_set(ck, last, skill_ck["skill_set_id"] if skill_ck else None, args.skill_checkpoint)

@@ -37,6 +37,10 @@ SIZES = {  # name: (layers, width, heads, encoder hidden, policy context K, prom
 }
 N_TASKS = 10  # MT10: extraction batch 10 x 16 windows, policy batch 10 x 8 sequences
 
+# the skill-model layout these measurements were made with (docs/results.md): the gradient codebook, separate
+# embeddings, no input LayerNorm, PyTorch's init (SkillModelConfig's defaults are the official layout now)
+LAYOUT = dict(codebook="grad", decoder_embedding="separate", decoder_input_ln=False, init="torch")
+
 
 def build(size, gen, n_tasks: int = N_TASKS):
     layers, width, heads, hidden, K, K_star = size
@@ -51,7 +55,9 @@ def build(size, gen, n_tasks: int = N_TASKS):
         for t in tasks
     }
     mean, std, act_std = es.pooled_stats(raw)
-    model = es.SkillModel(es.SkillModelConfig(n_layers=layers, n_heads=heads, d_model=width, encoder_hidden=hidden))
+    model = es.SkillModel(
+        es.SkillModelConfig(n_layers=layers, n_heads=heads, d_model=width, encoder_hidden=hidden, **LAYOUT)
+    )
     model.set_normalization(mean, std, act_std)
     data = es.EpisodeData(raw, tasks, mean, std, "cpu")
     args = SimpleNamespace(  # every stage-2 and stage-3 default, then the sizes measured here
@@ -119,7 +125,7 @@ def learning_curves(data_dir: str, n_steps: int) -> None:
     curves = {}
     for mode in ("fp32", "bf16"):
         torch.manual_seed(1)
-        model = es.SkillModel(es.SkillModelConfig(n_layers=2, n_heads=4, d_model=128, encoder_hidden=128))
+        model = es.SkillModel(es.SkillModelConfig(n_layers=2, n_heads=4, d_model=128, encoder_hidden=128, **LAYOUT))
         model.set_normalization(mean, std, act_std)
         opt, sched = es.make_optimizer(model, args)
         gen = torch.Generator().manual_seed(1)

@@ -253,10 +253,13 @@ def random_episodes(rng, n_ep: int, reward_high: float | None = None) -> dict:
 
 
 def tiny_skill_config(**kw):
-    """A tiny SkillModelConfig (1 layer x 16, encoder 16, H 5, 8 codes x 16); keyword arguments override its fields."""
+    """A tiny SkillModelConfig (1 layer x 16, encoder 16, H 5, 8 codes x 16; the gradient codebook, separate
+    embeddings, no input LayerNorm, PyTorch's init: the layout these unit tests were written against); keyword
+    arguments override its fields."""
     import extract_skills as es
 
     tiny = dict(horizon=5, n_skills=8, skill_dim=16, n_layers=1, n_heads=2, d_model=16, encoder_hidden=16)
+    tiny |= dict(codebook="grad", decoder_embedding="separate", decoder_input_ln=False, init="torch")
     return es.SkillModelConfig(**{**tiny, **kw})
 
 
@@ -273,8 +276,10 @@ def tiny_skill_model(seed: int = 0, codebook_std: float = 0.5, **kw):
 
 
 def tiny_policy(**kw):
-    """A tiny SeqPolicy (1 layer x 16, 2 heads; a DT over actions unless told otherwise); keyword arguments
+    """A tiny SeqPolicy (1 layer x 16, 2 heads; a DT over actions unless told otherwise; the prompt inside the
+    input LayerNorm, PyTorch's init: the layout these unit tests were written against); keyword arguments
     override the PolicyConfig's fields."""
     import train_policy as tp
 
-    return tp.SeqPolicy(tp.PolicyConfig(**{**dict(n_layers=1, n_heads=2, d_model=16, dropout=0.1), **kw}))
+    tiny = dict(n_layers=1, n_heads=2, d_model=16, dropout=0.1, prompt_layernorm=True, init="torch")
+    return tp.SeqPolicy(tp.PolicyConfig(**{**tiny, **kw}))

@@ -281,7 +281,7 @@ def test_aggregate_warns_when_runs_come_from_two_device_models(tmp_path):
     assert proc.returncode == 0, proc.stderr  # aggregated (one precision), with a warning that names both
     assert "2 device models (CPU A; CPU B)" in proc.stdout + proc.stderr
     assert json.loads(agg.read_text())["device_names"] == ["CPU A", "CPU B"]
-    # one model name, two kernel levels (since 2026-12-24 recorded as compute.cpu_capability): warned too
+    # one model name, two kernel levels (recorded as compute.cpu_capability): warned too
     e = run("CPU A")
     e["compute"]["policy"]["cpu_capability"] = "AVX2"
     (tmp_path / "e.json").write_text(json.dumps(e))

@@ -833,46 +833,78 @@ def test_checkpoint_of_another_format_version(tmp_path, skills_a):
 
 
 # ----------------------------------------------------------------------------------------------
-# model configs: a checkpoint written before a config field existed still loads
+# model configs: one source of defaults; a missing field takes its default; an older format is refused
 # ----------------------------------------------------------------------------------------------
 PARITY_FIELDS = ("codebook", "ema_decay", "decoder_embedding", "decoder_input_ln", "decoder_positions", "init")
 
 
-def test_checkpoint_without_the_newer_config_fields_loads_with_their_defaults():
-    """`model_args` of a checkpoint from before the parity options lacks them: it rebuilds with the config's
-    defaults (the layout it was trained with), weights and all; a field the config does not know is one error
+def test_args_take_their_model_defaults_from_the_configs():
+    """Args and the model configs agree by construction: every model flag's default is the config field's, and
+    the config a default run builds is the config's default (the official layout)."""
+    import train_policy as tp
+
+    skill_fields = [f.name for f in dataclasses.fields(es.SkillModelConfig) if f.name not in ("obs_dim", "act_dim")]
+    assert {n: getattr(es.Args(), n) for n in skill_fields} == {
+        n: getattr(es.SkillModelConfig(), n) for n in skill_fields
+    }
+    assert es.model_config(es.Args(), gu.OBS_DIM) == es.SkillModelConfig()
+    new = es.model_config(es.Args(), gu.OBS_DIM)
+    assert (new.decoder_embedding, new.decoder_input_ln, new.codebook, new.init) == ("shared", True, "ema", "gpt2")
+    assert es.Args().reseed_every == 0  # the EMA codebook without re-seeding (official)
+    shared = set(f.name for f in dataclasses.fields(tp.PolicyConfig)) & set(f.name for f in dataclasses.fields(tp.Args))
+    assert shared >= {
+        "n_layers",
+        "n_heads",
+        "d_model",
+        "dropout",
+        "context_len",
+        "prompt_len",
+        "prompt_layernorm",
+        "init",
+    }
+    assert all(getattr(tp.Args(), n) == getattr(tp.PolicyConfig(), n) for n in shared)
+    assert (tp.Args().bc_hidden, tp.Args().bc_layers) == (tp.BCConfig().hidden, tp.BCConfig().n_layers)
+    assert (tp.PolicyConfig().prompt_layernorm, tp.PolicyConfig().init) == (False, "gpt2")
+
+
+def test_checkpoint_without_a_config_field_loads_with_its_default():
+    """`model_args` that lack a field (one added within the format version) rebuild with the config's default,
+    weights and all; a layout that does not fit the weights, or a field the config does not know, is one error
     line naming the checkpoint. The same for the policy's config."""
     from helpers import tiny_policy
 
     import train_policy as tp
 
-    model = tiny_skill_model()
+    defaults = {n: getattr(es.SkillModelConfig(), n) for n in PARITY_FIELDS}
+    model = tiny_skill_model(**defaults)
     args = dataclasses.asdict(model.cfg)
     old = {k: v for k, v in args.items() if k not in PARITY_FIELDS}
     loaded = gu.build_from_checkpoint(es.SkillModel, {"model_args": old, "model": model.state_dict()}, "old.pt")
     assert loaded.cfg == model.cfg
     assert all(torch.equal(v, model.state_dict()[k]) for k, v in loaded.state_dict().items())
-    # a later layout (the official shared embedding) does not fit the old weights: the defaults matter
+    # another layout (separate embeddings) does not fit the weights: the defaults matter
     with pytest.raises(gu.CheckpointError, match=r"old\.pt: field 'model': weights do not match"):
-        later = {**old, "decoder_embedding": "shared"}
-        gu.build_from_checkpoint(es.SkillModel, {"model_args": later, "model": model.state_dict()}, "old.pt")
+        other = {**old, "decoder_embedding": "separate"}
+        gu.build_from_checkpoint(es.SkillModel, {"model_args": other, "model": model.state_dict()}, "old.pt")
     with pytest.raises(gu.CheckpointError, match=r"old\.pt: field 'model_args': n_codes not in SkillModelConfig"):
         gu.build_from_checkpoint(es.SkillModel, {"model_args": {**args, "n_codes": 8}, "model": {}}, "old.pt")
 
-    # the default layout moved to the shared embedding (2026-12-20), the input LayerNorm, the EMA codebook and the
-    # GPT-2 init (2026-12-21): a new run builds them, an old run's stored args (without the fields) still read as
-    # the layout it trained with
-    new = es.model_config(es.Args(), 39)
-    assert (new.decoder_embedding, new.decoder_input_ln, new.codebook, new.init) == ("shared", True, "ema", "gpt2")
-    assert es.Args().reseed_every == 0  # the EMA codebook without re-seeding (official)
-    legacy = (("decoder_embedding", "separate"), ("decoder_input_ln", False), ("codebook", "grad"), ("init", "torch"))
-    for field, before in legacy:
-        old_run_args = {k: v for k, v in dataclasses.asdict(es.Args()).items() if k != field}
-        assert getattr(es.Args(**{**es.LEGACY_SKILL_ARGS, **old_run_args}), field) == before
-        # and a run saved after the field existed keeps what it stored
-        assert getattr(es.Args(**{**es.LEGACY_SKILL_ARGS, **dataclasses.asdict(es.Args())}), field) != before
-
-    policy = tiny_policy(context_len=3, prompt_len=2)
+    policy = tiny_policy(context_len=3, prompt_len=2, prompt_layernorm=False, init="gpt2")
     old_policy = {k: v for k, v in dataclasses.asdict(policy.cfg).items() if k not in ("prompt_layernorm", "init")}
     ck = {"model_args": old_policy, "model": policy.state_dict()}
     assert gu.build_from_checkpoint(tp.SeqPolicy, ck, "old_policy.pt").cfg == policy.cfg
+
+
+def test_checkpoint_of_an_older_format_version_is_refused(tmp_path, skills_a):
+    """A checkpoint of an earlier layout (format version < CKPT_VERSION) is one line: the file, its version is
+    older, re-train it; the loaders of both stages say the same."""
+    import train_policy as tp
+
+    ck = torch.load(skills_a.out / "skills.pt", weights_only=True)
+    for kind, loader in (("skill_model", es.load_skill_model), ("policy", tp.load_policy)):
+        torch.save({**ck, "kind": kind, "format_version": gu.CKPT_VERSION - 1}, tmp_path / f"old_{kind}.pt")
+        with pytest.raises(gu.CheckpointError) as e:
+            loader(str(tmp_path / f"old_{kind}.pt"))
+        msg = str(e.value)
+        assert f"old_{kind}.pt" in msg and "format_version" in msg and "older" in msg and "re-train" in msg
+        assert "\n" not in msg
