@@ -294,6 +294,20 @@ class VectorQuantizer(nn.Module):
     goals assigned to it, count_j <- d count_j + (1-d) n_j, sum_j <- d sum_j + (1-d) sum_{i->j} z_i,
     e_j = sum_j / count_j (Laplace-smoothed counts), updated in training mode only while `update_ema` is on
     (freeze_encoder_and_codebook turns it off); the loss is the commitment term alone.
+
+    The quantiser's interface (what the rest of the code calls; another quantiser, e.g. FSQ, implements it):
+        codebook                       [M, D] the skill embeddings (the policy's tokens, deployment's skills)
+        nearest(z) -> idx              Eq. 5: z [..., D] -> code indices [...] (labelling, deployment)
+        forward(z, alpha)              -> (z_q [B, D] with a straight-through gradient, idx [B], loss scalar)
+        commitment_weight(vq_alpha)    the alpha passed to forward (vq_alpha: --vq-alpha, None for the default)
+        action_loss_scale(act_dim)     the factor on the action MSE in extraction, enhancement and fine-tuning
+        init_codes(z, batch, gen)      at --kmeans-init-step: the codes from goal embeddings z [N, D]
+                                       (`batch`: windows per extraction batch)
+        after_step(step, idx, z, gen, args) -> int
+                                       after each quantised extraction step: bookkeeping on the batch's codes idx
+                                       and goals z; returns how many codes it re-seeded (logged)
+        update_ema                     an attribute enhancement sets to False (the codebook frozen)
+    run_extraction, extraction_loss and enhancement_step call these and nothing else.
     """
 
     def __init__(self, n_codes: int, dim: int, kind: str = "grad", decay: float = 0.8):
@@ -303,6 +317,54 @@ class VectorQuantizer(nn.Module):
         if kind == "ema":
             self.register_buffer("ema_count", torch.ones(n_codes))
             self.register_buffer("ema_sum", self.codebook.detach().clone())
+        # code counts since the last re-seed (extraction only; not saved: a resumed run starts them afresh)
+        self.register_buffer("usage", torch.zeros(n_codes), persistent=False)
+
+    def commitment_weight(self, vq_alpha: float | None) -> float:
+        """alpha of Eq. 3: --vq-alpha, else 1.0 for the EMA codebook (official) and 0.25 for grad (VQ-VAE)."""
+        if vq_alpha is not None:
+            return vq_alpha
+        return 1.0 if self.kind == "ema" else 0.25
+
+    def action_loss_scale(self, act_dim: int) -> float:
+        """The factor on the batch's L_MSE: with the EMA codebook 1 / A (official: the action loss a mean over
+        action dims, like the commitment term), else 1."""
+        return 1.0 / act_dim if self.kind == "ema" else 1.0
+
+    @torch.no_grad()
+    def init_codes(self, z: torch.Tensor, batch: int, gen: torch.Generator) -> None:
+        """The codebook <- k-means of goal embeddings z [N, D]; EMA counts: each code's share of a batch."""
+        centres = kmeans(z, len(self.codebook), 20, gen)
+        share = torch.bincount(torch.cdist(z, centres).argmin(1), minlength=len(self.codebook)) / len(z)
+        self.set_codes(centres, share * batch)  # EMA counts: goals per batch
+        self.usage.zero_()
+
+    @staticmethod
+    def reseed_due(step: int, args) -> bool:
+        """Re-seed dead codes at this extraction step? Every --reseed-every steps after the k-means
+        initialisation, but never in the last --reseed-every steps: a code put in then would be saved without
+        the encoder and decoder ever having trained against it."""
+        since = step + 1 - args.kmeans_init_step
+        return (
+            args.reseed_every > 0
+            and since > 0
+            and since % args.reseed_every == 0
+            and step + args.reseed_every < args.extract_iters
+        )
+
+    @torch.no_grad()
+    def after_step(self, step: int, idx: torch.Tensor, z: torch.Tensor, gen: torch.Generator, args) -> int:
+        """Counts the batch's codes; when `reseed_due`, codes unused since the last re-seed are re-seeded with
+        goal embeddings of the batch (--reseed-every; not in the paper or the official code). -> codes re-seeded."""
+        self.usage.index_add_(0, idx, torch.ones_like(idx, dtype=self.usage.dtype))  # bincount would sync on CUDA
+        if not self.reseed_due(step, args):
+            return 0
+        dead = (self.usage == 0).nonzero().flatten()
+        if len(dead):  # re-seed dead codes with goal embeddings of the current batch
+            pick = torch.randint(0, len(z), (len(dead),), generator=gen, device=z.device)
+            self.set_codes(z.detach().float()[pick], torch.ones(len(dead), device=z.device), dead)
+        self.usage.zero_()
+        return len(dead)
 
     def nearest(self, z: torch.Tensor) -> torch.Tensor:
         """Eq. 5: j = argmin_j ||z - e_j||_2, for z [..., D] -> [...]. In fp32 even inside autocast."""
@@ -474,9 +536,8 @@ def action_mse(pred: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
 
 
 def action_loss_scale(model: SkillModel) -> float:
-    """The factor on the batch's L_MSE in extraction, enhancement and fine-tuning alike: with the EMA codebook
-    1 / A (official: the action loss a mean over action dims, like the commitment term), else 1."""
-    return 1.0 / model.act_dim if model.vq.kind == "ema" else 1.0
+    """The factor on the batch's L_MSE in extraction, enhancement and fine-tuning alike: the quantiser's."""
+    return model.vq.action_loss_scale(model.act_dim)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -546,13 +607,6 @@ def kmeans(x: torch.Tensor, k: int, iters: int, gen: torch.Generator) -> torch.T
     return centres
 
 
-def commitment_weight(args, model: SkillModel) -> float:
-    """alpha of Eq. 3: --vq-alpha, else 1.0 for the EMA codebook (official) and 0.25 for grad (VQ-VAE)."""
-    if args.vq_alpha is not None:
-        return args.vq_alpha
-    return 1.0 if model.vq.kind == "ema" else 0.25
-
-
 def extraction_loss(model: SkillModel, obs_w: torch.Tensor, act_w: torch.Tensor, alpha: float, quantize: bool):
     """Algorithm 1, top: the scaled action MSE + L_VQ of one batch of windows. -> (loss, mse, vq_loss, idx, z)."""
     pred, idx, vq_loss, z = model(obs_w, act_w, alpha, quantize=quantize)
@@ -560,36 +614,22 @@ def extraction_loss(model: SkillModel, obs_w: torch.Tensor, act_w: torch.Tensor,
     return action_loss_scale(model) * mse + vq_loss, mse, vq_loss, idx, z
 
 
-def reseed_due(step: int, args) -> bool:
-    """Re-seed dead codes at this extraction step? Every --reseed-every steps after the k-means
-    initialisation, but never in the last --reseed-every steps: a code put in then would be saved without
-    the encoder and decoder ever having trained against it."""
-    since = step + 1 - args.kmeans_init_step
-    return (
-        args.reseed_every > 0
-        and since > 0
-        and since % args.reseed_every == 0
-        and step + args.reseed_every < args.extract_iters
-    )
-
-
 def run_extraction(
     model: SkillModel, data: EpisodeData, args, opt, sched, gen, amp, writer, start: int = 0, save=None
 ) -> None:
     """Skill extraction (Algorithm 1, top): G, codebook and decoder on action MSE + L_VQ, an equal
-    batch of windows per task. The codebook is set by k-means on the goal embeddings at
-    --kmeans-init-step (continuous goals reach the decoder before that); with --reseed-every, codes unused
-    for that many steps are re-seeded with current goal embeddings (not in the paper or the official code).
+    batch of windows per task. The quantiser (`model.vq`, through its interface) sets its codes from goal
+    embeddings at --kmeans-init-step (continuous goals reach the decoder before that) and, after every
+    quantised step, does its bookkeeping (the codebook's: re-seeding dead codes with --reseed-every).
     """
-    H, device = model.H, data.device
-    alpha = commitment_weight(args, model)
+    H = model.H
+    alpha = model.vq.commitment_weight(args.vq_alpha)
     batch = len(data.tasks) * args.batch_per_task
     model.train()
-    usage = torch.zeros(args.n_skills, device=device)  # code counts since the last re-seed
     t0, bar = time.time(), progress(range(start, args.extract_iters), desc="extract")
     for step in bar:
         if step == args.kmeans_init_step and model.use_vq:
-            with torch.no_grad():  # codebook <- k-means of early goal embeddings
+            with torch.no_grad():  # the codes <- early goal embeddings
                 ep, t = data.sample_per_task(max(4096 // len(data.tasks), 64), H, gen)
                 z = torch.cat(
                     [
@@ -597,10 +637,7 @@ def run_extraction(
                         for i in range(0, len(ep), 4096)
                     ]
                 )
-                centres = kmeans(z, args.n_skills, 20, gen)
-                share = torch.bincount(torch.cdist(z, centres).argmin(1), minlength=args.n_skills) / len(z)
-                model.vq.set_codes(centres, share * batch)  # EMA counts: goals per batch
-            usage.zero_()
+                model.vq.init_codes(z, batch, gen)
         quantize = step >= args.kmeans_init_step or not model.use_vq
         obs_w, act_w = data.windows(*data.sample_per_task(args.batch_per_task, H, gen), H)  # [B, H+1, S], [B, H, A]
         with amp:
@@ -611,14 +648,9 @@ def run_extraction(
         opt.step()
         sched.step()
         if quantize and model.use_vq:
-            usage.index_add_(0, idx, torch.ones_like(idx, dtype=usage.dtype))  # bincount would sync on CUDA
-            if reseed_due(step, args):
-                dead = (usage == 0).nonzero().flatten()
-                if len(dead):  # re-seed dead codes with goal embeddings of the current batch
-                    pick = torch.randint(0, len(z), (len(dead),), generator=gen, device=device)
-                    model.vq.set_codes(z.detach().float()[pick], torch.ones(len(dead), device=device), dead)
-                    writer.add_scalar("charts/codes_reseeded", len(dead), step)
-                usage.zero_()
+            reseeded = model.vq.after_step(step, idx, z, gen, args)
+            if reseeded:
+                writer.add_scalar("charts/codes_reseeded", reseeded, step)
         if step % args.log_every == 0 or step == args.extract_iters - 1:
             check_finite(loss, "extraction (action MSE + L_VQ)", step)
             p = torch.bincount(idx.clamp_min(0), minlength=args.n_skills).float() / len(idx)  # -1: continuous

@@ -105,15 +105,15 @@ MUTANTS = [
     Mutant(
         "kmeans-centres-never-used",
         "extract_skills.py",
-        "model.vq.set_codes(centres, share * batch)  # EMA counts: goals per batch",
-        "pass  # model.vq.set_codes(centres, share * batch)",
+        "self.set_codes(centres, share * batch)  # EMA counts: goals per batch",
+        "pass  # self.set_codes(centres, share * batch)",
         [f"{T_PROT}::test_dead_codes_are_reseeded_with_goal_embeddings"],
     ),
     Mutant(
         "dead-codes-never-reseeded",
         "extract_skills.py",
-        "        args.reseed_every > 0\n        and since > 0",
-        "        args.reseed_every < 0\n        and since > 0",
+        "            args.reseed_every > 0\n            and since > 0",
+        "            args.reseed_every < 0\n            and since > 0",
         [f"{T_PROT}::test_dead_codes_are_reseeded_with_goal_embeddings"],
     ),
     # ---- the policy (train_policy.py)

@@ -314,9 +314,10 @@ def test_no_code_is_reseeded_in_the_last_reseed_every_steps(monkeypatch):
     assert [step for step, _ in writer.scalars["charts/codes_reseeded"]] == [1, 3]
     # the schedule itself: the quick start's sizes (2000, k-means at 200, every 200) end at 1799, not 1999
     quick = SimpleNamespace(extract_iters=2000, kmeans_init_step=200, reseed_every=200)
-    assert [s for s in range(2000) if es.reseed_due(s, quick)] == list(range(399, 1800, 200))
+    assert [s for s in range(2000) if es.VectorQuantizer.reseed_due(s, quick)] == list(range(399, 1800, 200))
     assert not any(
-        es.reseed_due(s, SimpleNamespace(extract_iters=50, kmeans_init_step=0, reseed_every=0)) for s in range(50)
+        es.VectorQuantizer.reseed_due(s, SimpleNamespace(extract_iters=50, kmeans_init_step=0, reseed_every=0))
+        for s in range(50)
     )
 
 
