@@ -21,11 +21,11 @@
 #              entropy, the official trainer's) no-augment;
 #              the official code's choices (docs/implementation.md, "Parity"): official-choices (all of them),
 #              official-skill (the skill-model side), official-policy (the policy side), one at a time:
-#              on top of the defaults of 2026-12-20 (PREV_SKILL below: shared embedding, gradient codebook):
-#              ema-codebook input-ln (the defaults of 2026-12-21 morning) timestep-positions gpt2-init,
-#              separate-embedding (the defaults before 2026-12-20), shared-embedding = no-input-ln (2026-12-20's);
-#              gpt2-ema: the defaults since 2026-12-21 (= go-skill: input LayerNorm, EMA codebook without
-#              re-seeding, GPT-2 init); single swaps back from them: grad-codebook, torch-init;
+#              on top of the earlier layout PREV_SKILL below (shared embedding, gradient codebook re-seeded, no
+#              input LayerNorm, PyTorch init): ema-codebook input-ln timestep-positions gpt2-init,
+#              separate-embedding (the first layout), shared-embedding = no-input-ln (PREV_SKILL itself);
+#              gpt2-ema: the current defaults (= go-skill: input LayerNorm, EMA codebook without re-seeding, GPT-2
+#              init); single swaps back from them: grad-codebook, torch-init;
 #              Figure 6 (one factor at a time): h5 h20 (skill horizon H), m8 m32 (codebook size M), z32 z128 (code
 #              size |Z|), te10 te50 (extraction share t_e of ITERS);
 #              first-policy: the policy's first defaults (focal loss, LayerNorm over the prompt too, PyTorch init);
@@ -67,13 +67,13 @@ elif [ "$DATA" = data ] && [ ! -f data/reach-v3.npz ]; then  # the first quick s
   $PY collect_sac.py --behavior scripted --tasks mt10 --episodes-per-task 50 --num-workers 2
 fi
 export SKILL="--n-layers 2 --d-model 128 --n-heads 4 --encoder-hidden 128 --warmup-steps 100"
-# the skill model's defaults of 2026-12-20 (the shared embedding, no input LayerNorm, the gradient codebook re-seeded
-# every 100 steps, PyTorch init): the single swaps below were measured on top of them, and keep them
+# the skill model's earlier layout (the shared embedding, no input LayerNorm, the gradient codebook re-seeded every
+# 100 steps, PyTorch init): the single swaps below were measured on top of it, and keep it
 export PREV_SKILL="--codebook grad --reseed-every 100 --init torch --no-decoder-input-ln"
 export POLICY="--n-layers 2 --d-model 128 --n-heads 4 --context-len 10 --prompt-len 5 --warmup-steps 100"
 export OFFICIAL_SKILL="--codebook ema --reseed-every 0 --decoder-embedding shared --decoder-input-ln \
   --decoder-positions timestep --init gpt2"
-export OFFICIAL_POLICY="--policy-loss ce --no-prompt-layernorm --init gpt2"  # the policy's defaults since 2026-12-17
+export OFFICIAL_POLICY="--policy-loss ce --no-prompt-layernorm --init gpt2"  # = the policy's current defaults
 SNAP=""; [ -n "${SNAPSHOT_EVERY:-}" ] && SNAP="--snapshot-every $SNAPSHOT_EVERY"
 export SNAP CURVE_EPISODES=${CURVE_EPISODES:-10}
 resume_flag() { [ -f "$1" ] && echo --resume || true; }  # an unfinished training of an earlier invocation
@@ -88,7 +88,7 @@ job() {  # job <quality> <method> <seed>: train and evaluate one run
   case $m in  # the ablations (Tables 1 and 2 of the paper) and the parity swaps, one flag each
     no-rg) xs="--no-reached-goal" ;;           no-vq) xs="--continuous-skills" ;;
     ae) xs="--action-encoder --no-reached-goal" ;; no-resampling) xs="--no-resampling" ;;
-    mh) xs="--multi-head" ;;                   no-focal) xp="--policy-loss ce" ;;  # = the default now
+    mh) xs="--multi-head" ;;
     focal) xp="--policy-loss focal" ;;         prompt-ln) xp="--prompt-layernorm" ;;
     first-policy) xp=$FIRST_POLICY ;;
     prompt-dt-first-policy|mtdt-first-policy) xp=$FIRST_DT ;;  # the flat DTs: no skill loss to swap
@@ -97,13 +97,13 @@ job() {  # job <quality> <method> <seed>: train and evaluate one run
     official-choices) xs=$OFFICIAL_SKILL xp=$OFFICIAL_POLICY ;;
     official-skill) xs=$OFFICIAL_SKILL ;;      official-policy) xp=$OFFICIAL_POLICY ;;
     ema-codebook) xs="$PREV_SKILL --codebook ema --reseed-every 0" ;;
-    shared-embedding) xs="$PREV_SKILL --decoder-embedding shared" ;;  # the defaults of 2026-12-20
-    separate-embedding) xs="$PREV_SKILL --decoder-embedding separate" ;;  # the defaults before 2026-12-20
-    input-ln) xs="$PREV_SKILL --decoder-input-ln" ;;  # the defaults of 2026-12-21 morning
+    shared-embedding) xs="$PREV_SKILL --decoder-embedding shared" ;;  # = PREV_SKILL
+    separate-embedding) xs="$PREV_SKILL --decoder-embedding separate" ;;  # the first layout
+    input-ln) xs="$PREV_SKILL --decoder-input-ln" ;;
     no-input-ln) xs=$PREV_SKILL ;;  # = shared-embedding
     timestep-positions) xs="$PREV_SKILL --decoder-positions timestep" ;;
-    gpt2-init) xs="$PREV_SKILL --init gpt2" xp="--init gpt2" ;; history-ln) xp="--no-prompt-layernorm" ;;
-    gpt2-ema) xs="--init gpt2 --codebook ema --reseed-every 0" xp="--init gpt2" ;;  # = the defaults since 2026-12-21
+    gpt2-init) xs="$PREV_SKILL --init gpt2" xp="--init gpt2" ;;
+    gpt2-ema) xs="--init gpt2 --codebook ema --reseed-every 0" xp="--init gpt2" ;;  # = the current defaults
     grad-codebook) xs="--codebook grad --reseed-every 100" ;;  torch-init) xs="--init torch" ;;  # single swaps back
     go-skill-equal-steps) ex=$((ITERS / 4)) both=$((ITERS / 4)) ;;
     # Figure 6, one factor at a time (the default is H 10, M 16, |Z| 64, t_e 30 %): scripts/hparam_sweep.sh
