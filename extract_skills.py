@@ -295,7 +295,9 @@ class VectorQuantizer(nn.Module):
     e_j = sum_j / count_j (Laplace-smoothed counts), updated in training mode only while `update_ema` is on
     (freeze_encoder_and_codebook turns it off); the loss is the commitment term alone.
 
-    The quantiser's interface (what the rest of the code calls; another quantiser, e.g. FSQ, implements it):
+    The quantiser's interface (what the rest of the code calls; another quantiser, e.g. FSQ, implements it as an
+    nn.Module built by SkillModel as `VectorQuantizer(n_codes, dim, kind, decay)`; its parameters are frozen in
+    enhancement):
         codebook                       [M, D] the skill embeddings (the policy's tokens, deployment's skills)
         nearest(z) -> idx              Eq. 5: z [..., D] -> code indices [...] (labelling, deployment)
         forward(z, alpha)              -> (z_q [B, D] with a straight-through gradient, idx [B], loss scalar)

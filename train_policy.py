@@ -36,7 +36,7 @@ import inspect
 import math
 import os
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from typing import Literal
 
 import numpy as np
@@ -527,8 +527,7 @@ def build_policy(args, skill_model, obs_dim: int, max_timestep: int, n_tasks: in
         out_dim = skill_model.M if skill_model.use_vq else token_dim
     else:
         token_dim, out_dim, output = ACT_DIM, ACT_DIM, "action"
-    sizes = {n: getattr(args, n) for n in ("n_layers", "n_heads", "d_model", "dropout", "context_len", "prompt_len")}
-    cfg = PolicyConfig(
+    derived = dict(
         obs_dim=obs_dim,
         token_dim=token_dim,
         out_dim=out_dim,
@@ -536,11 +535,10 @@ def build_policy(args, skill_model, obs_dim: int, max_timestep: int, n_tasks: in
         use_prompt=args.policy in ("go-skill", "prompt-dt", "mh-prompt-dt"),
         output=output,
         n_task_heads=n_tasks if args.policy.startswith("mh-") else 1,
-        prompt_layernorm=args.prompt_layernorm,
-        init=args.init,
-        **sizes,
     )
-    return SeqPolicy(cfg)
+    # every other PolicyConfig field from the Args field of the same name (sizes, prompt_layernorm, init, ...)
+    by_name = {f.name: getattr(args, f.name) for f in fields(PolicyConfig) if f.name not in derived}
+    return SeqPolicy(PolicyConfig(**derived, **by_name))
 
 
 def policy_step(model, opt, sched, sampler, args, gen, amp):
