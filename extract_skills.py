@@ -17,50 +17,46 @@ Paper: Sec. 3.1, Algorithm 1, Figure 2.
       decoder(skill, z_{t,<H}, s, a) -> a  (Eq. 7)     decoder alone, action MSE
       loss = action MSE + L_VQ          (Eq. 3)
 
-Imports no stage (task names: goskill_env.py). The causal transformer block is defined here, where the paper
-introduces it for the skill decoder; train_policy.py's policy is the same backbone and imports it.
+Imports no stage. Shared modules: the causal transformer of the decoder (the policy's backbone too):
+goskill_nn.py; checkpoints, resume and argument checks: goskill_run.py; tables and heatmaps: goskill_report.py;
+task names: goskill_env.py.
 
 Run:  python extract_skills.py --tasks mt10 --data-dir data          (paper defaults, a GPU job)
 """
 
 from __future__ import annotations
 
-import contextlib
 import os
 import time
 import uuid
 from dataclasses import asdict, dataclass, fields
 from typing import Literal
 
-import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
 from goskill_env import resolve_tasks
+from goskill_nn import CausalTransformer
 from goskill_report import print_skill_table, skill_distribution_outputs
+from goskill_run import SkillRun, check_skill_args, make_optimizer, resume_skills
 from goskill_utils import (
     ACT_DIM,
-    CKPT_VERSION,
     EPISODE_LEN,
     OBS_DIM,
     CheckpointError,
-    GoSkillError,
+    EpisodeData,
     build_from_checkpoint,
     check_finite,
     cli,
-    compute_record,
-    config_from_dict,
     data_fingerprint,
     ensure_writable,
     load_checkpoint,
     load_datasets,
     make_writer,
+    pooled_stats,
     progress,
     report_peak_memory,
-    require,
-    require_counts,
-    restore_generator,
     save_atomic,
     setup,
     write_json,
@@ -207,69 +203,6 @@ class Args:
 # ----------------------------------------------------------------------------------------------
 # Model
 # ----------------------------------------------------------------------------------------------
-class Block(nn.Module):
-    """Pre-LayerNorm transformer block with causal self-attention (nanoGPT style, ReLU MLP: Table 4)."""
-
-    def __init__(self, d_model: int, n_heads: int, dropout: float):
-        super().__init__()
-        self.ln1, self.ln2 = nn.LayerNorm(d_model), nn.LayerNorm(d_model)
-        self.qkv, self.proj = nn.Linear(d_model, 3 * d_model), nn.Linear(d_model, d_model)
-        self.mlp = nn.Sequential(
-            nn.Linear(d_model, 4 * d_model), nn.ReLU(), nn.Linear(4 * d_model, d_model), nn.Dropout(dropout)
-        )
-        self.n_heads, self.dropout = n_heads, dropout
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        B, L, C = x.shape
-        q, k, v = (
-            self.qkv(self.ln1(x)).view(B, L, 3, self.n_heads, C // self.n_heads).permute(2, 0, 3, 1, 4)
-        )  # 3 x [B, h, L, C/h]
-        # CPU attention in fp32 even under autocast: its bf16 backward is ~9x slower than fp32 here (profiled)
-        on_cpu = x.device.type == "cpu"
-        with torch.autocast("cpu", enabled=False) if on_cpu else contextlib.nullcontext():
-            if on_cpu:
-                q, k, v = q.float(), k.float(), v.float()
-            y = F.scaled_dot_product_attention(
-                q, k, v, is_causal=True, dropout_p=self.dropout if self.training else 0.0
-            )
-        x = x + F.dropout(self.proj(y.transpose(1, 2).reshape(B, L, C)), self.dropout, self.training)
-        return x + self.mlp(self.ln2(x))
-
-
-class CausalTransformer(nn.Module):
-    """Token embeddings [B, L, d] -> causal features [B, L, d]; used by the decoder and the policy.
-
-    positions: add a learned position embedding per token (off for the official decoder, which embeds the
-    window step instead). init "gpt2": the blocks' Linear weights N(0, 0.02), biases 0 (HF GPT-2's
-    `_init_weights`, which the official code builds on); "torch": PyTorch's defaults.
-    """
-
-    def __init__(
-        self,
-        n_layers: int,
-        n_heads: int,
-        d_model: int,
-        dropout: float,
-        max_len: int,
-        positions: bool = True,
-        init: str = "torch",
-    ):
-        super().__init__()
-        self.pos = nn.Parameter(torch.zeros(1, max_len, d_model)) if positions else None
-        self.drop = nn.Dropout(dropout)
-        self.blocks = nn.ModuleList(Block(d_model, n_heads, dropout) for _ in range(n_layers))
-        self.ln_f = nn.LayerNorm(d_model)
-        if init == "gpt2":
-            for m in self.blocks.modules():
-                if isinstance(m, nn.Linear):
-                    nn.init.normal_(m.weight, 0.0, 0.02)
-                    nn.init.zeros_(m.bias)
-
-    def forward(self, tokens: torch.Tensor) -> torch.Tensor:
-        x = self.drop(tokens if self.pos is None else tokens + self.pos[:, : tokens.shape[1]])
-        for block in self.blocks:
-            x = block(x)
-        return self.ln_f(x)
 
 
 def mlp(inp: int, hidden: int, out: int) -> nn.Sequential:
@@ -543,56 +476,8 @@ def action_loss_scale(model: SkillModel) -> float:
 
 
 # ----------------------------------------------------------------------------------------------
-# Data: all tasks' episodes on one device, windows by vectorised indexing
-# ----------------------------------------------------------------------------------------------
-def pooled_stats(data: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """State mean / std pooled over all tasks' observations (official code), and the action std."""
-    obs = np.concatenate([d["observations"].reshape(-1, d["observations"].shape[-1]) for d in data.values()])
-    act = np.concatenate([d["actions"].reshape(-1, d["actions"].shape[-1]) for d in data.values()])
-    return (
-        torch.as_tensor(obs.mean(0)),
-        torch.as_tensor(obs.std(0)).clamp_min(1e-6),
-        torch.as_tensor(act.std(0)).clamp_min(1e-6),
-    )
-
-
-class EpisodeData:
-    """Episodes of all tasks: obs [E, 501, S] (normalised once), actions [E, 500, A], task id per episode."""
-
-    def __init__(self, data: dict, tasks: list[str], mean: torch.Tensor, std: torch.Tensor, device):
-        self.tasks = tasks
-        self.obs = torch.cat([torch.as_tensor(data[t]["observations"]) for t in tasks]).to(device)
-        self.obs.sub_(mean.to(device)).div_(std.to(device))  # in place: one copy of the observations on the device
-        self.act = torch.cat([torch.as_tensor(data[t]["actions"]) for t in tasks]).to(device)
-        counts = [data[t]["actions"].shape[0] for t in tasks]
-        self.task_of_ep = torch.repeat_interleave(torch.arange(len(tasks)), torch.tensor(counts)).to(device)
-        self.ep_offset = torch.tensor([0] + counts[:-1]).cumsum(0).to(device)
-        self.ep_count = torch.tensor(counts).to(device)
-        self.device = device
-
-    def windows(self, ep: torch.Tensor, t: torch.Tensor, H: int):
-        """(episode, start) [B] -> obs [B, H+1, S], actions [B, H, A]."""
-        ar = torch.arange(H + 1, device=self.device)
-        return self.obs[ep[:, None], t[:, None] + ar], self.act[ep[:, None], t[:, None] + ar[:-1]]
-
-    def sample_per_task(self, per_task: int, H: int, gen: torch.Generator):
-        """Algorithm 1: an equal minibatch of windows from every task -> (ep [B], t [B])."""
-        n = len(self.tasks)
-        task = torch.arange(n, device=self.device).repeat_interleave(per_task)
-        u = torch.rand(n * per_task, generator=gen, device=self.device)
-        ep = self.ep_offset[task] + (u * self.ep_count[task]).long()
-        t = torch.randint(0, EPISODE_LEN - H + 1, (n * per_task,), generator=gen, device=self.device)
-        return ep, t
-
-
-# ----------------------------------------------------------------------------------------------
 # Skill extraction (Algorithm 1, top)
 # ----------------------------------------------------------------------------------------------
-def make_optimizer(model: nn.Module, args):
-    """AdamW (lr, weight_decay) with a linear warm-up over args.warmup_steps; every training stage uses it."""
-    opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / max(1, args.warmup_steps)))
-    return opt, sched
 
 
 def kmeans(x: torch.Tensor, k: int, iters: int, gen: torch.Generator) -> torch.Tensor:
@@ -894,136 +779,6 @@ def model_config(args: Args, obs_dim: int) -> SkillModelConfig:
     return SkillModelConfig(obs_dim=obs_dim, act_dim=ACT_DIM, **{n: getattr(args, n) for n in names})
 
 
-def check_args(args: Args) -> None:
-    """Every flag in range before any work: one line naming the flag, the value and what is allowed."""
-    require_counts(
-        ("--extract-iters", args.extract_iters),
-        ("--n-layers", args.n_layers),
-        ("--n-heads", args.n_heads),
-        ("--d-model", args.d_model),
-        ("--skill-dim", args.skill_dim),
-        ("--encoder-hidden", args.encoder_hidden),
-        ("--batch-per-task", args.batch_per_task),
-        ("--log-every", args.log_every),
-        ("--save-every", args.save_every),
-    )
-    require_counts(
-        ("--enhance-iters", args.enhance_iters),
-        ("--warmup-steps", args.warmup_steps),
-        ("--reseed-every", args.reseed_every),
-        ("--snapshot-every", args.snapshot_every),
-        minimum=0,
-    )
-    require(args.continuous_skills or args.n_skills >= 2, "--n-skills", args.n_skills, "at least 2 skills")
-    require(
-        args.continuous_skills or 0 <= args.kmeans_init_step < args.extract_iters,
-        "--kmeans-init-step",
-        args.kmeans_init_step,
-        f"a step inside extraction, 0..{args.extract_iters - 1} (--extract-iters "
-        f"{args.extract_iters}), or the codebook is never fitted",
-    )
-    require(
-        args.warmup_steps < args.extract_iters,
-        "--warmup-steps",
-        args.warmup_steps,
-        f"fewer than --extract-iters {args.extract_iters}",
-    )
-    require(args.lr > 0, "--lr", args.lr, "a learning rate > 0")
-    require(0 <= args.dropout < 1, "--dropout", args.dropout, "a probability in [0, 1)")
-    require(args.vq_alpha is None or args.vq_alpha >= 0, "--vq-alpha", args.vq_alpha, "a weight >= 0")
-    require(0 < args.ema_decay < 1, "--ema-decay", args.ema_decay, "a decay in (0, 1)")
-    require(args.grad_clip > 0, "--grad-clip", args.grad_clip, "a norm > 0")
-    if args.action_encoder and not args.no_reached_goal:
-        raise GoSkillError(
-            "--action-encoder: the AE ablation has no goal encoder for reached-goal tokens "
-            "(Table 1 row 4); add --no-reached-goal"
-        )
-    if args.multi_head and args.continuous_skills:
-        raise GoSkillError("--multi-head: needs discrete skills (one head per code); drop --continuous-skills")
-    if args.d_model % args.n_heads:
-        raise GoSkillError(f"--d-model {args.d_model}: expected a multiple of --n-heads {args.n_heads}")
-    if not 1 <= args.horizon < EPISODE_LEN:
-        raise GoSkillError(f"--horizon {args.horizon}: expected 1..{EPISODE_LEN - 1}")
-
-
-def resume(path: str, model, model_args: dict, tasks: list, fingerprint: dict, opt, sched, gen, args):
-    """--resume: load `skills_last.pt` into the model, optimiser, scheduler and RNGs after checking that it is
-    this run's (model args, tasks, data) and that its step lies on this run's schedule (never rewound).
-    -> (step, stats, checkpoint)."""
-    ck = load_checkpoint(path, "skill_model")
-    saved = asdict(config_from_dict(SkillModelConfig, ck["model_args"], path))
-    if saved != model_args or ck["tasks"] != tasks:
-        diff = sorted(k for k in model_args if saved.get(k) != model_args[k]) or ["tasks"]
-        raise CheckpointError(f"{path}: field 'model_args' differs from this run's args in {', '.join(diff)}")
-    model.load_state_dict(ck["model"])
-    if ck.get("data_fingerprint") != fingerprint:
-        raise CheckpointError(
-            f"{path}: field 'data_fingerprint': the checkpoint was trained on other data "
-            f"(files, --tasks or --data-quality differ); resume with the same data"
-        )
-    total_iters = args.extract_iters + args.enhance_iters
-    done_extract = ck["args"]["extract_iters"] if ck["stage"] == "enhance" else int(ck["step"])
-    if (
-        int(ck["step"]) > total_iters
-        or (ck["stage"] == "enhance" and done_extract != args.extract_iters)
-        or done_extract > args.extract_iters
-    ):
-        raise CheckpointError(
-            f"{path}: field 'step': {ck['step']} ({ck['stage']}, after "
-            f"{done_extract} extraction iterations) is past or off this run's schedule "
-            f"(--extract-iters {args.extract_iters}, --enhance-iters {args.enhance_iters}); "
-            f"a checkpoint is never rewound"
-        )
-    if ck["stage"] == "extract":  # an "enhance" checkpoint holds the decoder-only optimiser (run_enhancement)
-        opt.load_state_dict(ck["optimizer"])
-        sched.load_state_dict(ck["scheduler"])
-    restore_generator(gen, ck["generator"], path)
-    torch.set_rng_state(ck["torch_rng"])  # dropout's stream (CPU; see docs: bit-exact resume is a CPU guarantee)
-    print(f"resumed from {path} at iteration {ck['step']}")
-    return int(ck["step"]), ck.get("stats", {}), ck
-
-
-@dataclass
-class SkillRun:
-    """What every checkpoint of one extract_skills.py run records besides the weights and optimiser state."""
-
-    args: Args
-    tasks: list
-    model_args: dict
-    mean: torch.Tensor
-    std: torch.Tensor
-    benchmark_seed: int
-    fingerprint: dict
-    skill_set_id: str  # names this goal encoder + codebook; kept across --resume, checked by train_policy.py
-    gen: torch.Generator
-    stats: dict
-    start: int = 0  # the iteration this invocation starts from (--resume); not in the checkpoints
-
-    def checkpoint(self, model: SkillModel, step: int, stage: str, optimizer, scheduler=None) -> dict:
-        return {
-            "format_version": CKPT_VERSION,
-            "kind": "skill_model",
-            "stage": stage,
-            "model_args": self.model_args,
-            "model": model.state_dict(),
-            "obs_mean": self.mean,
-            "obs_std": self.std,
-            "tasks": self.tasks,
-            "benchmark_seed": self.benchmark_seed,
-            "data_quality": self.args.data_quality,
-            "args": asdict(self.args),
-            "compute": compute_record(self.args),
-            "skill_set_id": self.skill_set_id,
-            "step": step,
-            "optimizer": optimizer.state_dict(),
-            "data_fingerprint": self.fingerprint,
-            "scheduler": scheduler.state_dict() if scheduler else None,
-            "generator": self.gen.get_state(),
-            "torch_rng": torch.get_rng_state(),
-            "stats": self.stats,
-        }
-
-
 def extraction_stats(model: SkillModel, data: EpisodeData, index: tuple, eval_sets: dict, amp) -> dict:
     """skill_stats.json after extraction: the codes in use, windows per code, per-skill decoder MSE."""
     classes, counts = index[2], index[3]
@@ -1055,7 +810,7 @@ def start_run(args: Args, tasks: list[str], paths: dict, device, gen) -> tuple:
     opt, sched = make_optimizer(model, args)
     start, stats, ck = 0, {}, None
     if args.resume:
-        start, stats, ck = resume(
+        start, stats, ck = resume_skills(
             path=paths["_last"], model=model, model_args=model_args, tasks=tasks, fingerprint=fingerprint, opt=opt,
             sched=sched, gen=gen, args=args,
         )  # fmt: skip
@@ -1090,7 +845,7 @@ def finish(run: SkillRun, model: SkillModel, data: EpisodeData, eval_sets: dict,
 
 
 def main(args: Args) -> None:
-    check_args(args)
+    check_skill_args(args)
     tasks, paths = resolve_tasks(args.tasks), output_paths(args)
     ensure_writable(args.output_dir, "runs")
     device, amp, gen = setup(args)

@@ -44,6 +44,7 @@ import numpy as np
 import torch
 
 import extract_skills as es
+import goskill_run as gr
 import train_policy as tp
 from evaluate import SeqAgent, evaluate_and_write, run_episodes, summarize
 from goskill_env import resolve_tasks
@@ -228,7 +229,7 @@ class FineTuneRun:
 
     def policy_checkpoint(self, step: int) -> dict:
         """Stage 3's checkpoint (train_policy.policy_checkpoint) of the fine-tuned policy, plus where it came from."""
-        return tp.policy_checkpoint(
+        return gr.policy_checkpoint(
             model=self.policy, opt=self.opt_p, sched=self.sched_p, args=self.policy_args, tasks=self.tasks,
             prompts=self.prompts, target_returns=self.prompts["target_return"], mean=self.mean, std=self.std,
             horizon=self.skill_model.H, skill_ck={"skill_set_id": self.skill_set_id},
@@ -239,7 +240,7 @@ class FineTuneRun:
     def skill_checkpoint(self, step: int) -> dict:
         """Stage 2's checkpoint (extract_skills.SkillRun) of the fine-tuned decoder on the held-out data, plus
         where it was fine-tuned from."""
-        run = es.SkillRun(
+        run = gr.SkillRun(
             args=self.skill_args, tasks=self.tasks, model_args=asdict(self.skill_model.cfg), mean=self.mean,
             std=self.std, benchmark_seed=self.benchmark_seed, fingerprint=self.fingerprint,
             skill_set_id=self.skill_set_id, gen=self.gen, stats={},

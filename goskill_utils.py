@@ -4,7 +4,8 @@ import the models and steps they build on from earlier stage files, as CleanRL's
 - errors and the `cli` wrapper that turns them into one line and a non-zero exit;
 - argument checks (`require`, `require_counts`, `ensure_writable`);
 - files: the one atomic writer (`atomic_write`) and what uses it (datasets, checkpoints, JSON, text);
-- the dataset format (schema, validating loader, quality splits) of `<data-dir>/<task>.npz`;
+- the dataset format (schema, validating loader, quality splits) of `<data-dir>/<task>.npz`, and the loaded
+  data on the training device (`EpisodeData`, `pooled_stats`);
 - checkpoint load/validation (`load_checkpoint`, `build_from_checkpoint`, `restore_generator`);
 - run setup: seeds, device, threads, bf16, the TensorBoard writer with the hyperparameter table (optionally
   mirrored to Weights & Biases with --track), progress lines that reach logs.
@@ -440,6 +441,49 @@ class CollectionCheckpoint:
             os.remove(self.agent_path)
         if os.path.isdir(self.dir) and not os.listdir(self.dir):
             os.rmdir(self.dir)
+
+
+# ----------------------------------------------------------------------------------------------
+# Training data: all tasks' episodes on one device, windows by vectorised indexing (stages 2, 3, 5)
+# ----------------------------------------------------------------------------------------------
+def pooled_stats(data: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """State mean / std pooled over all tasks' observations (official code), and the action std."""
+    obs = np.concatenate([d["observations"].reshape(-1, d["observations"].shape[-1]) for d in data.values()])
+    act = np.concatenate([d["actions"].reshape(-1, d["actions"].shape[-1]) for d in data.values()])
+    return (
+        torch.as_tensor(obs.mean(0)),
+        torch.as_tensor(obs.std(0)).clamp_min(1e-6),
+        torch.as_tensor(act.std(0)).clamp_min(1e-6),
+    )
+
+
+class EpisodeData:
+    """Episodes of all tasks: obs [E, 501, S] (normalised once), actions [E, 500, A], task id per episode."""
+
+    def __init__(self, data: dict, tasks: list[str], mean: torch.Tensor, std: torch.Tensor, device):
+        self.tasks = tasks
+        self.obs = torch.cat([torch.as_tensor(data[t]["observations"]) for t in tasks]).to(device)
+        self.obs.sub_(mean.to(device)).div_(std.to(device))  # in place: one copy of the observations on the device
+        self.act = torch.cat([torch.as_tensor(data[t]["actions"]) for t in tasks]).to(device)
+        counts = [data[t]["actions"].shape[0] for t in tasks]
+        self.task_of_ep = torch.repeat_interleave(torch.arange(len(tasks)), torch.tensor(counts)).to(device)
+        self.ep_offset = torch.tensor([0] + counts[:-1]).cumsum(0).to(device)
+        self.ep_count = torch.tensor(counts).to(device)
+        self.device = device
+
+    def windows(self, ep: torch.Tensor, t: torch.Tensor, H: int):
+        """(episode, start) [B] -> obs [B, H+1, S], actions [B, H, A]."""
+        ar = torch.arange(H + 1, device=self.device)
+        return self.obs[ep[:, None], t[:, None] + ar], self.act[ep[:, None], t[:, None] + ar[:-1]]
+
+    def sample_per_task(self, per_task: int, H: int, gen: torch.Generator):
+        """Algorithm 1: an equal minibatch of windows from every task -> (ep [B], t [B])."""
+        n = len(self.tasks)
+        task = torch.arange(n, device=self.device).repeat_interleave(per_task)
+        u = torch.rand(n * per_task, generator=gen, device=self.device)
+        ep = self.ep_offset[task] + (u * self.ep_count[task]).long()
+        t = torch.randint(0, EPISODE_LEN - H + 1, (n * per_task,), generator=gen, device=self.device)
+        return ep, t
 
 
 # ----------------------------------------------------------------------------------------------

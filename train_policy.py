@@ -22,9 +22,10 @@ paper's MH baselines). `--policy bc` is the floor: an MLP state -> action (CORL'
 same loop on the same batches. Prompts (all prompted policies) are the last K* decisions of one of
 the task's best episodes, drawn anew for every sequence and every evaluation episode (Prompt-DT).
 
-Builds on stage 2 (extract_skills.py): the causal transformer block (the same backbone as the skill
-decoder), `label_skills` (the frozen encoder + codebook label every window), `load_skill_model`, the
-optimiser and the state normalisation. Task names: goskill_env.py.
+Builds on stage 2 (extract_skills.py): `label_skills` (the frozen encoder + codebook label every window),
+`load_skill_model` and the state normalisation. Shared modules: the causal transformer (the skill decoder's
+backbone too): goskill_nn.py; the optimiser, checkpoints, resume and the run's opening: goskill_run.py; task
+names: goskill_env.py.
 
 Run:  python train_policy.py --tasks mt10                       (paper defaults, a GPU job)
 """
@@ -32,11 +33,10 @@ Run:  python train_policy.py --tasks mt10                       (paper defaults,
 from __future__ import annotations
 
 import importlib
-import inspect
 import math
 import os
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass, fields
 from typing import Literal
 
 import numpy as np
@@ -44,32 +44,34 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from extract_skills import CausalTransformer, label_skills, load_skill_model, make_optimizer, pooled_stats
+from extract_skills import label_skills, load_skill_model
 from goskill_env import resolve_tasks
+from goskill_nn import CausalTransformer
+from goskill_run import (
+    check_policy_args,
+    checkpoint_saver,
+    make_optimizer,
+    policy_checkpoint,
+    resume_policy,
+    save_due,
+    start_policy_run,
+)
 from goskill_utils import (
     ACT_DIM,
-    CKPT_VERSION,
     EPISODE_LEN,
     OBS_DIM,
     CheckpointError,
     build_from_checkpoint,
     check_finite,
     cli,
-    compute_record,
-    config_from_dict,
-    ensure_writable,
     load_checkpoint,
     load_datasets,
     make_writer,
+    pooled_stats,
     progress,
     report_peak_memory,
-    require,
-    require_counts,
     require_obs_dim,
-    require_same_skill_set,
-    restore_generator,
     save_atomic,
-    setup,
 )
 
 
@@ -421,16 +423,6 @@ class SequenceSampler:
 # ----------------------------------------------------------------------------------------------
 # Checkpoint helpers used by evaluate.py and finetune_ml45.py
 # ----------------------------------------------------------------------------------------------
-def policy_source(model: nn.Module) -> dict:
-    """Where a checkpoint's policy class lives: {"policy_module", "policy_class"}, for `policy_class` to import.
-    A baseline in its own file (baselines/, a fork's module) is found this way; this file names none of them.
-    A class of a file run as a script (`__main__`) is named by its path under the repository (baselines.harmodt)."""
-    cls = type(model)
-    module = cls.__module__
-    if module == "__main__":
-        rel = os.path.relpath(inspect.getfile(cls), os.path.dirname(os.path.abspath(__file__)))
-        module = rel.removesuffix(".py").replace(os.sep, ".")
-    return {"policy_module": module, "policy_class": cls.__qualname__}
 
 
 def policy_class(ck: dict, path: str) -> type:
@@ -596,99 +588,6 @@ def train_steps(
     return losses
 
 
-def policy_checkpoint(
-    model,
-    opt,
-    sched,
-    args,
-    tasks,
-    prompts,
-    target_returns,
-    mean,
-    std,
-    horizon,
-    skill_ck,
-    benchmark_seed,
-    step,
-    extra=None,
-) -> dict:
-    """prompts: `make_prompts` without target_return (every top episode's tail; evaluation draws one per episode)."""
-    prompts_eval = {k: v.cpu() for k, v in prompts.items() if k != "target_return"}
-    return {
-        "format_version": CKPT_VERSION,
-        "kind": "policy",
-        "policy": args.policy,
-        **policy_source(model),
-        "model_args": asdict(model.cfg),
-        "model": model.state_dict(),
-        "tasks": tasks,
-        "prompts": prompts_eval,
-        "prompt_kind": "tail-of-top-episodes",
-        "target_returns": {t: float(r) for t, r in zip(tasks, target_returns)},
-        "return_scale": args.return_scale,
-        "obs_mean": mean,
-        "obs_std": std,
-        "horizon": horizon,
-        "benchmark_seed": benchmark_seed,
-        "skill_set_id": skill_ck["skill_set_id"] if skill_ck else None,
-        "data_quality": args.data_quality,
-        "args": asdict(args),
-        "compute": compute_record(args),
-        "step": step,
-        "optimizer": opt.state_dict(),
-        "scheduler": sched.state_dict(),
-        **(extra or {}),
-    }
-
-
-def check_args(args: Args) -> None:
-    """Every flag in range before any work: one line naming the flag, the value and what is allowed."""
-    require_counts(
-        ("--iters", args.iters),
-        ("--batch-per-task", args.batch_per_task),
-        ("--n-layers", args.n_layers),
-        ("--n-heads", args.n_heads),
-        ("--d-model", args.d_model),
-        ("--context-len", args.context_len),
-        ("--prompt-len", args.prompt_len),
-        ("--prompt-top-episodes", args.prompt_top_episodes),
-        ("--bc-hidden", args.bc_hidden),
-        ("--bc-layers", args.bc_layers),
-        ("--log-every", args.log_every),
-        ("--save-every", args.save_every),
-    )
-    require_counts(("--warmup-steps", args.warmup_steps), ("--snapshot-every", args.snapshot_every), minimum=0)
-    require(0 < args.top_fraction <= 1, "--top-fraction", args.top_fraction, "a fraction in (0, 1]")
-    require(args.d_model % args.n_heads == 0, "--d-model", args.d_model, f"a multiple of --n-heads {args.n_heads}")
-    require(args.warmup_steps < args.iters, "--warmup-steps", args.warmup_steps, f"fewer than --iters {args.iters}")
-    require(args.lr > 0, "--lr", args.lr, "a learning rate > 0")
-    require(0 <= args.dropout < 1, "--dropout", args.dropout, "a probability in [0, 1)")
-    require(args.focal_gamma >= 0, "--focal-gamma", args.focal_gamma, "gamma >= 0 (Eq. 9)")
-    require(args.return_scale > 0, "--return-scale", args.return_scale, "a scale > 0")
-    require(args.grad_clip > 0, "--grad-clip", args.grad_clip, "a norm > 0")
-
-
-def resume(last: str, model, opt, sched, gen, args: Args, tasks: list[str], skill_ck) -> int:
-    """--resume: `policy_last.pt` into the model, optimiser, scheduler and RNGs, after checking that it is this
-    run's (policy, sizes, tasks, skill set) and not past --iters. -> the step to continue from."""
-    ck = load_checkpoint(last, "policy")
-    saved = asdict(config_from_dict(type(model.cfg), ck["model_args"], last))
-    if saved != asdict(model.cfg) or ck["tasks"] != tasks or ck["policy"] != args.policy:
-        raise CheckpointError(f"{last}: field 'model_args': differs from this run's args (policy, sizes or tasks)")
-    require_same_skill_set(ck, last, skill_ck["skill_set_id"] if skill_ck else None, args.skill_checkpoint)
-    if int(ck["step"]) > args.iters:
-        raise CheckpointError(
-            f"{last}: field 'step': {ck['step']} is past --iters {args.iters}; resume with --iters >= {ck['step']}"
-        )
-    model.load_state_dict(ck["model"])
-    opt.load_state_dict(ck["optimizer"])
-    sched.load_state_dict(ck["scheduler"])
-    restore_generator(gen, ck["generator"], last)
-    torch.set_rng_state(ck["torch_rng"])  # dropout's stream
-    print(f"resumed from {last} at iteration {ck['step']}")
-    return int(ck["step"])
-
-
 def build_training(args: Args, run: PolicyData, tasks: list[str], device) -> tuple[dict, SequenceSampler, nn.Module]:
     """The prompts, the batch sampler and the policy of a run (printed with their sizes)."""
     first = run.seqs[tasks[0]]
@@ -707,12 +606,6 @@ def build_training(args: Args, run: PolicyData, tasks: list[str], device) -> tup
         counts = torch.bincount(sampler.targets.flatten(), minlength=run.skill_model.M)
         print(f"skill labels at decision points: {counts.tolist()}")
     return prompts, sampler, model
-
-
-def save_due(step: int, args) -> bool:
-    """Whether iteration `step` (done) is saved: every --save-every and --snapshot-every, and the last."""
-    snapshot = bool(args.snapshot_every) and step % args.snapshot_every == 0
-    return step % args.save_every == 0 or snapshot or step == args.iters
 
 
 def train_loop(
@@ -740,44 +633,16 @@ def train_loop(
     print(f"{name}: {args.iters - start} iterations in {el:.0f}s ({el / max(1, args.iters - start):.3f} s/iteration)")
 
 
-def start_run(args) -> tuple[str, torch.device, object, torch.Generator]:
-    """The opening of a policy run (this file's and the baselines'): `policy_last.pt` present if --resume, the
-    output folders writable, then device, autocast and generator (goskill_utils.setup). -> (last, device, amp, gen)"""
-    last = os.path.join(args.output_dir, "policy_last.pt")
-    if args.resume and not os.path.exists(last):
-        raise CheckpointError(f"{last}: --resume: checkpoint not found (drop --resume to start afresh)")
-    if args.resume:  # a policy of another skill set is refused before any work (resume checks the rest)
-        skill_set_id = None
-        if args.policy == "go-skill":
-            skill_set_id = load_checkpoint(args.skill_checkpoint, "skill_model")["skill_set_id"]
-        require_same_skill_set(load_checkpoint(last, "policy"), last, skill_set_id, args.skill_checkpoint)
-    ensure_writable(args.output_dir, "runs")
-    return (last, *setup(args))
-
-
-def checkpoint_saver(ckpt, last: str, args):
-    """save(step) for train_loop: ckpt(step) to `last` (policy_last.pt), and to policy_<step>.pt at
-    --snapshot-every."""
-
-    def save(step: int) -> None:
-        ck = ckpt(step)
-        save_atomic(ck, last)
-        if args.snapshot_every and step % args.snapshot_every == 0:
-            save_atomic(ck, os.path.join(args.output_dir, f"policy_{step}.pt"))
-
-    return save
-
-
 def main(args: Args) -> None:
-    check_args(args)
+    check_policy_args(args)
     tasks = resolve_tasks(args.tasks)
-    last, device, amp, gen = start_run(args)
+    last, device, amp, gen = start_policy_run(args)
     run = prepare(args, tasks, device, args.skill_checkpoint)
     prompts, sampler, model = build_training(args, run, tasks, device)
     opt, sched = make_optimizer(model, args)
     start = 0
     if args.resume:
-        start = resume(
+        start = resume_policy(
             last=last, model=model, opt=opt, sched=sched, gen=gen, args=args, tasks=tasks, skill_ck=run.skill_ck
         )
     writer = make_writer(args, f"{args.exp_name}__{args.seed}__{int(time.time())}")

@@ -46,8 +46,8 @@ from torch.func import functional_call
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
+import goskill_run as gr  # noqa: E402
 import train_policy as tp  # noqa: E402 (after the sys.path line above)
-from extract_skills import make_optimizer  # noqa: E402
 from goskill_env import resolve_tasks  # noqa: E402
 from goskill_utils import (  # noqa: E402
     cli,
@@ -216,7 +216,7 @@ def task_gradients(model: Policy, sampler: tp.SequenceSampler, args: Args, gen, 
 # Training
 # ----------------------------------------------------------------------------------------------
 def check_args(args: Args) -> None:
-    tp.check_args(args)
+    gr.check_policy_args(args)
     require(0 <= args.sparsity < 1, "--sparsity", args.sparsity, "a fraction in [0, 1)")
     require_counts(("--mask-interval", args.mask_interval))
     require_counts(
@@ -232,7 +232,7 @@ def check_args(args: Args) -> None:
 def main(args: Args) -> None:
     check_args(args)
     tasks = resolve_tasks(args.tasks)
-    last, device, amp, gen = tp.start_run(args)
+    last, device, amp, gen = gr.start_policy_run(args)
     run = tp.prepare(args, tasks, device, None)
     # the network, prompts and sampler of --policy prompt-dt (mtdt with --no-prompt): the same initial weights
     base = replace(args, policy="prompt-dt" if args.prompt else "mtdt")
@@ -242,14 +242,16 @@ def main(args: Args) -> None:
     mask_gen = torch.Generator().manual_seed(args.seed)
     model.masks.copy_(erk_masks(model.shapes, 1 - args.sparsity, len(tasks), mask_gen))
     print(f"harmodt: {len(tasks)} masks over {model.masks.shape[1]} weights, density {model.masks.float().mean():.3f}")
-    opt, sched = make_optimizer(model, args)
+    opt, sched = gr.make_optimizer(model, args)
     # Deviation: the shared settings are train_policy's, as for every baseline here (official: lr 1e-4, warm-up
     # 1e4, gradient clip 0.25, 1e6 iterations)
     start = 0
     if args.resume:
-        start = tp.resume(last=last, model=model, opt=opt, sched=sched, gen=gen, args=args, tasks=tasks, skill_ck=None)
+        start = gr.resume_policy(
+            last=last, model=model, opt=opt, sched=sched, gen=gen, args=args, tasks=tasks, skill_ck=None
+        )
     writer = make_writer(args, f"{args.exp_name}__{args.seed}__{int(time.time())}")
-    ckpt = lambda step: tp.policy_checkpoint(
+    ckpt = lambda step: gr.policy_checkpoint(
         model=model, opt=opt, sched=sched, args=args, tasks=tasks, prompts=prompts,
         target_returns=prompts["target_return"], mean=run.mean, std=run.std, horizon=run.horizon,
         skill_ck=None, benchmark_seed=run.benchmark_seed, step=step,
@@ -268,7 +270,7 @@ def main(args: Args) -> None:
     # its mask after each step (so AdamW cannot move them); here a weight moves when a task of the batch uses it
     tp.train_loop(
         args, model, opt, sched, sampler, gen=gen, amp=amp, start=start, writer=writer,
-        save=tp.checkpoint_saver(ckpt, last, args), name="harmodt", hook=outer_level, hook_every=args.mask_interval,
+        save=gr.checkpoint_saver(ckpt, last, args), name="harmodt", hook=outer_level, hook_every=args.mask_interval,
     )  # fmt: skip
     save_atomic(ckpt(max(start, args.iters)), os.path.join(args.output_dir, "policy.pt"))
     print(f"wrote {os.path.join(args.output_dir, 'policy.pt')}")

@@ -40,9 +40,10 @@ import torch  # noqa: E402
 import torch.nn as nn  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
 
+import goskill_run as gr  # noqa: E402
 import train_policy as tp  # noqa: E402
-from extract_skills import CausalTransformer, make_optimizer  # noqa: E402
 from goskill_env import resolve_tasks  # noqa: E402
+from goskill_nn import CausalTransformer  # noqa: E402
 from goskill_utils import (  # noqa: E402
     ACT_DIM,
     EPISODE_LEN,
@@ -353,7 +354,7 @@ class PlanSampler(tp.SequenceSampler):
 # Training
 # ----------------------------------------------------------------------------------------------
 def check_args(args: Args) -> None:
-    tp.check_args(args)
+    gr.check_policy_args(args)
     require_counts(("--horizon", args.horizon), ("--n-diffusion-steps", args.n_diffusion_steps))
     require_counts(("--ema-every", args.ema_every), ("--eval-horizon", args.eval_horizon))
     require_counts(("--eval-denoise-steps", args.eval_denoise_steps), ("--ema-start", args.ema_start), minimum=0)
@@ -394,7 +395,7 @@ def ema_step(ema: nn.Module, model: nn.Module, step: int, args: Args) -> None:
 def main(args: Args) -> None:
     check_args(args)
     tasks = resolve_tasks(args.tasks)
-    last, device, amp, gen = tp.start_run(args)
+    last, device, amp, gen = gr.start_policy_run(args)
     # Deviation: states z-scored and actions as stored (MetaWorld's are in [-1, 1]); official: both min-max
     # scaled to [-1, 1] (SafeLimitsNormalizer)
     run = tp.prepare(args, tasks, device, None)  # DT data: per-step states, actions, return-to-go
@@ -404,20 +405,22 @@ def main(args: Args) -> None:
     sampler = PlanSampler(run.seqs, prompts, args.context_len, args.horizon, device)
     model = build_model(args, sampler.states.shape[-1]).to(device)
     ema = copy.deepcopy(model).eval()  # the deployed weights
-    opt, sched = make_optimizer(model, args)  # Deviation: AdamW with weight decay 0 (= official Adam)
+    opt, sched = gr.make_optimizer(model, args)  # Deviation: AdamW with weight decay 0 (= official Adam)
     print(f"mtdiff-p: {sum(p.numel() for p in model.parameters()) / 1e6:.2f}M parameters, {len(tasks)} tasks")
     step = 0
     if args.resume:  # the EMA in "model" (deployed), the trained weights in "online_model"
-        step = tp.resume(last=last, model=ema, opt=opt, sched=sched, gen=gen, args=args, tasks=tasks, skill_ck=None)
+        step = gr.resume_policy(
+            last=last, model=ema, opt=opt, sched=sched, gen=gen, args=args, tasks=tasks, skill_ck=None
+        )
         model.load_state_dict(load_checkpoint(last, "policy")["online_model"])
     writer = make_writer(args, f"{args.exp_name}__{args.seed}__{int(time.time())}")
-    ckpt = lambda step: tp.policy_checkpoint(
+    ckpt = lambda step: gr.policy_checkpoint(
         model=ema, opt=opt, sched=sched, args=args, tasks=tasks, prompts=prompts,
         target_returns=prompts["target_return"], mean=run.mean, std=run.std, horizon=run.horizon, skill_ck=None,
         benchmark_seed=run.benchmark_seed, step=step,
         extra={"online_model": model.state_dict(), "generator": gen.get_state(), "torch_rng": torch.get_rng_state()},
     )  # fmt: skip
-    save = tp.checkpoint_saver(ckpt, last, args)
+    save = gr.checkpoint_saver(ckpt, last, args)
     model.train()
     t0, start = time.time(), step
     bar = progress(range(start, args.iters), desc="mtdiff-p")
@@ -436,7 +439,7 @@ def main(args: Args) -> None:
             writer.add_scalar("losses/diffusion_loss", loss.item(), step)
             writer.add_scalar("charts/iters_per_second", (done - start) / (time.time() - t0), step)
             bar.set_postfix(loss=f"{loss.item():.4f}")
-        if tp.save_due(done, args):
+        if gr.save_due(done, args):
             save(done)
     el = time.time() - t0
     print(f"mtdiff-p: {args.iters - start} iterations in {el:.0f}s ({el / max(1, args.iters - start):.3f} s/iteration)")

@@ -83,7 +83,7 @@ MUTANTS = [
     ),
     Mutant(
         "window-actions-shifted-by-one",
-        "extract_skills.py",
+        "goskill_utils.py",
         "return self.obs[ep[:, None], t[:, None] + ar], self.act[ep[:, None], t[:, None] + ar[:-1]]",
         "return self.obs[ep[:, None], t[:, None] + ar], self.act[ep[:, None], (t[:, None] + ar[1:]).clamp_max(499)]",
         [f"{T_SKL}::test_window_sampler_and_labels_agree_with_the_training_step"],

@@ -9,7 +9,7 @@ import ast
 
 from helpers import REPO
 
-SHARED = ["goskill_utils", "goskill_env", "goskill_report"]
+SHARED = ["goskill_utils", "goskill_env", "goskill_report", "goskill_nn", "goskill_run"]
 STAGES = ["collect_sac", "extract_skills", "train_policy", "evaluate", "finetune_ml45"]
 
 
@@ -27,7 +27,7 @@ def project_modules() -> dict[str, object]:
 
 
 def level(name: str) -> int:
-    """Height in the structure: shared modules 0-2, stages 10-14, baselines 20, scripts 30."""
+    """Height in the structure: shared modules 0-4, stages 10-14, baselines 20, scripts 30."""
     if name in SHARED:
         return SHARED.index(name)
     if name in STAGES:

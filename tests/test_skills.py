@@ -47,6 +47,7 @@ from helpers import (
 )
 
 import extract_skills as es
+import goskill_run as gr
 import goskill_utils as gu
 
 CKPT_KEYS = {
@@ -363,12 +364,12 @@ def test_action_encoder_skill_comes_from_the_actions():
 
 def test_check_args_rejects_bad_combinations():
     with pytest.raises(gu.GoSkillError, match="--no-reached-goal"):
-        es.check_args(es.Args(action_encoder=True))
+        gr.check_skill_args(es.Args(action_encoder=True))
     with pytest.raises(gu.GoSkillError, match="continuous"):
-        es.check_args(es.Args(multi_head=True, continuous_skills=True))
+        gr.check_skill_args(es.Args(multi_head=True, continuous_skills=True))
     with pytest.raises(gu.GoSkillError, match="n-heads"):
-        es.check_args(es.Args(d_model=30, n_heads=4))
-    es.check_args(es.Args(action_encoder=True, no_reached_goal=True))
+        gr.check_skill_args(es.Args(d_model=30, n_heads=4))
+    gr.check_skill_args(es.Args(action_encoder=True, no_reached_goal=True))
 
 
 def fake_episode_data(H: int, n_ep: int = 3, seed: int = 0):
