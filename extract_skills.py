@@ -203,8 +203,6 @@ class Args:
 # ----------------------------------------------------------------------------------------------
 # Model
 # ----------------------------------------------------------------------------------------------
-
-
 def mlp(inp: int, hidden: int, out: int) -> nn.Sequential:
     """The official goal encoder's layout: Linear, LayerNorm, [Linear, ReLU] x 2, Linear, Tanh."""
     return nn.Sequential(
@@ -478,8 +476,6 @@ def action_loss_scale(model: SkillModel) -> float:
 # ----------------------------------------------------------------------------------------------
 # Skill extraction (Algorithm 1, top)
 # ----------------------------------------------------------------------------------------------
-
-
 def kmeans(x: torch.Tensor, k: int, iters: int, gen: torch.Generator) -> torch.Tensor:
     """k-means++ seeding + Lloyd iterations; x [N, D] -> centres [k, D]."""
     centres = x[torch.randint(len(x), (1,), generator=gen, device=x.device)]

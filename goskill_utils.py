@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import math
 import os
 import platform
 import random
@@ -314,6 +315,13 @@ def load_datasets(
             )
         out[task] = d
     return out
+
+
+def top_episodes(d: dict, fraction: float) -> dict:
+    """A task's best `fraction` of episodes by return (at least one), kept in collection order (filtered BC)."""
+    n = len(d["rewards"])
+    keep = np.sort(np.argsort(-d["rewards"].sum(1), kind="stable")[: max(1, math.ceil(fraction * n))])
+    return {k: (v if k == "metadata" else v[keep]) for k, v in d.items()}
 
 
 def latest_successful_episodes(d: dict, n: int) -> np.ndarray:

@@ -33,7 +33,6 @@ Run:  python train_policy.py --tasks mt10                       (paper defaults,
 from __future__ import annotations
 
 import importlib
-import math
 import os
 import time
 from dataclasses import dataclass, fields
@@ -72,6 +71,7 @@ from goskill_utils import (
     report_peak_memory,
     require_obs_dim,
     save_atomic,
+    top_episodes,
 )
 
 
@@ -159,10 +159,8 @@ class Args:
     return_scale: float = 1000.0
     """return-to-go is divided by this"""
     policy_loss: Literal["ce", "focal"] = "ce"
-    """GO-Skill's skill classification loss: ce, plain cross-entropy (what the official trainer computes: its
-    config's `focal_loss: true` is read by no code, so the paper's numbers are cross-entropy's); focal, Eq. 9
-    with --focal-gamma (the paper's text, Table 2). Deviation from the paper's text: ce is the default, level
-    with focal at the quick-start scale over 3 seeds (docs/implementation.md, item 16)"""
+    """GO-Skill's skill classification loss: ce, cross-entropy (what the official trainer computes; a deviation
+    from the paper's text, docs/implementation.md item 16); focal, Eq. 9 with --focal-gamma (the paper, Table 2)"""
     focal_gamma: float = 2.0
     """--policy-loss focal: focusing parameter gamma of Eq. 9 (0 = cross-entropy)"""
     prompt_layernorm: bool = PolicyConfig.prompt_layernorm
@@ -423,8 +421,6 @@ class SequenceSampler:
 # ----------------------------------------------------------------------------------------------
 # Checkpoint helpers used by evaluate.py and finetune_ml45.py
 # ----------------------------------------------------------------------------------------------
-
-
 def policy_class(ck: dict, path: str) -> type:
     """The class of a policy checkpoint: this file's SeqPolicy / BCPolicy, or the class of the module the
     checkpoint names (`policy_source`), imported by name (importlib)."""
@@ -444,13 +440,6 @@ def load_policy(path: str, device="cpu") -> tuple[nn.Module, dict]:
     model = build_from_checkpoint(policy_class(ck, path), ck, path)
     model.to(device).eval()
     return model, ck
-
-
-def top_episodes(d: dict, fraction: float) -> dict:
-    """A task's best `fraction` of episodes by return (at least one), kept in collection order (filtered BC)."""
-    n = len(d["rewards"])
-    keep = np.sort(np.argsort(-d["rewards"].sum(1), kind="stable")[: max(1, math.ceil(fraction * n))])
-    return {k: (v if k == "metadata" else v[keep]) for k, v in d.items()}
 
 
 @dataclass
