@@ -427,12 +427,16 @@ def policy_class(ck: dict, path: str) -> type:
     module, name = ck.get("policy_module"), ck.get("policy_class")
     try:
         if module in (__name__, "train_policy"):
-            return {"SeqPolicy": SeqPolicy, "BCPolicy": BCPolicy}[name]
-        return getattr(importlib.import_module(module), name)
+            cls = {"SeqPolicy": SeqPolicy, "BCPolicy": BCPolicy}[name]
+        else:
+            cls = getattr(importlib.import_module(module), name)
     except (ImportError, AttributeError, KeyError, TypeError, ValueError) as e:
         raise CheckpointError(
             f"{path}: field 'policy_module': {module}.{name} is not an importable policy class ({e!r})"
         ) from None
+    if not (isinstance(cls, type) and issubclass(cls, nn.Module) and hasattr(cls, "config_class")):
+        raise CheckpointError(f"{path}: field 'policy_class': {module}.{name} is not a policy (no config_class)")
+    return cls
 
 
 def load_policy(path: str, device="cpu") -> tuple[nn.Module, dict]:

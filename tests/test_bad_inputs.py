@@ -380,3 +380,16 @@ def test_cuda_fallback_warns_only_when_cuda_was_asked_for(monkeypatch, capsys):
     assert gu.pick_device(True).type == "cpu"
     assert capsys.readouterr().out.count("warning: --cuda is on but no usable CUDA device") == 1
     assert gu.device_line(gu.torch.device("cpu"), "fp32").startswith("device: cpu, ")
+
+
+def test_policy_class_named_by_a_checkpoint_is_checked():
+    """A policy checkpoint names the module and class of its policy (the baselines' too, imported by name); one
+    that names nothing importable, or something that is not a policy, is one line naming the file."""
+    import train_policy as tp
+
+    for module, name in (("no_such_module_here", "Policy"), ("os", "path"), ("train_policy", "Nope"), (None, None)):
+        with pytest.raises(gu.CheckpointError) as e:
+            tp.policy_class({"policy_module": module, "policy_class": name}, "p.pt")
+        assert str(e.value).startswith("p.pt: field 'policy_") and "\n" not in str(e.value)
+    harmodt = tp.policy_class({"policy_module": "baselines.harmodt", "policy_class": "Policy"}, "p.pt")
+    assert harmodt.__module__ == "baselines.harmodt" and harmodt.config_class.__name__ == "HarmoConfig"
