@@ -63,6 +63,9 @@ from goskill_utils import (
 )
 
 
+# ----------------------------------------------------------------------------------------------
+# Model: its sizes and switches, the goal encoder G, the codebook, the skill model (Figure 2)
+# ----------------------------------------------------------------------------------------------
 @dataclass
 class SkillModelConfig:
     """The skill model's sizes and switches (nanoGPT's GPTConfig), and the one place of their defaults: `Args`
@@ -93,116 +96,6 @@ class SkillModelConfig:
     init: str = "gpt2"
 
 
-@dataclass
-class Args:
-    exp_name: str = "extract_skills"
-    """the name of this experiment (TensorBoard run name prefix)"""
-    seed: int = 1
-    """seed of initialisation and batch sampling"""
-    torch_deterministic: bool = True
-    """if toggled, `torch.backends.cudnn.deterministic=True`"""
-    cuda: bool = True
-    """use CUDA when available"""
-    bf16: bool = True
-    """bf16 autocast of the training forward passes on CUDA and on CPUs with native bf16 (AMX / avx512_bf16);
-    skill codes are always chosen in fp32. --no-bf16: fp32 throughout"""
-    track: bool = False
-    """mirror the TensorBoard logs to Weights & Biases (`pip install wandb`; project $WANDB_PROJECT or go-skill)"""
-    output_dir: str = "checkpoints"
-    """folder for the skill checkpoints, the skill distribution and statistics"""
-    data_dir: str = "data"
-    """folder with `<task>.npz` from collect_sac.py"""
-    tasks: str = "mt10"
-    """a named set (mt10, mt30, mt50, ml45-train, ml45-test) or a comma list of task names"""
-    data_quality: Literal["near-optimal", "sub-optimal"] = "near-optimal"
-    """near-optimal: all data; sub-optimal: the first 50 % of each task's transitions"""
-
-    # skill model (paper Tables 4 and 5)
-    horizon: int = SkillModelConfig.horizon
-    """skill horizon H"""
-    n_skills: int = SkillModelConfig.n_skills
-    """codebook size M"""
-    skill_dim: int = SkillModelConfig.skill_dim
-    """goal / skill embedding size |Z|"""
-    n_layers: int = SkillModelConfig.n_layers
-    """decoder transformer layers"""
-    n_heads: int = SkillModelConfig.n_heads
-    """decoder attention heads"""
-    d_model: int = SkillModelConfig.d_model
-    """decoder width"""
-    dropout: float = SkillModelConfig.dropout
-    """dropout in the decoder"""
-    encoder_hidden: int = SkillModelConfig.encoder_hidden
-    """hidden width of the goal-encoder MLP"""
-    codebook: Literal["ema", "grad"] = SkillModelConfig.codebook
-    """ema: codes are moving averages of the goals assigned to them (decay --ema-decay), the encoder pulled by
-    a commitment term alone (official; docs/implementation.md item 6); grad: Eq. 3 as written, codes trained by
-    the gradient of ||sg[z] - e||^2"""
-    ema_decay: float = SkillModelConfig.ema_decay
-    """--codebook ema: decay of the moving averages (official: 0.8)"""
-    vq_alpha: float | None = None
-    """alpha of Eq. 3, the commitment weight. Default: 1.0 on a per-dimension mean for --codebook ema (official,
-    with the action loss also a per-dimension mean); 0.25 on the squared L2 summed over dims for grad (VQ-VAE's)"""
-    decoder_embedding: Literal["shared", "separate"] = SkillModelConfig.decoder_embedding
-    """shared: one linear embedding for the skill and the reached goals z_{t,h}, which live in the same goal
-    space (official; docs/implementation.md item 9); separate: one each"""
-    decoder_input_ln: bool = SkillModelConfig.decoder_input_ln
-    """LayerNorm over the decoder's input tokens (official; docs/implementation.md item 9); --no-decoder-input-ln:
-    none"""
-    decoder_positions: Literal["timestep", "token"] = SkillModelConfig.decoder_positions
-    """timestep: a learned embedding of the step h in the window added to the step's tokens, none on the skill
-    token (official); token: a learned position embedding per token of the 1 + 3H"""
-    init: Literal["gpt2", "torch"] = SkillModelConfig.init
-    """gpt2: transformer-block Linear weights N(0, 0.02), biases 0 (official, via HF GPT-2); torch: PyTorch's
-    default initialisation"""
-
-    # optimisation
-    lr: float = 3e-4
-    """AdamW learning rate"""
-    weight_decay: float = 1e-4
-    """AdamW weight decay (official code)"""
-    warmup_steps: int = 5000
-    """linear learning-rate warm-up of extraction (official code)"""
-    grad_clip: float = 1.0
-    """gradient-norm clip"""
-    batch_per_task: int = 16
-    """windows per task in each batch (official skill model: 16; Table 4 says 8)"""
-    extract_iters: int = 30_000
-    """skill extraction iterations t_e"""
-    enhance_iters: int = 70_000
-    """skill enhancement iterations"""
-    kmeans_init_step: int = 500
-    """extraction steps with continuous goals before the codebook is set by k-means on them"""
-    reseed_every: int = 0
-    """re-seed codes unused over this many extraction steps with current goal embeddings; never within the
-    last this many steps of extraction, so every saved code is one the model trained against. 0: never
-    (official, with the EMA codebook)"""
-    log_every: int = 100
-    """TensorBoard interval"""
-    save_every: int = 5000
-    """write `skills_last.pt` for --resume every this many iterations"""
-    resume: bool = False
-    """continue from `<output-dir>/skills_last.pt` (the model args must match)"""
-    snapshot_every: int = 0
-    """also write `skills_enhance_<k>.pt` after every this many enhancement iterations k, for learning curves
-    (scripts/learning_curve.py pairs it with the policy's `policy_<k>.pt`); 0: none"""
-
-    # ablations (paper Table 1, Table 2, Sec. 5.2, Figure 6)
-    no_reached_goal: bool = SkillModelConfig.no_reached_goal
-    """Table 1 "RG": the decoder sees no reached-goal tokens z_{t,h<H}"""
-    continuous_skills: bool = SkillModelConfig.continuous_skills
-    """Table 1 "VQ": no codebook; the skill is the continuous goal embedding (policy regresses it)"""
-    action_encoder: bool = SkillModelConfig.action_encoder
-    """Table 1 "AE": skills encoded from the action sub-sequence a_{t:t+H-1} instead of the goal"""
-    no_resampling: bool = False
-    """Table 2: enhancement samples windows uniformly instead of uniformly per skill class"""
-    multi_head: bool = SkillModelConfig.multi_head
-    """MH-GO-Skill (Sec. 5.2): one action head per skill code in the decoder"""
-
-
-# ----------------------------------------------------------------------------------------------
-# Model
-# ----------------------------------------------------------------------------------------------
 def mlp(inp: int, hidden: int, out: int) -> nn.Sequential:
     """The official goal encoder's layout: Linear, LayerNorm, [Linear, ReLU] x 2, Linear, Tanh."""
     return nn.Sequential(
@@ -471,6 +364,116 @@ def action_mse(pred: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
 def action_loss_scale(model: SkillModel) -> float:
     """The factor on the batch's L_MSE in extraction, enhancement and fine-tuning alike: the quantiser's."""
     return model.vq.action_loss_scale(model.act_dim)
+
+
+# ----------------------------------------------------------------------------------------------
+# The run's flags (model flags default to SkillModelConfig's)
+# ----------------------------------------------------------------------------------------------
+@dataclass
+class Args:
+    exp_name: str = "extract_skills"
+    """the name of this experiment (TensorBoard run name prefix)"""
+    seed: int = 1
+    """seed of initialisation and batch sampling"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    cuda: bool = True
+    """use CUDA when available"""
+    bf16: bool = True
+    """bf16 autocast of the training forward passes on CUDA and on CPUs with native bf16 (AMX / avx512_bf16);
+    skill codes are always chosen in fp32. --no-bf16: fp32 throughout"""
+    track: bool = False
+    """mirror the TensorBoard logs to Weights & Biases (`pip install wandb`; project $WANDB_PROJECT or go-skill)"""
+    output_dir: str = "checkpoints"
+    """folder for the skill checkpoints, the skill distribution and statistics"""
+    data_dir: str = "data"
+    """folder with `<task>.npz` from collect_sac.py"""
+    tasks: str = "mt10"
+    """a named set (mt10, mt30, mt50, ml45-train, ml45-test) or a comma list of task names"""
+    data_quality: Literal["near-optimal", "sub-optimal"] = "near-optimal"
+    """near-optimal: all data; sub-optimal: the first 50 % of each task's transitions"""
+
+    # skill model (paper Tables 4 and 5)
+    horizon: int = SkillModelConfig.horizon
+    """skill horizon H"""
+    n_skills: int = SkillModelConfig.n_skills
+    """codebook size M"""
+    skill_dim: int = SkillModelConfig.skill_dim
+    """goal / skill embedding size |Z|"""
+    n_layers: int = SkillModelConfig.n_layers
+    """decoder transformer layers"""
+    n_heads: int = SkillModelConfig.n_heads
+    """decoder attention heads"""
+    d_model: int = SkillModelConfig.d_model
+    """decoder width"""
+    dropout: float = SkillModelConfig.dropout
+    """dropout in the decoder"""
+    encoder_hidden: int = SkillModelConfig.encoder_hidden
+    """hidden width of the goal-encoder MLP"""
+    codebook: Literal["ema", "grad"] = SkillModelConfig.codebook
+    """ema: codes are moving averages of the goals assigned to them (decay --ema-decay), the encoder pulled by
+    a commitment term alone (official; docs/implementation.md item 6); grad: Eq. 3 as written, codes trained by
+    the gradient of ||sg[z] - e||^2"""
+    ema_decay: float = SkillModelConfig.ema_decay
+    """--codebook ema: decay of the moving averages (official: 0.8)"""
+    vq_alpha: float | None = None
+    """alpha of Eq. 3, the commitment weight. Default: 1.0 on a per-dimension mean for --codebook ema (official,
+    with the action loss also a per-dimension mean); 0.25 on the squared L2 summed over dims for grad (VQ-VAE's)"""
+    decoder_embedding: Literal["shared", "separate"] = SkillModelConfig.decoder_embedding
+    """shared: one linear embedding for the skill and the reached goals z_{t,h}, which live in the same goal
+    space (official; docs/implementation.md item 9); separate: one each"""
+    decoder_input_ln: bool = SkillModelConfig.decoder_input_ln
+    """LayerNorm over the decoder's input tokens (official; docs/implementation.md item 9); --no-decoder-input-ln:
+    none"""
+    decoder_positions: Literal["timestep", "token"] = SkillModelConfig.decoder_positions
+    """timestep: a learned embedding of the step h in the window added to the step's tokens, none on the skill
+    token (official); token: a learned position embedding per token of the 1 + 3H"""
+    init: Literal["gpt2", "torch"] = SkillModelConfig.init
+    """gpt2: transformer-block Linear weights N(0, 0.02), biases 0 (official, via HF GPT-2); torch: PyTorch's
+    default initialisation"""
+
+    # optimisation
+    lr: float = 3e-4
+    """AdamW learning rate"""
+    weight_decay: float = 1e-4
+    """AdamW weight decay (official code)"""
+    warmup_steps: int = 5000
+    """linear learning-rate warm-up of extraction (official code)"""
+    grad_clip: float = 1.0
+    """gradient-norm clip"""
+    batch_per_task: int = 16
+    """windows per task in each batch (official skill model: 16; Table 4 says 8)"""
+    extract_iters: int = 30_000
+    """skill extraction iterations t_e"""
+    enhance_iters: int = 70_000
+    """skill enhancement iterations"""
+    kmeans_init_step: int = 500
+    """extraction steps with continuous goals before the codebook is set by k-means on them"""
+    reseed_every: int = 0
+    """re-seed codes unused over this many extraction steps with current goal embeddings; never within the
+    last this many steps of extraction, so every saved code is one the model trained against. 0: never
+    (official, with the EMA codebook)"""
+    log_every: int = 100
+    """TensorBoard interval"""
+    save_every: int = 5000
+    """write `skills_last.pt` for --resume every this many iterations"""
+    resume: bool = False
+    """continue from `<output-dir>/skills_last.pt` (the model args must match)"""
+    snapshot_every: int = 0
+    """also write `skills_enhance_<k>.pt` after every this many enhancement iterations k, for learning curves
+    (scripts/learning_curve.py pairs it with the policy's `policy_<k>.pt`); 0: none"""
+
+    # ablations (paper Table 1, Table 2, Sec. 5.2, Figure 6)
+    no_reached_goal: bool = SkillModelConfig.no_reached_goal
+    """Table 1 "RG": the decoder sees no reached-goal tokens z_{t,h<H}"""
+    continuous_skills: bool = SkillModelConfig.continuous_skills
+    """Table 1 "VQ": no codebook; the skill is the continuous goal embedding (policy regresses it)"""
+    action_encoder: bool = SkillModelConfig.action_encoder
+    """Table 1 "AE": skills encoded from the action sub-sequence a_{t:t+H-1} instead of the goal"""
+    no_resampling: bool = False
+    """Table 2: enhancement samples windows uniformly instead of uniformly per skill class"""
+    multi_head: bool = SkillModelConfig.multi_head
+    """MH-GO-Skill (Sec. 5.2): one action head per skill code in the decoder"""
 
 
 # ----------------------------------------------------------------------------------------------

@@ -125,6 +125,7 @@ class SignFSQ(nn.Module):
         return 0
 
 
+@pytest.mark.slow  # trains (tiny, a few seconds)
 def test_another_quantiser_trains_the_pipeline_end_to_end(tmp_path, dataset, monkeypatch):
     made = []
 
@@ -148,6 +149,7 @@ def test_another_quantiser_trains_the_pipeline_end_to_end(tmp_path, dataset, mon
 # ----------------------------------------------------------------------------------------------
 # another skill horizon
 # ----------------------------------------------------------------------------------------------
+@pytest.mark.slow  # trains (tiny, a few seconds)
 def test_horizon_5_runs_end_to_end(tmp_path, dataset):
     res = pipeline(tmp_path, dataset, ["--horizon", "5"])
     assert res["tasks"]["reach-v3"]["episodes"] == 1
@@ -160,6 +162,7 @@ def test_horizon_5_runs_end_to_end(tmp_path, dataset):
 # ----------------------------------------------------------------------------------------------
 # another policy loss
 # ----------------------------------------------------------------------------------------------
+@pytest.mark.slow  # trains (tiny, a few seconds)
 def test_another_policy_loss_plugs_in(tmp_path, dataset, skills_a, monkeypatch):
     """A label-smoothed cross-entropy in place of `policy_loss`: policy_step trains with it, nothing else
     changes (the checkpoint evaluates as before)."""
