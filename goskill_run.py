@@ -200,9 +200,10 @@ def resume_skills(path: str, model, model_args: dict, tasks: list, fingerprint: 
 
 
 def policy_source(model: nn.Module) -> dict:
-    """Where a checkpoint's policy class lives: {"policy_module", "policy_class"}, for `policy_class` to import.
-    A baseline in its own file (baselines/, a fork's module) is found this way; this file names none of them.
-    A class of a file run as a script (`__main__`) is named by its path under the repository (baselines.harmodt)."""
+    """Where a checkpoint's policy class lives: {"policy_module", "policy_class"}, which train_policy.policy_class
+    imports. A baseline in its own file (baselines/, a fork's module) is found this way; the loader names none of
+    them. A class of a file run as a script (`__main__`) is named by its path under the repository
+    (baselines/harmodt.py -> baselines.harmodt)."""
     cls = type(model)
     module = cls.__module__
     if module == "__main__":
