@@ -28,8 +28,7 @@ from __future__ import annotations
 
 import os
 import time
-import uuid
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass, fields
 from typing import Literal
 
 import torch
@@ -38,28 +37,23 @@ import torch.nn.functional as F
 
 from goskill_env import resolve_tasks
 from goskill_nn import CausalTransformer
-from goskill_report import print_skill_table, skill_distribution_outputs
-from goskill_run import SkillRun, check_skill_args, make_optimizer, resume_skills
+from goskill_report import skill_distribution_outputs
+from goskill_run import check_skill_args, finish_skill_run, skill_output_paths, start_skill_run
 from goskill_utils import (
     ACT_DIM,
     EPISODE_LEN,
     OBS_DIM,
-    CheckpointError,
     EpisodeData,
     build_from_checkpoint,
     check_finite,
     cli,
-    data_fingerprint,
     ensure_writable,
     load_checkpoint,
-    load_datasets,
     make_writer,
-    pooled_stats,
     progress,
     report_peak_memory,
     save_atomic,
     setup,
-    write_json,
 )
 
 
@@ -411,9 +405,8 @@ class Args:
     encoder_hidden: int = SkillModelConfig.encoder_hidden
     """hidden width of the goal-encoder MLP"""
     codebook: Literal["ema", "grad"] = SkillModelConfig.codebook
-    """ema: codes are moving averages of the goals assigned to them (decay --ema-decay), the encoder pulled by
-    a commitment term alone (official; docs/implementation.md item 6); grad: Eq. 3 as written, codes trained by
-    the gradient of ||sg[z] - e||^2"""
+    """ema: codes are moving averages of their goals (--ema-decay), a commitment loss alone (official;
+    docs/implementation.md item 6); grad: Eq. 3 as written, codes trained by the gradient of ||sg[z] - e||^2"""
     ema_decay: float = SkillModelConfig.ema_decay
     """--codebook ema: decay of the moving averages (official: 0.8)"""
     vq_alpha: float | None = None
@@ -423,14 +416,12 @@ class Args:
     """shared: one linear embedding for the skill and the reached goals z_{t,h}, which live in the same goal
     space (official; docs/implementation.md item 9); separate: one each"""
     decoder_input_ln: bool = SkillModelConfig.decoder_input_ln
-    """LayerNorm over the decoder's input tokens (official; docs/implementation.md item 9); --no-decoder-input-ln:
-    none"""
+    """LayerNorm over the decoder's input tokens (official; docs/implementation.md item 9)"""
     decoder_positions: Literal["timestep", "token"] = SkillModelConfig.decoder_positions
     """timestep: a learned embedding of the step h in the window added to the step's tokens, none on the skill
     token (official); token: a learned position embedding per token of the 1 + 3H"""
     init: Literal["gpt2", "torch"] = SkillModelConfig.init
-    """gpt2: transformer-block Linear weights N(0, 0.02), biases 0 (official, via HF GPT-2); torch: PyTorch's
-    default initialisation"""
+    """gpt2: transformer-block Linear weights N(0, 0.02), biases 0 (official, HF GPT-2); torch: PyTorch's default"""
 
     # optimisation
     lr: float = 3e-4
@@ -450,9 +441,8 @@ class Args:
     kmeans_init_step: int = 500
     """extraction steps with continuous goals before the codebook is set by k-means on them"""
     reseed_every: int = 0
-    """re-seed codes unused over this many extraction steps with current goal embeddings; never within the
-    last this many steps of extraction, so every saved code is one the model trained against. 0: never
-    (official, with the EMA codebook)"""
+    """re-seed codes unused over this many extraction steps with current goal embeddings, never in the last this
+    many steps of extraction (every saved code was trained against); 0: never (official)"""
     log_every: int = 100
     """TensorBoard interval"""
     save_every: int = 5000
@@ -460,8 +450,7 @@ class Args:
     resume: bool = False
     """continue from `<output-dir>/skills_last.pt` (the model args must match)"""
     snapshot_every: int = 0
-    """also write `skills_enhance_<k>.pt` after every this many enhancement iterations k, for learning curves
-    (scripts/learning_curve.py pairs it with the policy's `policy_<k>.pt`); 0: none"""
+    """also write `skills_enhance_<k>.pt` every this many enhancement iterations k (scripts/learning_curve.py)"""
 
     # ablations (paper Table 1, Table 2, Sec. 5.2, Figure 6)
     no_reached_goal: bool = SkillModelConfig.no_reached_goal
@@ -788,67 +777,14 @@ def extraction_stats(model: SkillModel, data: EpisodeData, index: tuple, eval_se
     }
 
 
-def output_paths(args: Args) -> dict:
-    """skills_extract.pt, skills.pt, skills_last.pt (keys "_extract", "", "_last"); --resume needs the last."""
-    paths = {k: os.path.join(args.output_dir, f"skills{k}.pt") for k in ("_extract", "", "_last")}
-    if args.resume and not os.path.exists(paths["_last"]):
-        raise CheckpointError(f"{paths['_last']}: --resume: checkpoint not found (drop --resume to start afresh)")
-    return paths
-
-
-def start_run(args: Args, tasks: list[str], paths: dict, device, gen) -> tuple:
-    """Data, model and optimiser of a run, and with --resume the state they continue from.
-    -> (SkillRun, model, EpisodeData, optimizer, scheduler, the resumed checkpoint or None)."""
-    data_np = load_datasets(args.data_dir, tasks, args.data_quality)
-    fingerprint = data_fingerprint(data_np, args.data_quality)
-    mean, std, act_std = pooled_stats(data_np)
-    data = EpisodeData(data_np, tasks, mean, std, device)
-    cfg = model_config(args, data.obs.shape[-1])
-    model, model_args = SkillModel(cfg).to(device), asdict(cfg)
-    model.set_normalization(mean, std, act_std)
-    opt, sched = make_optimizer(model, args)
-    start, stats, ck = 0, {}, None
-    if args.resume:
-        start, stats, ck = resume_skills(
-            path=paths["_last"], model=model, model_args=model_args, tasks=tasks, fingerprint=fingerprint, opt=opt,
-            sched=sched, gen=gen, args=args,
-        )  # fmt: skip
-    run = SkillRun(
-        args=args, tasks=tasks, model_args=model_args, mean=mean, std=std,
-        benchmark_seed=data_np[tasks[0]]["metadata"]["benchmark_seed"], fingerprint=fingerprint,
-        skill_set_id=ck["skill_set_id"] if start else uuid.uuid4().hex, gen=gen, stats=stats, start=start,
-    )  # fmt: skip
-    n_params = sum(p.numel() for p in model.parameters())
-    print(
-        f"skill model: {n_params / 1e6:.2f}M parameters, {len(tasks)} tasks, {len(data.obs)} episodes, device {device}"
-    )
-    return run, model, data, opt, sched, ck
-
-
-def finish(run: SkillRun, model: SkillModel, data: EpisodeData, eval_sets: dict, amp, paths: dict, opts: tuple) -> None:
-    """The per-skill error after enhancement, then the final checkpoint `skills.pt` (also `skills_last.pt`)
-    and `skill_stats.json`. opts: (enhancement optimiser, extraction optimiser, its scheduler)."""
-    mse = per_skill_mse(model, data, eval_sets, amp)
-    run.stats["mse_per_skill_after_enhancement"] = {str(k): v for k, v in mse.items()}
-    args, (opt_e, opt, sched) = run.args, opts
-    total = args.extract_iters + args.enhance_iters
-    if args.enhance_iters:
-        final = run.checkpoint(model, total, "enhance", opt_e)
-    else:
-        final = run.checkpoint(model, total, "extract", opt, sched)
-    save_atomic(final, paths[""])
-    save_atomic(final, paths["_last"])
-    write_json(run.stats, os.path.join(args.output_dir, "skill_stats.json"))
-    print_skill_table(run.stats)
-    print(f"wrote {paths['']}")
-
-
 def main(args: Args) -> None:
     check_skill_args(args)
-    tasks, paths = resolve_tasks(args.tasks), output_paths(args)
+    tasks, paths = resolve_tasks(args.tasks), skill_output_paths(args)
     ensure_writable(args.output_dir, "runs")
     device, amp, gen = setup(args)
-    run, model, data, opt, sched, ck = start_run(args, tasks, paths, device, gen)
+    run, model, data, opt, sched, ck = start_skill_run(
+        args, tasks, paths, device, gen, build_model=lambda obs_dim: SkillModel(model_config(args, obs_dim))
+    )
     writer = make_writer(args, f"{args.exp_name}__{args.seed}__{int(time.time())}")
 
     # skill extraction: G, codebook and decoder trained together (Algorithm 1, top)
@@ -877,7 +813,7 @@ def main(args: Args) -> None:
         start=run.start, opt_state=ck["optimizer"] if run.start and ck["stage"] == "enhance" else None, save=save,
         snapshot=snapshot,
     )  # fmt: skip
-    finish(run, model, data, eval_sets, amp, paths=paths, opts=(opt_e, opt, sched))
+    finish_skill_run(run, model, per_skill_mse(model, data, eval_sets, amp), paths=paths, opts=(opt_e, opt, sched))
     report_peak_memory(device)
     writer.close()
 

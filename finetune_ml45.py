@@ -57,6 +57,7 @@ from goskill_utils import (
     ensure_writable,
     load_datasets,
     make_writer,
+    pooled_stats,
     require,
     require_counts,
     require_obs_dim,
@@ -182,7 +183,7 @@ def from_scratch(
     torch.manual_seed(args.seed)
     skill_model = es.SkillModel(config_from_dict(es.SkillModelConfig, skill_ck["model_args"], args.skill_checkpoint))
     skill_model.to(device)
-    mean, std, act_std = es.pooled_stats(data)
+    mean, std, act_std = pooled_stats(data)
     skill_model.set_normalization(mean, std, act_std)
     policy = tp.SeqPolicy(config_from_dict(tp.PolicyConfig, policy_ck["model_args"], args.policy_checkpoint))
     policy.to(device)
@@ -196,7 +197,7 @@ def from_scratch(
         save_every=10**9,
     )
     ep_data = es.EpisodeData(data, tasks, mean, std, device)
-    opt, sched = es.make_optimizer(skill_model, extract_args)  # extract_args: this run's lr and warm-up
+    opt, sched = gr.make_optimizer(skill_model, extract_args)  # extract_args: this run's lr and warm-up
     es.run_extraction(
         model=skill_model, data=ep_data, args=extract_args, opt=opt, sched=sched, gen=gen, amp=amp, writer=writer
     )
@@ -310,7 +311,7 @@ def prepare_training(run: FineTuneRun, data: dict, policy_ck: dict):
         device=device,
         token_table=token_table,
     )
-    run.opt_p, run.sched_p = es.make_optimizer(run.policy, policy_args)
+    run.opt_p, run.sched_p = gr.make_optimizer(run.policy, policy_args)
     return ep_data, index, dec_params, sampler
 
 

@@ -5,6 +5,7 @@
 - checkpoints: what every checkpoint of a skill run records (`SkillRun.checkpoint`), a policy checkpoint
   (`policy_checkpoint`; it names the module and class of its policy, `policy_source`, for
   train_policy.load_policy), and resuming either (`resume_skills`, `resume_policy`);
+- a skill run's opening and end (`skill_output_paths`, `start_skill_run`, `finish_skill_run`);
 - a policy run's opening and saving (`start_policy_run`, `checkpoint_saver`, `save_due`), shared with baselines/.
 """
 
@@ -12,26 +13,33 @@ from __future__ import annotations
 
 import inspect
 import os
+import uuid
 from dataclasses import asdict, dataclass
 
 import torch
 import torch.nn as nn
 
+from goskill_report import print_skill_table
 from goskill_utils import (
     CKPT_VERSION,
     EPISODE_LEN,
     CheckpointError,
+    EpisodeData,
     GoSkillError,
     compute_record,
     config_from_dict,
+    data_fingerprint,
     ensure_writable,
     load_checkpoint,
+    load_datasets,
+    pooled_stats,
     require,
     require_counts,
     require_same_skill_set,
     restore_generator,
     save_atomic,
     setup,
+    write_json,
 )
 
 
@@ -310,3 +318,57 @@ def save_due(step: int, args) -> bool:
     """Whether iteration `step` (done) is saved: every --save-every and --snapshot-every, and the last."""
     snapshot = bool(args.snapshot_every) and step % args.snapshot_every == 0
     return step % args.save_every == 0 or snapshot or step == args.iters
+
+
+def skill_output_paths(args) -> dict:
+    """skills_extract.pt, skills.pt, skills_last.pt (keys "_extract", "", "_last"); --resume needs the last."""
+    paths = {k: os.path.join(args.output_dir, f"skills{k}.pt") for k in ("_extract", "", "_last")}
+    if args.resume and not os.path.exists(paths["_last"]):
+        raise CheckpointError(f"{paths['_last']}: --resume: checkpoint not found (drop --resume to start afresh)")
+    return paths
+
+
+def start_skill_run(args, tasks: list[str], paths: dict, device, gen, build_model) -> tuple:
+    """Data, model (`build_model(obs_dim)`) and optimiser of an extract_skills.py run, and with --resume the state
+    they continue from. -> (SkillRun, model, EpisodeData, optimizer, scheduler, the resumed checkpoint or None)."""
+    data_np = load_datasets(args.data_dir, tasks, args.data_quality)
+    fingerprint = data_fingerprint(data_np, args.data_quality)
+    mean, std, act_std = pooled_stats(data_np)
+    data = EpisodeData(data_np, tasks, mean, std, device)
+    model = build_model(data.obs.shape[-1]).to(device)
+    model_args = asdict(model.cfg)
+    model.set_normalization(mean, std, act_std)
+    opt, sched = make_optimizer(model, args)
+    start, stats, ck = 0, {}, None
+    if args.resume:
+        start, stats, ck = resume_skills(
+            path=paths["_last"], model=model, model_args=model_args, tasks=tasks, fingerprint=fingerprint, opt=opt,
+            sched=sched, gen=gen, args=args,
+        )  # fmt: skip
+    run = SkillRun(
+        args=args, tasks=tasks, model_args=model_args, mean=mean, std=std,
+        benchmark_seed=data_np[tasks[0]]["metadata"]["benchmark_seed"], fingerprint=fingerprint,
+        skill_set_id=ck["skill_set_id"] if start else uuid.uuid4().hex, gen=gen, stats=stats, start=start,
+    )  # fmt: skip
+    n_params = sum(p.numel() for p in model.parameters())
+    print(
+        f"skill model: {n_params / 1e6:.2f}M parameters, {len(tasks)} tasks, {len(data.obs)} episodes, device {device}"
+    )
+    return run, model, data, opt, sched, ck
+
+
+def finish_skill_run(run: SkillRun, model, mse: dict, paths: dict, opts: tuple) -> None:
+    """The per-skill error after enhancement (`mse`) into the stats, then the final checkpoint `skills.pt` (also
+    `skills_last.pt`) and `skill_stats.json`. opts: (enhancement optimiser, extraction optimiser, its scheduler)."""
+    run.stats["mse_per_skill_after_enhancement"] = {str(k): v for k, v in mse.items()}
+    args, (opt_e, opt, sched) = run.args, opts
+    total = args.extract_iters + args.enhance_iters
+    if args.enhance_iters:
+        final = run.checkpoint(model, total, "enhance", opt_e)
+    else:
+        final = run.checkpoint(model, total, "extract", opt, sched)
+    save_atomic(final, paths[""])
+    save_atomic(final, paths["_last"])
+    write_json(run.stats, os.path.join(args.output_dir, "skill_stats.json"))
+    print_skill_table(run.stats)
+    print(f"wrote {paths['']}")

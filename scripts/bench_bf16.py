@@ -28,6 +28,7 @@ import torch  # noqa: E402
 
 import extract_skills as es  # noqa: E402
 import goskill_env as genv  # noqa: E402
+import goskill_run as gr  # noqa: E402
 import goskill_utils as gu  # noqa: E402
 import train_policy as tp  # noqa: E402
 
@@ -54,7 +55,7 @@ def build(size, gen, n_tasks: int = N_TASKS):
         }
         for t in tasks
     }
-    mean, std, act_std = es.pooled_stats(raw)
+    mean, std, act_std = gu.pooled_stats(raw)
     model = es.SkillModel(
         es.SkillModelConfig(n_layers=layers, n_heads=heads, d_model=width, encoder_hidden=hidden, **LAYOUT)
     )
@@ -90,8 +91,8 @@ def build(size, gen, n_tasks: int = N_TASKS):
     table = tp.token_table_of(model)
     sampler = tp.SequenceSampler(seqs, tp.make_prompts(seqs, K_star, 5, table), K, True, "cpu", table)
     policy = tp.build_policy(args, model, gu.OBS_DIM, 50, n_tasks)
-    opt_s, _ = es.make_optimizer(model, args)
-    opt_p, sched_p = es.make_optimizer(policy, args)
+    opt_s, _ = gr.make_optimizer(model, args)
+    opt_p, sched_p = gr.make_optimizer(policy, args)
     dec_params = [p for n, p in model.named_parameters() if not n.startswith(("goal_encoder.", "vq."))]
     opt_d = torch.optim.AdamW(dec_params, lr=3e-4)
 
@@ -118,7 +119,7 @@ def learning_curves(data_dir: str, n_steps: int) -> None:
     """Extraction in fp32 and in bf16 from the same init and batches: held-out action MSE every n_steps / 6."""
     tasks = genv.resolve_tasks("mt10")
     raw = gu.load_datasets(data_dir, tasks)
-    mean, std, act_std = es.pooled_stats(raw)
+    mean, std, act_std = gu.pooled_stats(raw)
     data = es.EpisodeData(raw, tasks, mean, std, "cpu")
     eval_windows = data.windows(*data.sample_per_task(64, 10, torch.Generator().manual_seed(123)), 10)
     args = SimpleNamespace(lr=3e-4, weight_decay=1e-4, warmup_steps=200, grad_clip=1.0)
@@ -127,7 +128,7 @@ def learning_curves(data_dir: str, n_steps: int) -> None:
         torch.manual_seed(1)
         model = es.SkillModel(es.SkillModelConfig(n_layers=2, n_heads=4, d_model=128, encoder_hidden=128, **LAYOUT))
         model.set_normalization(mean, std, act_std)
-        opt, sched = es.make_optimizer(model, args)
+        opt, sched = gr.make_optimizer(model, args)
         gen = torch.Generator().manual_seed(1)
         amp = torch.autocast("cpu", dtype=torch.bfloat16, enabled=mode == "bf16")
         curves[mode], t0 = [], time.perf_counter()

@@ -311,7 +311,7 @@ def test_from_scratch_trains_a_new_skill_set(scratch, pretrained, heldout):
         fresh_near = torch.cdist(fresh["vq.codebook"], z).min(1).values.median()
     assert near < 0.5 * fresh_near, (near, fresh_near)
     # normalisation from the held-out (expert-end) data, not the pre-training data
-    mean, std, _ = es.pooled_stats({HELDOUT: expert_end(heldout)})
+    mean, std, _ = gu.pooled_stats({HELDOUT: expert_end(heldout)})
     assert torch.allclose(sc["obs_mean"], mean, atol=1e-4) and torch.allclose(sc["obs_std"], std, rtol=1e-4)
     assert torch.equal(psc["obs_mean"], sc["obs_mean"])
     ev.load_agent(str(scratch.out / "skills.pt"), str(scratch.out / "policy.pt"), "cpu")  # a matching pair

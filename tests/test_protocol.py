@@ -16,6 +16,7 @@ from helpers import ACT_DIM, OBS_DIM, random_episodes, tiny_policy, tiny_skill_m
 
 import collect_sac as cs
 import extract_skills as es
+import goskill_run as gr
 import goskill_utils as gu
 import train_policy as tp
 
@@ -138,7 +139,7 @@ def random_tasks_and_model():
     rng = np.random.default_rng(0)
     raw = {t: random_episodes(rng, 2, reward_high=1.0) for t in ("a", "b")}
     model = tiny_skill_model()
-    mean, std, act_std = es.pooled_stats(raw)
+    mean, std, act_std = gu.pooled_stats(raw)
     model.set_normalization(mean, std, act_std)
     return raw, model, mean, std
 
@@ -203,7 +204,7 @@ def test_one_training_step_of_every_stage_under_bf16(kind):
     args = extraction_args(extract_iters=3, kmeans_init_step=1, reseed_every=1, batch_per_task=4)
     if kind == "go-skill":
         data = es.EpisodeData(raw, ["a", "b"], mean, std, "cpu")
-        opt, sched = es.make_optimizer(model, args)
+        opt, sched = gr.make_optimizer(model, args)
         before = {k: v.clone() for k, v in model.state_dict().items()}
 
         class Writer:
@@ -241,7 +242,7 @@ def test_one_training_step_of_every_stage_under_bf16(kind):
     policy = tp.build_policy(
         pargs, model if kind == "go-skill" else None, OBS_DIM, (first["rtg"].shape[1] - 1) // first["stride"] + 1, 2
     )
-    opt_p, sched_p = es.make_optimizer(policy, pargs)
+    opt_p, sched_p = gr.make_optimizer(policy, pargs)
     before = [p.clone() for p in policy.parameters()]
     loss, pred, target, mask = tp.policy_step(policy, opt_p, sched_p, sampler, pargs, gen, amp)
     assert torch.isfinite(loss)
@@ -284,7 +285,7 @@ def test_dead_codes_are_reseeded_with_goal_embeddings(reseed_every, monkeypatch)
 
     monkeypatch.setattr(es, "kmeans", kmeans_with_a_dead_code)
     args = extraction_args(reseed_every=reseed_every)
-    opt, sched = es.make_optimizer(model, args)
+    opt, sched = gr.make_optimizer(model, args)
     writer = RecordingWriter()
     es.run_extraction(model, data, args, opt, sched, torch.Generator().manual_seed(0), contextlib.nullcontext(), writer)
     code0 = model.vq.codebook.detach()[0]
@@ -308,7 +309,7 @@ def test_no_code_is_reseeded_in_the_last_reseed_every_steps(monkeypatch):
     data = es.EpisodeData(raw, ["a", "b"], mean, std, "cpu")
     monkeypatch.setattr(es.VectorQuantizer, "nearest", lambda self, z: torch.zeros(z.shape[:-1], dtype=torch.long))
     args = extraction_args(extract_iters=6, kmeans_init_step=0, reseed_every=2)
-    opt, sched = es.make_optimizer(model, args)
+    opt, sched = gr.make_optimizer(model, args)
     writer = RecordingWriter()
     es.run_extraction(model, data, args, opt, sched, torch.Generator().manual_seed(0), contextlib.nullcontext(), writer)
     assert [step for step, _ in writer.scalars["charts/codes_reseeded"]] == [1, 3]
@@ -335,7 +336,7 @@ def test_focal_gamma_reaches_the_policy_loss():
         args.prompt_len, args.batch_per_task = K_STAR, 8
         torch.manual_seed(0)
         policy = tp.build_policy(args, model, OBS_DIM, (seqs["a"]["rtg"].shape[1] - 1) // seqs["a"]["stride"] + 1, 2)
-        opt, sched = es.make_optimizer(policy, args)
+        opt, sched = gr.make_optimizer(policy, args)
         policy.eval()  # the same logits before and inside the step (no dropout anyway)
         hist, prompt, target, mask, task = sampler.sample(8, torch.Generator().manual_seed(7))
         with torch.no_grad():
@@ -361,7 +362,7 @@ def test_policy_loss_ignores_padding():
     args.prompt_len, args.batch_per_task, args.policy_loss = K_STAR, 8, "ce"
     torch.manual_seed(0)
     policy = tp.build_policy(args, model, OBS_DIM, (seqs["a"]["rtg"].shape[1] - 1) // seqs["a"]["stride"] + 1, 2)
-    opt, sched = es.make_optimizer(policy, args)
+    opt, sched = gr.make_optimizer(policy, args)
     policy.eval()
     hist, prompt, target, mask, task = sampler.sample(8, torch.Generator().manual_seed(3))
     assert (~mask).sum() >= 10 and mask.sum() >= 10  # the case under test: real and padded positions
@@ -413,7 +414,7 @@ def test_training_steps_make_no_host_syncs(monkeypatch):
         prompt_len=K_STAR,
     )
     writer = SimpleNamespace(add_scalar=lambda *a: None)
-    opt, sched = es.make_optimizer(model, args)
+    opt, sched = gr.make_optimizer(model, args)
     per_run = []
     for n in (4, 12):  # steps 1..n-1: no k-means, no re-seeding; the last step logs (its syncs are allowed)
         calls.clear()
@@ -431,7 +432,7 @@ def test_training_steps_make_no_host_syncs(monkeypatch):
     table = tp.token_table_of(model)
     sampler = tp.SequenceSampler(seqs, tp.make_prompts(seqs, K_STAR, TOP, table), K, True, "cpu", table)
     policy = tp.build_policy(args, model, OBS_DIM, 100, 2)
-    opt_p, sched_p = es.make_optimizer(policy, args)
+    opt_p, sched_p = gr.make_optimizer(policy, args)
     calls.clear()
     for _ in range(3):
         es.enhancement_step(model, opt_e, params, data, index, 8, args, gen, amp)
