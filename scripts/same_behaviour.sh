@@ -59,6 +59,7 @@ def strip(d):
 
 def lines(path, root):
     text = open(path).read().replace(root, "<out>").splitlines()
+    text = [re.sub(r"^(skill model: .*), device \w+$", r"\1", x) for x in text]  # the device, said once now
     return [x for x in text if not TIMING.search(x) and not DEVICE.search(x)]
 
 
