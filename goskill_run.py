@@ -351,9 +351,7 @@ def start_skill_run(args, tasks: list[str], paths: dict, device, gen, build_mode
         skill_set_id=ck["skill_set_id"] if start else uuid.uuid4().hex, gen=gen, stats=stats, start=start,
     )  # fmt: skip
     n_params = sum(p.numel() for p in model.parameters())
-    print(
-        f"skill model: {n_params / 1e6:.2f}M parameters, {len(tasks)} tasks, {len(data.obs)} episodes, device {device}"
-    )
+    print(f"skill model: {n_params / 1e6:.2f}M parameters, {len(tasks)} tasks, {len(data.obs)} episodes")
     return run, model, data, opt, sched, ck
 
 
