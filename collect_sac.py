@@ -25,7 +25,7 @@ Every later stage reads the data through `load_datasets` / `load_task_dataset` o
 The envs, task sets and start positions are goskill_env.py's (shared with evaluation). Reading order:
 Args; the scripted behaviour; SAC (networks, agent, replay = dataset); the per-task collection loop; main.
 The resumable SAC checkpoint is goskill_utils.CollectionCheckpoint; the data picture and split tables printed
-after a collection are scripts/data_quality.py's `summarize`.
+after a collection are goskill_report.py's `summarize_datasets`.
 """
 
 from __future__ import annotations
@@ -46,6 +46,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from goskill_env import GoalSampler, make_task_env, resolve_tasks, task_seed
+from goskill_report import summarize_datasets
 from goskill_utils import (
     ACT_DIM,
     EPISODE_LEN,
@@ -55,6 +56,7 @@ from goskill_utils import (
     DatasetError,
     GoSkillError,
     cli,
+    device_line,
     empty_episodes,
     ensure_writable,
     load_datasets,
@@ -416,13 +418,15 @@ def sac_setup(task: str, args: Args):
     # Denormal floats (Adam's second moments of tiny gradients) are ~100x slower on x86 CPUs; flushing
     # them to zero changes nothing measurable and gives ~1.13x here (docs/data.md, "SAC speed").
     torch.set_flush_denormal(True)
-    device = pick_device(args.cuda, f"[{task}] ")
-    # `medium` on a CPU only where bf16 is native: on an AVX-512 CPU without avx512_bf16 / AMX it gave bit-identical
-    # updates at 0.82-1.00x `highest`'s speed (docs/data.md, "SAC speed")
-    cpu_without_bf16 = device.type == "cpu" and not native_bf16(device)
-    torch.set_float32_matmul_precision("highest" if cpu_without_bf16 else args.matmul_precision)
-    print(f"[{task}] SAC device: {device.type}")
+    device = pick_device(args.cuda, warn=False)  # main warns once
+    torch.set_float32_matmul_precision(matmul_precision(device, args))
     return seed, device
+
+
+def matmul_precision(device: torch.device, args: Args) -> str:
+    """`medium` on a CPU only where bf16 is native: on an AVX-512 CPU without avx512_bf16 / AMX it gave bit-identical
+    updates at 0.82-1.00x `highest`'s speed (docs/data.md, "SAC speed")."""
+    return "highest" if device.type == "cpu" and not native_bf16(device) else args.matmul_precision
 
 
 def rng_states(rng: np.random.Generator, samplers: dict) -> dict:
@@ -649,6 +653,9 @@ def main(args: Args) -> None:
         if t not in todo:
             print(f"{t}: complete file exists, skipped (--overwrite to re-collect)")
     jobs = [(t, args, i % max(args.num_workers, 1)) for i, t in enumerate(todo)]
+    if args.behavior == "sac" and todo:
+        device = pick_device(args.cuda)
+        print(device_line(device, f"fp32 (matmul precision {matmul_precision(device, args)})", "1 thread per task"))
     t0 = time.time()
     if args.num_workers > 1 and len(jobs) > 1:
         os.environ["OMP_NUM_THREADS"] = "1"
@@ -661,9 +668,7 @@ def main(args: Args) -> None:
     if todo:
         print(f"collected {len(todo)} task(s) in {time.time() - t0:.1f}s")
 
-    from scripts.data_quality import summarize  # the data picture and the split tables (reporting, not collection)
-
-    summarize(load_datasets(args.data_dir, tasks), args.data_dir)
+    summarize_datasets(load_datasets(args.data_dir, tasks), args.data_dir)  # the data picture and the split tables
 
 
 if __name__ == "__main__":

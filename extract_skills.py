@@ -17,235 +17,77 @@ Paper: Sec. 3.1, Algorithm 1, Figure 2.
       decoder(skill, z_{t,<H}, s, a) -> a  (Eq. 7)     decoder alone, action MSE
       loss = action MSE + L_VQ          (Eq. 3)
 
-Imports no stage (task names: goskill_env.py). The causal transformer block is defined here, where the paper
-introduces it for the skill decoder; train_policy.py's policy is the same backbone and imports it.
+Imports no stage. Shared modules: the causal transformer of the decoder (the policy's backbone too):
+goskill_nn.py; checkpoints, resume and argument checks: goskill_run.py; tables and heatmaps: goskill_report.py;
+task names: goskill_env.py.
 
 Run:  python extract_skills.py --tasks mt10 --data-dir data          (paper defaults, a GPU job)
 """
 
 from __future__ import annotations
 
-import contextlib
 import os
 import time
-import uuid
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass, fields
 from typing import Literal
 
-import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
 from goskill_env import resolve_tasks
+from goskill_nn import CausalTransformer
+from goskill_report import skill_distribution_outputs
+from goskill_run import check_skill_args, finish_skill_run, skill_output_paths, start_skill_run
 from goskill_utils import (
     ACT_DIM,
-    CKPT_VERSION,
     EPISODE_LEN,
     OBS_DIM,
-    CheckpointError,
-    GoSkillError,
-    atomic_write,
+    EpisodeData,
     build_from_checkpoint,
     check_finite,
     cli,
-    compute_record,
-    config_from_dict,
-    data_fingerprint,
     ensure_writable,
     load_checkpoint,
-    load_datasets,
     make_writer,
     progress,
     report_peak_memory,
-    require,
-    require_counts,
-    restore_generator,
     save_atomic,
     setup,
-    write_json,
 )
 
 
+# ----------------------------------------------------------------------------------------------
+# Model: its sizes and switches, the goal encoder G, the codebook, the skill model (Figure 2)
+# ----------------------------------------------------------------------------------------------
 @dataclass
-class Args:
-    exp_name: str = "extract_skills"
-    """the name of this experiment (TensorBoard run name prefix)"""
-    seed: int = 1
-    """seed of initialisation and batch sampling"""
-    torch_deterministic: bool = True
-    """if toggled, `torch.backends.cudnn.deterministic=True`"""
-    cuda: bool = True
-    """use CUDA when available"""
-    bf16: bool = True
-    """bf16 autocast of the training forward passes on CUDA and on CPUs with native bf16 (AMX / avx512_bf16);
-    skill codes are always chosen in fp32. --no-bf16: fp32 throughout"""
-    track: bool = False
-    """mirror the TensorBoard logs to Weights & Biases (`pip install wandb`; project $WANDB_PROJECT or go-skill)"""
-    output_dir: str = "checkpoints"
-    """folder for the skill checkpoints, the skill distribution and statistics"""
-    data_dir: str = "data"
-    """folder with `<task>.npz` from collect_sac.py"""
-    tasks: str = "mt10"
-    """a named set (mt10, mt30, mt50, ml45-train, ml45-test) or a comma list of task names"""
-    data_quality: Literal["near-optimal", "sub-optimal"] = "near-optimal"
-    """near-optimal: all data; sub-optimal: the first 50 % of each task's transitions"""
+class SkillModelConfig:
+    """The skill model's sizes and switches (nanoGPT's GPTConfig), and the one place of their defaults: `Args`
+    takes its model flags' defaults from here and `model_config` copies them back by name. A checkpoint stores
+    `asdict(cfg)` as `model_args`. A new model flag = a field here (default: the behaviour before it) and an
+    `Args` field of the same name; changing a default here changes new runs only if they are re-trained: bump
+    goskill_utils.CKPT_VERSION when an existing checkpoint would load into another layout."""
 
-    # skill model (paper Tables 4 and 5)
+    obs_dim: int = OBS_DIM
+    act_dim: int = ACT_DIM
     horizon: int = 10
-    """skill horizon H"""
     n_skills: int = 16
-    """codebook size M"""
     skill_dim: int = 64
-    """goal / skill embedding size |Z|"""
     n_layers: int = 6
-    """decoder transformer layers"""
     n_heads: int = 8
-    """decoder attention heads"""
     d_model: int = 256
-    """decoder width"""
     dropout: float = 0.1
-    """dropout in the decoder"""
     encoder_hidden: int = 256
-    """hidden width of the goal-encoder MLP"""
-    codebook: Literal["ema", "grad"] = "ema"
-    """ema: the official codebook, codes are exponential moving averages of the goals assigned to them (decay
-    --ema-decay), the encoder pulled by a commitment term alone (the default since 2026-12-21, with --init gpt2:
-    docs/implementation.md item 6); grad: Eq. 3 as written, codes trained by the gradient of ||sg[z] - e||^2"""
-    ema_decay: float = 0.8
-    """--codebook ema: decay of the moving averages (official: 0.8)"""
-    vq_alpha: float | None = None
-    """alpha of Eq. 3, the commitment weight. Default: 1.0 on a per-dimension mean for --codebook ema (official,
-    with the action loss also a per-dimension mean); 0.25 on the squared L2 summed over dims for grad (VQ-VAE's)"""
-    decoder_embedding: Literal["shared", "separate"] = "shared"
-    """shared: one linear embedding for the skill and the reached goals z_{t,h}, which live in the same goal
-    space (official; the default since 2026-12-20, docs/implementation.md item 9); separate: one each (this
-    code's first layout)"""
-    decoder_input_ln: bool = True
-    """LayerNorm over the decoder's input tokens (official; the default since 2026-12-21, docs/implementation.md
-    item 9); --no-decoder-input-ln: none (this code's first layout)"""
-    decoder_positions: Literal["timestep", "token"] = "token"
-    """timestep: a learned embedding of the step h in the window added to the step's tokens, none on the skill
-    token (official); token: a learned position embedding per token of the 1 + 3H"""
-    init: Literal["gpt2", "torch"] = "gpt2"
-    """gpt2: transformer-block Linear weights N(0, 0.02), biases 0 (official, via HF GPT-2; the default since
-    2026-12-21); torch: PyTorch's default initialisation"""
-
-    # optimisation
-    lr: float = 3e-4
-    """AdamW learning rate"""
-    weight_decay: float = 1e-4
-    """AdamW weight decay (official code)"""
-    warmup_steps: int = 5000
-    """linear learning-rate warm-up of extraction (official code)"""
-    grad_clip: float = 1.0
-    """gradient-norm clip"""
-    batch_per_task: int = 16
-    """windows per task in each batch (official skill model: 16; Table 4 says 8)"""
-    extract_iters: int = 30_000
-    """skill extraction iterations t_e"""
-    enhance_iters: int = 70_000
-    """skill enhancement iterations"""
-    kmeans_init_step: int = 500
-    """extraction steps with continuous goals before the codebook is set by k-means on them"""
-    reseed_every: int = 0
-    """re-seed codes unused over this many extraction steps with current goal embeddings; never within the
-    last this many steps of extraction, so every saved code is one the model trained against. 0: never
-    (official; the default since 2026-12-21, with the EMA codebook; before: 500, and 100 in the quick start)"""
-    log_every: int = 100
-    """TensorBoard interval"""
-    save_every: int = 5000
-    """write `skills_last.pt` for --resume every this many iterations"""
-    resume: bool = False
-    """continue from `<output-dir>/skills_last.pt` (the model args must match)"""
-    snapshot_every: int = 0
-    """also write `skills_enhance_<k>.pt` after every this many enhancement iterations k, for learning curves
-    (scripts/learning_curve.py pairs it with the policy's `policy_<k>.pt`); 0: none"""
-
-    # ablations (paper Table 1, Table 2, Sec. 5.2, Figure 6)
     no_reached_goal: bool = False
-    """Table 1 "RG": the decoder sees no reached-goal tokens z_{t,h<H}"""
     continuous_skills: bool = False
-    """Table 1 "VQ": no codebook; the skill is the continuous goal embedding (policy regresses it)"""
     action_encoder: bool = False
-    """Table 1 "AE": skills encoded from the action sub-sequence a_{t:t+H-1} instead of the goal"""
-    no_resampling: bool = False
-    """Table 2: enhancement samples windows uniformly instead of uniformly per skill class"""
     multi_head: bool = False
-    """MH-GO-Skill (Sec. 5.2): one action head per skill code in the decoder"""
-
-
-# Args of runs saved before the parity options existed (2026-12-15; their defaults moved to the official choices
-# since): what those runs trained with, for reading their stored args
-LEGACY_SKILL_ARGS = {"decoder_embedding": "separate", "decoder_input_ln": False, "codebook": "grad", "init": "torch"}
-
-
-# ----------------------------------------------------------------------------------------------
-# Model
-# ----------------------------------------------------------------------------------------------
-class Block(nn.Module):
-    """Pre-LayerNorm transformer block with causal self-attention (nanoGPT style, ReLU MLP: Table 4)."""
-
-    def __init__(self, d_model: int, n_heads: int, dropout: float):
-        super().__init__()
-        self.ln1, self.ln2 = nn.LayerNorm(d_model), nn.LayerNorm(d_model)
-        self.qkv, self.proj = nn.Linear(d_model, 3 * d_model), nn.Linear(d_model, d_model)
-        self.mlp = nn.Sequential(
-            nn.Linear(d_model, 4 * d_model), nn.ReLU(), nn.Linear(4 * d_model, d_model), nn.Dropout(dropout)
-        )
-        self.n_heads, self.dropout = n_heads, dropout
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        B, L, C = x.shape
-        q, k, v = (
-            self.qkv(self.ln1(x)).view(B, L, 3, self.n_heads, C // self.n_heads).permute(2, 0, 3, 1, 4)
-        )  # 3 x [B, h, L, C/h]
-        # CPU attention in fp32 even under autocast: its bf16 backward is ~9x slower than fp32 here (profiled)
-        on_cpu = x.device.type == "cpu"
-        with torch.autocast("cpu", enabled=False) if on_cpu else contextlib.nullcontext():
-            if on_cpu:
-                q, k, v = q.float(), k.float(), v.float()
-            y = F.scaled_dot_product_attention(
-                q, k, v, is_causal=True, dropout_p=self.dropout if self.training else 0.0
-            )
-        x = x + F.dropout(self.proj(y.transpose(1, 2).reshape(B, L, C)), self.dropout, self.training)
-        return x + self.mlp(self.ln2(x))
-
-
-class CausalTransformer(nn.Module):
-    """Token embeddings [B, L, d] -> causal features [B, L, d]; used by the decoder and the policy.
-
-    positions: add a learned position embedding per token (off for the official decoder, which embeds the
-    window step instead). init "gpt2": the blocks' Linear weights N(0, 0.02), biases 0 (HF GPT-2's
-    `_init_weights`, which the official code builds on); "torch": PyTorch's defaults.
-    """
-
-    def __init__(
-        self,
-        n_layers: int,
-        n_heads: int,
-        d_model: int,
-        dropout: float,
-        max_len: int,
-        positions: bool = True,
-        init: str = "torch",
-    ):
-        super().__init__()
-        self.pos = nn.Parameter(torch.zeros(1, max_len, d_model)) if positions else None
-        self.drop = nn.Dropout(dropout)
-        self.blocks = nn.ModuleList(Block(d_model, n_heads, dropout) for _ in range(n_layers))
-        self.ln_f = nn.LayerNorm(d_model)
-        if init == "gpt2":
-            for m in self.blocks.modules():
-                if isinstance(m, nn.Linear):
-                    nn.init.normal_(m.weight, 0.0, 0.02)
-                    nn.init.zeros_(m.bias)
-
-    def forward(self, tokens: torch.Tensor) -> torch.Tensor:
-        x = self.drop(tokens if self.pos is None else tokens + self.pos[:, : tokens.shape[1]])
-        for block in self.blocks:
-            x = block(x)
-        return self.ln_f(x)
+    codebook: str = "ema"
+    ema_decay: float = 0.8
+    decoder_embedding: str = "shared"
+    decoder_input_ln: bool = True
+    decoder_positions: str = "token"
+    init: str = "gpt2"
 
 
 def mlp(inp: int, hidden: int, out: int) -> nn.Sequential:
@@ -270,6 +112,22 @@ class VectorQuantizer(nn.Module):
     goals assigned to it, count_j <- d count_j + (1-d) n_j, sum_j <- d sum_j + (1-d) sum_{i->j} z_i,
     e_j = sum_j / count_j (Laplace-smoothed counts), updated in training mode only while `update_ema` is on
     (freeze_encoder_and_codebook turns it off); the loss is the commitment term alone.
+
+    The quantiser's interface (what the rest of the code calls; another quantiser, e.g. FSQ, implements it as an
+    nn.Module built by SkillModel as `VectorQuantizer(n_codes, dim, kind, decay)`; its parameters are frozen in
+    enhancement):
+        codebook                       [M, D] the skill embeddings (the policy's tokens, deployment's skills)
+        nearest(z) -> idx              Eq. 5: z [..., D] -> code indices [...] (labelling, deployment)
+        forward(z, alpha)              -> (z_q [B, D] with a straight-through gradient, idx [B], loss scalar)
+        commitment_weight(vq_alpha)    the alpha passed to forward (vq_alpha: --vq-alpha, None for the default)
+        action_loss_scale(act_dim)     the factor on the action MSE in extraction, enhancement and fine-tuning
+        init_codes(z, batch, gen)      at --kmeans-init-step: the codes from goal embeddings z [N, D]
+                                       (`batch`: windows per extraction batch)
+        after_step(step, idx, z, gen, args) -> int
+                                       after each quantised extraction step: bookkeeping on the batch's codes idx
+                                       and goals z; returns how many codes it re-seeded (logged)
+        update_ema                     an attribute enhancement sets to False (the codebook frozen)
+    run_extraction, extraction_loss and enhancement_step call these and nothing else.
     """
 
     def __init__(self, n_codes: int, dim: int, kind: str = "grad", decay: float = 0.8):
@@ -279,6 +137,54 @@ class VectorQuantizer(nn.Module):
         if kind == "ema":
             self.register_buffer("ema_count", torch.ones(n_codes))
             self.register_buffer("ema_sum", self.codebook.detach().clone())
+        # code counts since the last re-seed (extraction only; not saved: a resumed run starts them afresh)
+        self.register_buffer("usage", torch.zeros(n_codes), persistent=False)
+
+    def commitment_weight(self, vq_alpha: float | None) -> float:
+        """alpha of Eq. 3: --vq-alpha, else 1.0 for the EMA codebook (official) and 0.25 for grad (VQ-VAE)."""
+        if vq_alpha is not None:
+            return vq_alpha
+        return 1.0 if self.kind == "ema" else 0.25
+
+    def action_loss_scale(self, act_dim: int) -> float:
+        """The factor on the batch's L_MSE: with the EMA codebook 1 / A (official: the action loss a mean over
+        action dims, like the commitment term), else 1."""
+        return 1.0 / act_dim if self.kind == "ema" else 1.0
+
+    @torch.no_grad()
+    def init_codes(self, z: torch.Tensor, batch: int, gen: torch.Generator) -> None:
+        """The codebook <- k-means of goal embeddings z [N, D]; EMA counts: each code's share of a batch."""
+        centres = kmeans(z, len(self.codebook), 20, gen)
+        share = torch.bincount(torch.cdist(z, centres).argmin(1), minlength=len(self.codebook)) / len(z)
+        self.set_codes(centres, share * batch)  # EMA counts: goals per batch
+        self.usage.zero_()
+
+    @staticmethod
+    def reseed_due(step: int, args) -> bool:
+        """Re-seed dead codes at this extraction step? Every --reseed-every steps after the k-means
+        initialisation, but never in the last --reseed-every steps: a code put in then would be saved without
+        the encoder and decoder ever having trained against it."""
+        since = step + 1 - args.kmeans_init_step
+        return (
+            args.reseed_every > 0
+            and since > 0
+            and since % args.reseed_every == 0
+            and step + args.reseed_every < args.extract_iters
+        )
+
+    @torch.no_grad()
+    def after_step(self, step: int, idx: torch.Tensor, z: torch.Tensor, gen: torch.Generator, args) -> int:
+        """Counts the batch's codes; when `reseed_due`, codes unused since the last re-seed are re-seeded with
+        goal embeddings of the batch (--reseed-every; not in the paper or the official code). -> codes re-seeded."""
+        self.usage.index_add_(0, idx, torch.ones_like(idx, dtype=self.usage.dtype))  # bincount would sync on CUDA
+        if not self.reseed_due(step, args):
+            return 0
+        dead = (self.usage == 0).nonzero().flatten()
+        if len(dead):  # re-seed dead codes with goal embeddings of the current batch
+            pick = torch.randint(0, len(z), (len(dead),), generator=gen, device=z.device)
+            self.set_codes(z.detach().float()[pick], torch.ones(len(dead), device=z.device), dead)
+        self.usage.zero_()
+        return len(dead)
 
     def nearest(self, z: torch.Tensor) -> torch.Tensor:
         """Eq. 5: j = argmin_j ||z - e_j||_2, for z [..., D] -> [...]. In fp32 even inside autocast."""
@@ -325,36 +231,6 @@ class VectorQuantizer(nn.Module):
             loss = (z.detach() - e).pow(2).sum(-1).mean() + alpha * (z - e.detach()).pow(2).sum(-1).mean()
         z_q = z + (e - z).detach()  # straight-through: forward value e, gradient flows to z
         return z_q, idx, loss
-
-
-@dataclass
-class SkillModelConfig:
-    """The skill model's sizes and switches (nanoGPT's GPTConfig). A checkpoint stores `asdict(cfg)` as
-    `model_args`; loading fills a field it lacks with the default here (`goskill_utils.config_from_dict`), so
-    these defaults are the layout of checkpoints written before the field existed: the parity options default
-    to this code's first layout, and Args' defaults choose per run. A new model flag = a field here (default:
-    the behaviour before it) and an Args field of the same name (`model_config` copies fields by name)."""
-
-    obs_dim: int = OBS_DIM
-    act_dim: int = ACT_DIM
-    horizon: int = 10
-    n_skills: int = 16
-    skill_dim: int = 64
-    n_layers: int = 6
-    n_heads: int = 8
-    d_model: int = 256
-    dropout: float = 0.1
-    encoder_hidden: int = 256
-    no_reached_goal: bool = False
-    continuous_skills: bool = False
-    action_encoder: bool = False
-    multi_head: bool = False
-    codebook: str = "grad"
-    ema_decay: float = 0.8
-    decoder_embedding: str = "separate"
-    decoder_input_ln: bool = False
-    decoder_positions: str = "token"
-    init: str = "torch"
 
 
 class SkillModel(nn.Module):
@@ -480,64 +356,118 @@ def action_mse(pred: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
 
 
 def action_loss_scale(model: SkillModel) -> float:
-    """The factor on the batch's L_MSE in extraction, enhancement and fine-tuning alike: with the EMA codebook
-    1 / A (official: the action loss a mean over action dims, like the commitment term), else 1."""
-    return 1.0 / model.act_dim if model.vq.kind == "ema" else 1.0
+    """The factor on the batch's L_MSE in extraction, enhancement and fine-tuning alike: the quantiser's."""
+    return model.vq.action_loss_scale(model.act_dim)
 
 
 # ----------------------------------------------------------------------------------------------
-# Data: all tasks' episodes on one device, windows by vectorised indexing
+# The run's flags (model flags default to SkillModelConfig's)
 # ----------------------------------------------------------------------------------------------
-def pooled_stats(data: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """State mean / std pooled over all tasks' observations (official code), and the action std."""
-    obs = np.concatenate([d["observations"].reshape(-1, d["observations"].shape[-1]) for d in data.values()])
-    act = np.concatenate([d["actions"].reshape(-1, d["actions"].shape[-1]) for d in data.values()])
-    return (
-        torch.as_tensor(obs.mean(0)),
-        torch.as_tensor(obs.std(0)).clamp_min(1e-6),
-        torch.as_tensor(act.std(0)).clamp_min(1e-6),
-    )
+@dataclass
+class Args:
+    exp_name: str = "extract_skills"
+    """the name of this experiment (TensorBoard run name prefix)"""
+    seed: int = 1
+    """seed of initialisation and batch sampling"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    cuda: bool = True
+    """use CUDA when available"""
+    bf16: bool = True
+    """bf16 autocast of the training forward passes on CUDA and on CPUs with native bf16 (AMX / avx512_bf16);
+    skill codes are always chosen in fp32. --no-bf16: fp32 throughout"""
+    track: bool = False
+    """mirror the TensorBoard logs to Weights & Biases (`pip install wandb`; project $WANDB_PROJECT or go-skill)"""
+    output_dir: str = "checkpoints"
+    """folder for the skill checkpoints, the skill distribution and statistics"""
+    data_dir: str = "data"
+    """folder with `<task>.npz` from collect_sac.py"""
+    tasks: str = "mt10"
+    """a named set (mt10, mt30, mt50, ml45-train, ml45-test) or a comma list of task names"""
+    data_quality: Literal["near-optimal", "sub-optimal"] = "near-optimal"
+    """near-optimal: all data; sub-optimal: the first 50 % of each task's transitions"""
 
+    # skill model (paper Tables 4 and 5)
+    horizon: int = SkillModelConfig.horizon
+    """skill horizon H"""
+    n_skills: int = SkillModelConfig.n_skills
+    """codebook size M"""
+    skill_dim: int = SkillModelConfig.skill_dim
+    """goal / skill embedding size |Z|"""
+    n_layers: int = SkillModelConfig.n_layers
+    """decoder transformer layers"""
+    n_heads: int = SkillModelConfig.n_heads
+    """decoder attention heads"""
+    d_model: int = SkillModelConfig.d_model
+    """decoder width"""
+    dropout: float = SkillModelConfig.dropout
+    """dropout in the decoder"""
+    encoder_hidden: int = SkillModelConfig.encoder_hidden
+    """hidden width of the goal-encoder MLP"""
+    codebook: Literal["ema", "grad"] = SkillModelConfig.codebook
+    """ema: codes are moving averages of their goals (--ema-decay), a commitment loss alone (official;
+    docs/implementation.md item 6); grad: Eq. 3 as written, codes trained by the gradient of ||sg[z] - e||^2"""
+    ema_decay: float = SkillModelConfig.ema_decay
+    """--codebook ema: decay of the moving averages (official: 0.8)"""
+    vq_alpha: float | None = None
+    """alpha of Eq. 3, the commitment weight. Default: 1.0 on a per-dimension mean for --codebook ema (official,
+    with the action loss also a per-dimension mean); 0.25 on the squared L2 summed over dims for grad (VQ-VAE's)"""
+    decoder_embedding: Literal["shared", "separate"] = SkillModelConfig.decoder_embedding
+    """shared: one linear embedding for the skill and the reached goals z_{t,h}, which live in the same goal
+    space (official; docs/implementation.md item 9); separate: one each"""
+    decoder_input_ln: bool = SkillModelConfig.decoder_input_ln
+    """LayerNorm over the decoder's input tokens (official; docs/implementation.md item 9)"""
+    decoder_positions: Literal["timestep", "token"] = SkillModelConfig.decoder_positions
+    """timestep: a learned embedding of the step h in the window added to the step's tokens, none on the skill
+    token (official); token: a learned position embedding per token of the 1 + 3H"""
+    init: Literal["gpt2", "torch"] = SkillModelConfig.init
+    """gpt2: transformer-block Linear weights N(0, 0.02), biases 0 (official, HF GPT-2); torch: PyTorch's default"""
 
-class EpisodeData:
-    """Episodes of all tasks: obs [E, 501, S] (normalised once), actions [E, 500, A], task id per episode."""
+    # optimisation
+    lr: float = 3e-4
+    """AdamW learning rate"""
+    weight_decay: float = 1e-4
+    """AdamW weight decay (official code)"""
+    warmup_steps: int = 5000
+    """linear learning-rate warm-up of extraction (official code)"""
+    grad_clip: float = 1.0
+    """gradient-norm clip"""
+    batch_per_task: int = 16
+    """windows per task in each batch (official skill model: 16; Table 4 says 8)"""
+    extract_iters: int = 30_000
+    """skill extraction iterations t_e"""
+    enhance_iters: int = 70_000
+    """skill enhancement iterations"""
+    kmeans_init_step: int = 500
+    """extraction steps with continuous goals before the codebook is set by k-means on them"""
+    reseed_every: int = 0
+    """re-seed codes unused over this many extraction steps with current goal embeddings, never in the last this
+    many steps of extraction (every saved code was trained against); 0: never (official)"""
+    log_every: int = 100
+    """TensorBoard interval"""
+    save_every: int = 5000
+    """write `skills_last.pt` for --resume every this many iterations"""
+    resume: bool = False
+    """continue from `<output-dir>/skills_last.pt` (the model args must match)"""
+    snapshot_every: int = 0
+    """also write `skills_enhance_<k>.pt` every this many enhancement iterations k (scripts/learning_curve.py)"""
 
-    def __init__(self, data: dict, tasks: list[str], mean: torch.Tensor, std: torch.Tensor, device):
-        self.tasks = tasks
-        self.obs = torch.cat([torch.as_tensor(data[t]["observations"]) for t in tasks]).to(device)
-        self.obs.sub_(mean.to(device)).div_(std.to(device))  # in place: one copy of the observations on the device
-        self.act = torch.cat([torch.as_tensor(data[t]["actions"]) for t in tasks]).to(device)
-        counts = [data[t]["actions"].shape[0] for t in tasks]
-        self.task_of_ep = torch.repeat_interleave(torch.arange(len(tasks)), torch.tensor(counts)).to(device)
-        self.ep_offset = torch.tensor([0] + counts[:-1]).cumsum(0).to(device)
-        self.ep_count = torch.tensor(counts).to(device)
-        self.device = device
-
-    def windows(self, ep: torch.Tensor, t: torch.Tensor, H: int):
-        """(episode, start) [B] -> obs [B, H+1, S], actions [B, H, A]."""
-        ar = torch.arange(H + 1, device=self.device)
-        return self.obs[ep[:, None], t[:, None] + ar], self.act[ep[:, None], t[:, None] + ar[:-1]]
-
-    def sample_per_task(self, per_task: int, H: int, gen: torch.Generator):
-        """Algorithm 1: an equal minibatch of windows from every task -> (ep [B], t [B])."""
-        n = len(self.tasks)
-        task = torch.arange(n, device=self.device).repeat_interleave(per_task)
-        u = torch.rand(n * per_task, generator=gen, device=self.device)
-        ep = self.ep_offset[task] + (u * self.ep_count[task]).long()
-        t = torch.randint(0, EPISODE_LEN - H + 1, (n * per_task,), generator=gen, device=self.device)
-        return ep, t
+    # ablations (paper Table 1, Table 2, Sec. 5.2, Figure 6)
+    no_reached_goal: bool = SkillModelConfig.no_reached_goal
+    """Table 1 "RG": the decoder sees no reached-goal tokens z_{t,h<H}"""
+    continuous_skills: bool = SkillModelConfig.continuous_skills
+    """Table 1 "VQ": no codebook; the skill is the continuous goal embedding (policy regresses it)"""
+    action_encoder: bool = SkillModelConfig.action_encoder
+    """Table 1 "AE": skills encoded from the action sub-sequence a_{t:t+H-1} instead of the goal"""
+    no_resampling: bool = False
+    """Table 2: enhancement samples windows uniformly instead of uniformly per skill class"""
+    multi_head: bool = SkillModelConfig.multi_head
+    """MH-GO-Skill (Sec. 5.2): one action head per skill code in the decoder"""
 
 
 # ----------------------------------------------------------------------------------------------
 # Skill extraction (Algorithm 1, top)
 # ----------------------------------------------------------------------------------------------
-def make_optimizer(model: nn.Module, args):
-    """AdamW (lr, weight_decay) with a linear warm-up over args.warmup_steps; every training stage uses it."""
-    opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / max(1, args.warmup_steps)))
-    return opt, sched
-
-
 def kmeans(x: torch.Tensor, k: int, iters: int, gen: torch.Generator) -> torch.Tensor:
     """k-means++ seeding + Lloyd iterations; x [N, D] -> centres [k, D]."""
     centres = x[torch.randint(len(x), (1,), generator=gen, device=x.device)]
@@ -552,13 +482,6 @@ def kmeans(x: torch.Tensor, k: int, iters: int, gen: torch.Generator) -> torch.T
     return centres
 
 
-def commitment_weight(args, model: SkillModel) -> float:
-    """alpha of Eq. 3: --vq-alpha, else 1.0 for the EMA codebook (official) and 0.25 for grad (VQ-VAE)."""
-    if args.vq_alpha is not None:
-        return args.vq_alpha
-    return 1.0 if model.vq.kind == "ema" else 0.25
-
-
 def extraction_loss(model: SkillModel, obs_w: torch.Tensor, act_w: torch.Tensor, alpha: float, quantize: bool):
     """Algorithm 1, top: the scaled action MSE + L_VQ of one batch of windows. -> (loss, mse, vq_loss, idx, z)."""
     pred, idx, vq_loss, z = model(obs_w, act_w, alpha, quantize=quantize)
@@ -566,36 +489,22 @@ def extraction_loss(model: SkillModel, obs_w: torch.Tensor, act_w: torch.Tensor,
     return action_loss_scale(model) * mse + vq_loss, mse, vq_loss, idx, z
 
 
-def reseed_due(step: int, args) -> bool:
-    """Re-seed dead codes at this extraction step? Every --reseed-every steps after the k-means
-    initialisation, but never in the last --reseed-every steps: a code put in then would be saved without
-    the encoder and decoder ever having trained against it."""
-    since = step + 1 - args.kmeans_init_step
-    return (
-        args.reseed_every > 0
-        and since > 0
-        and since % args.reseed_every == 0
-        and step + args.reseed_every < args.extract_iters
-    )
-
-
 def run_extraction(
     model: SkillModel, data: EpisodeData, args, opt, sched, gen, amp, writer, start: int = 0, save=None
 ) -> None:
     """Skill extraction (Algorithm 1, top): G, codebook and decoder on action MSE + L_VQ, an equal
-    batch of windows per task. The codebook is set by k-means on the goal embeddings at
-    --kmeans-init-step (continuous goals reach the decoder before that); with --reseed-every, codes unused
-    for that many steps are re-seeded with current goal embeddings (not in the paper or the official code).
+    batch of windows per task. The quantiser (`model.vq`, through its interface) sets its codes from goal
+    embeddings at --kmeans-init-step (continuous goals reach the decoder before that) and, after every
+    quantised step, does its bookkeeping (the codebook's: re-seeding dead codes with --reseed-every).
     """
-    H, device = model.H, data.device
-    alpha = commitment_weight(args, model)
+    H = model.H
+    alpha = model.vq.commitment_weight(args.vq_alpha)
     batch = len(data.tasks) * args.batch_per_task
     model.train()
-    usage = torch.zeros(args.n_skills, device=device)  # code counts since the last re-seed
     t0, bar = time.time(), progress(range(start, args.extract_iters), desc="extract")
     for step in bar:
         if step == args.kmeans_init_step and model.use_vq:
-            with torch.no_grad():  # codebook <- k-means of early goal embeddings
+            with torch.no_grad():  # the codes <- early goal embeddings
                 ep, t = data.sample_per_task(max(4096 // len(data.tasks), 64), H, gen)
                 z = torch.cat(
                     [
@@ -603,10 +512,7 @@ def run_extraction(
                         for i in range(0, len(ep), 4096)
                     ]
                 )
-                centres = kmeans(z, args.n_skills, 20, gen)
-                share = torch.bincount(torch.cdist(z, centres).argmin(1), minlength=args.n_skills) / len(z)
-                model.vq.set_codes(centres, share * batch)  # EMA counts: goals per batch
-            usage.zero_()
+                model.vq.init_codes(z, batch, gen)
         quantize = step >= args.kmeans_init_step or not model.use_vq
         obs_w, act_w = data.windows(*data.sample_per_task(args.batch_per_task, H, gen), H)  # [B, H+1, S], [B, H, A]
         with amp:
@@ -617,14 +523,9 @@ def run_extraction(
         opt.step()
         sched.step()
         if quantize and model.use_vq:
-            usage.index_add_(0, idx, torch.ones_like(idx, dtype=usage.dtype))  # bincount would sync on CUDA
-            if reseed_due(step, args):
-                dead = (usage == 0).nonzero().flatten()
-                if len(dead):  # re-seed dead codes with goal embeddings of the current batch
-                    pick = torch.randint(0, len(z), (len(dead),), generator=gen, device=device)
-                    model.vq.set_codes(z.detach().float()[pick], torch.ones(len(dead), device=device), dead)
-                    writer.add_scalar("charts/codes_reseeded", len(dead), step)
-                usage.zero_()
+            reseeded = model.vq.after_step(step, idx, z, gen, args)
+            if reseeded:
+                writer.add_scalar("charts/codes_reseeded", reseeded, step)
         if step % args.log_every == 0 or step == args.extract_iters - 1:
             check_finite(loss, "extraction (action MSE + L_VQ)", step)
             p = torch.bincount(idx.clamp_min(0), minlength=args.n_skills).float() / len(idx)  # -1: continuous
@@ -850,54 +751,6 @@ def per_skill_mse(model: SkillModel, data: EpisodeData, eval_sets: dict, amp) ->
     return out
 
 
-def skill_distribution_outputs(
-    labels: torch.Tensor,
-    task_of_ep: torch.Tensor,
-    tasks: list[str],
-    M: int,
-    out_dir: str,
-    name: str,
-    writer=None,
-    step: int = 0,
-) -> dict:
-    """Task x skill usage table (paper Figure 7): JSON + heatmap PNG (+ TensorBoard figure)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    counts = np.zeros((len(tasks), M), np.int64)
-    lab = labels.numpy()
-    for i in range(len(tasks)):
-        counts[i] = np.bincount(lab[task_of_ep.cpu().numpy() == i].ravel(), minlength=M)[:M]
-    frac = counts / np.maximum(counts.sum(1, keepdims=True), 1)
-    table = {"tasks": tasks, "n_skills": M, "counts": counts.tolist(), "fraction": frac.round(5).tolist()}
-    write_json(table, os.path.join(out_dir, f"{name}.json"))
-    fig, ax = plt.subplots(figsize=(0.45 * M + 2.5, 0.3 * len(tasks) + 1.5))
-    im = ax.imshow(frac, cmap="viridis", aspect="auto", vmin=0)
-    ax.set_xticks(range(M))
-    ax.set_yticks(range(len(tasks)), [t.removesuffix("-v3") for t in tasks], fontsize=7)
-    ax.set_xlabel("skill")
-    ax.set_title(name.replace("_", " "))
-    fig.colorbar(im, ax=ax, label="fraction of task's windows")
-    fig.tight_layout()
-    atomic_write(os.path.join(out_dir, f"{name}.png"), lambda f: fig.savefig(f, format="png", dpi=120))
-    if writer is not None:
-        writer.add_figure(f"charts/{name}", fig, step)
-    plt.close(fig)
-    return table
-
-
-def print_skill_table(stats: dict) -> None:
-    print("\n| skill | windows | MSE after extraction | MSE after enhancement |\n|---|---|---|---|")
-    for k in sorted(map(int, stats["windows_per_code"])):
-        w, x, e = (
-            stats[key][str(k)]
-            for key in ("windows_per_code", "mse_per_skill_after_extraction", "mse_per_skill_after_enhancement")
-        )
-        print(f"| {k} | {w} | {x:.4f} | {e:.4f} |")
-
-
 # ----------------------------------------------------------------------------------------------
 # Checkpoints and the run
 # ----------------------------------------------------------------------------------------------
@@ -914,136 +767,6 @@ def model_config(args: Args, obs_dim: int) -> SkillModelConfig:
     return SkillModelConfig(obs_dim=obs_dim, act_dim=ACT_DIM, **{n: getattr(args, n) for n in names})
 
 
-def check_args(args: Args) -> None:
-    """Every flag in range before any work: one line naming the flag, the value and what is allowed."""
-    require_counts(
-        ("--extract-iters", args.extract_iters),
-        ("--n-layers", args.n_layers),
-        ("--n-heads", args.n_heads),
-        ("--d-model", args.d_model),
-        ("--skill-dim", args.skill_dim),
-        ("--encoder-hidden", args.encoder_hidden),
-        ("--batch-per-task", args.batch_per_task),
-        ("--log-every", args.log_every),
-        ("--save-every", args.save_every),
-    )
-    require_counts(
-        ("--enhance-iters", args.enhance_iters),
-        ("--warmup-steps", args.warmup_steps),
-        ("--reseed-every", args.reseed_every),
-        ("--snapshot-every", args.snapshot_every),
-        minimum=0,
-    )
-    require(args.continuous_skills or args.n_skills >= 2, "--n-skills", args.n_skills, "at least 2 skills")
-    require(
-        args.continuous_skills or 0 <= args.kmeans_init_step < args.extract_iters,
-        "--kmeans-init-step",
-        args.kmeans_init_step,
-        f"a step inside extraction, 0..{args.extract_iters - 1} (--extract-iters "
-        f"{args.extract_iters}), or the codebook is never fitted",
-    )
-    require(
-        args.warmup_steps < args.extract_iters,
-        "--warmup-steps",
-        args.warmup_steps,
-        f"fewer than --extract-iters {args.extract_iters}",
-    )
-    require(args.lr > 0, "--lr", args.lr, "a learning rate > 0")
-    require(0 <= args.dropout < 1, "--dropout", args.dropout, "a probability in [0, 1)")
-    require(args.vq_alpha is None or args.vq_alpha >= 0, "--vq-alpha", args.vq_alpha, "a weight >= 0")
-    require(0 < args.ema_decay < 1, "--ema-decay", args.ema_decay, "a decay in (0, 1)")
-    require(args.grad_clip > 0, "--grad-clip", args.grad_clip, "a norm > 0")
-    if args.action_encoder and not args.no_reached_goal:
-        raise GoSkillError(
-            "--action-encoder: the AE ablation has no goal encoder for reached-goal tokens "
-            "(Table 1 row 4); add --no-reached-goal"
-        )
-    if args.multi_head and args.continuous_skills:
-        raise GoSkillError("--multi-head: needs discrete skills (one head per code); drop --continuous-skills")
-    if args.d_model % args.n_heads:
-        raise GoSkillError(f"--d-model {args.d_model}: expected a multiple of --n-heads {args.n_heads}")
-    if not 1 <= args.horizon < EPISODE_LEN:
-        raise GoSkillError(f"--horizon {args.horizon}: expected 1..{EPISODE_LEN - 1}")
-
-
-def resume(path: str, model, model_args: dict, tasks: list, fingerprint: dict, opt, sched, gen, args):
-    """--resume: load `skills_last.pt` into the model, optimiser, scheduler and RNGs after checking that it is
-    this run's (model args, tasks, data) and that its step lies on this run's schedule (never rewound).
-    -> (step, stats, checkpoint)."""
-    ck = load_checkpoint(path, "skill_model")
-    saved = asdict(config_from_dict(SkillModelConfig, ck["model_args"], path))  # an older one: fields filled in
-    if saved != model_args or ck["tasks"] != tasks:
-        diff = sorted(k for k in model_args if saved.get(k) != model_args[k]) or ["tasks"]
-        raise CheckpointError(f"{path}: field 'model_args' differs from this run's args in {', '.join(diff)}")
-    model.load_state_dict(ck["model"])
-    if ck.get("data_fingerprint") != fingerprint:
-        raise CheckpointError(
-            f"{path}: field 'data_fingerprint': the checkpoint was trained on other data "
-            f"(files, --tasks or --data-quality differ); resume with the same data"
-        )
-    total_iters = args.extract_iters + args.enhance_iters
-    done_extract = ck["args"]["extract_iters"] if ck["stage"] == "enhance" else int(ck["step"])
-    if (
-        int(ck["step"]) > total_iters
-        or (ck["stage"] == "enhance" and done_extract != args.extract_iters)
-        or done_extract > args.extract_iters
-    ):
-        raise CheckpointError(
-            f"{path}: field 'step': {ck['step']} ({ck['stage']}, after "
-            f"{done_extract} extraction iterations) is past or off this run's schedule "
-            f"(--extract-iters {args.extract_iters}, --enhance-iters {args.enhance_iters}); "
-            f"a checkpoint is never rewound"
-        )
-    if ck["stage"] == "extract":  # an "enhance" checkpoint holds the decoder-only optimiser (run_enhancement)
-        opt.load_state_dict(ck["optimizer"])
-        sched.load_state_dict(ck["scheduler"])
-    restore_generator(gen, ck["generator"], path)
-    torch.set_rng_state(ck["torch_rng"])  # dropout's stream (CPU; see docs: bit-exact resume is a CPU guarantee)
-    print(f"resumed from {path} at iteration {ck['step']}")
-    return int(ck["step"]), ck.get("stats", {}), ck
-
-
-@dataclass
-class SkillRun:
-    """What every checkpoint of one extract_skills.py run records besides the weights and optimiser state."""
-
-    args: Args
-    tasks: list
-    model_args: dict
-    mean: torch.Tensor
-    std: torch.Tensor
-    benchmark_seed: int
-    fingerprint: dict
-    skill_set_id: str  # names this goal encoder + codebook; kept across --resume, checked by train_policy.py
-    gen: torch.Generator
-    stats: dict
-    start: int = 0  # the iteration this invocation starts from (--resume); not in the checkpoints
-
-    def checkpoint(self, model: SkillModel, step: int, stage: str, optimizer, scheduler=None) -> dict:
-        return {
-            "format_version": CKPT_VERSION,
-            "kind": "skill_model",
-            "stage": stage,
-            "model_args": self.model_args,
-            "model": model.state_dict(),
-            "obs_mean": self.mean,
-            "obs_std": self.std,
-            "tasks": self.tasks,
-            "benchmark_seed": self.benchmark_seed,
-            "data_quality": self.args.data_quality,
-            "args": asdict(self.args),
-            "compute": compute_record(self.args),
-            "skill_set_id": self.skill_set_id,
-            "step": step,
-            "optimizer": optimizer.state_dict(),
-            "data_fingerprint": self.fingerprint,
-            "scheduler": scheduler.state_dict() if scheduler else None,
-            "generator": self.gen.get_state(),
-            "torch_rng": torch.get_rng_state(),
-            "stats": self.stats,
-        }
-
-
 def extraction_stats(model: SkillModel, data: EpisodeData, index: tuple, eval_sets: dict, amp) -> dict:
     """skill_stats.json after extraction: the codes in use, windows per code, per-skill decoder MSE."""
     classes, counts = index[2], index[3]
@@ -1054,67 +777,14 @@ def extraction_stats(model: SkillModel, data: EpisodeData, index: tuple, eval_se
     }
 
 
-def output_paths(args: Args) -> dict:
-    """skills_extract.pt, skills.pt, skills_last.pt (keys "_extract", "", "_last"); --resume needs the last."""
-    paths = {k: os.path.join(args.output_dir, f"skills{k}.pt") for k in ("_extract", "", "_last")}
-    if args.resume and not os.path.exists(paths["_last"]):
-        raise CheckpointError(f"{paths['_last']}: --resume: checkpoint not found (drop --resume to start afresh)")
-    return paths
-
-
-def start_run(args: Args, tasks: list[str], paths: dict, device, gen) -> tuple:
-    """Data, model and optimiser of a run, and with --resume the state they continue from.
-    -> (SkillRun, model, EpisodeData, optimizer, scheduler, the resumed checkpoint or None)."""
-    data_np = load_datasets(args.data_dir, tasks, args.data_quality)
-    fingerprint = data_fingerprint(data_np, args.data_quality)
-    mean, std, act_std = pooled_stats(data_np)
-    data = EpisodeData(data_np, tasks, mean, std, device)
-    cfg = model_config(args, data.obs.shape[-1])
-    model, model_args = SkillModel(cfg).to(device), asdict(cfg)
-    model.set_normalization(mean, std, act_std)
-    opt, sched = make_optimizer(model, args)
-    start, stats, ck = 0, {}, None
-    if args.resume:
-        start, stats, ck = resume(
-            path=paths["_last"], model=model, model_args=model_args, tasks=tasks, fingerprint=fingerprint, opt=opt,
-            sched=sched, gen=gen, args=args,
-        )  # fmt: skip
-    run = SkillRun(
-        args=args, tasks=tasks, model_args=model_args, mean=mean, std=std,
-        benchmark_seed=data_np[tasks[0]]["metadata"]["benchmark_seed"], fingerprint=fingerprint,
-        skill_set_id=ck["skill_set_id"] if start else uuid.uuid4().hex, gen=gen, stats=stats, start=start,
-    )  # fmt: skip
-    n_params = sum(p.numel() for p in model.parameters())
-    print(
-        f"skill model: {n_params / 1e6:.2f}M parameters, {len(tasks)} tasks, {len(data.obs)} episodes, device {device}"
-    )
-    return run, model, data, opt, sched, ck
-
-
-def finish(run: SkillRun, model: SkillModel, data: EpisodeData, eval_sets: dict, amp, paths: dict, opts: tuple) -> None:
-    """The per-skill error after enhancement, then the final checkpoint `skills.pt` (also `skills_last.pt`)
-    and `skill_stats.json`. opts: (enhancement optimiser, extraction optimiser, its scheduler)."""
-    mse = per_skill_mse(model, data, eval_sets, amp)
-    run.stats["mse_per_skill_after_enhancement"] = {str(k): v for k, v in mse.items()}
-    args, (opt_e, opt, sched) = run.args, opts
-    total = args.extract_iters + args.enhance_iters
-    if args.enhance_iters:
-        final = run.checkpoint(model, total, "enhance", opt_e)
-    else:
-        final = run.checkpoint(model, total, "extract", opt, sched)
-    save_atomic(final, paths[""])
-    save_atomic(final, paths["_last"])
-    write_json(run.stats, os.path.join(args.output_dir, "skill_stats.json"))
-    print_skill_table(run.stats)
-    print(f"wrote {paths['']}")
-
-
 def main(args: Args) -> None:
-    check_args(args)
-    tasks, paths = resolve_tasks(args.tasks), output_paths(args)
+    check_skill_args(args)
+    tasks, paths = resolve_tasks(args.tasks), skill_output_paths(args)
     ensure_writable(args.output_dir, "runs")
     device, amp, gen = setup(args)
-    run, model, data, opt, sched, ck = start_run(args, tasks, paths, device, gen)
+    run, model, data, opt, sched, ck = start_skill_run(
+        args, tasks, paths, device, gen, build_model=lambda obs_dim: SkillModel(model_config(args, obs_dim))
+    )
     writer = make_writer(args, f"{args.exp_name}__{args.seed}__{int(time.time())}")
 
     # skill extraction: G, codebook and decoder trained together (Algorithm 1, top)
@@ -1143,7 +813,7 @@ def main(args: Args) -> None:
         start=run.start, opt_state=ck["optimizer"] if run.start and ck["stage"] == "enhance" else None, save=save,
         snapshot=snapshot,
     )  # fmt: skip
-    finish(run, model, data, eval_sets, amp, paths=paths, opts=(opt_e, opt, sched))
+    finish_skill_run(run, model, per_skill_mse(model, data, eval_sets, amp), paths=paths, opts=(opt_e, opt, sched))
     report_peak_memory(device)
     writer.close()
 

@@ -44,6 +44,7 @@ import numpy as np
 import torch
 
 import extract_skills as es
+import goskill_run as gr
 import train_policy as tp
 from evaluate import SeqAgent, evaluate_and_write, run_episodes, summarize
 from goskill_env import resolve_tasks
@@ -56,6 +57,7 @@ from goskill_utils import (
     ensure_writable,
     load_datasets,
     make_writer,
+    pooled_stats,
     require,
     require_counts,
     require_obs_dim,
@@ -163,9 +165,9 @@ def curve_point(step: int, res: dict) -> dict:
 def pretrained_args(args: Args, skill_ck: dict, policy_ck: dict):
     """The pre-trained runs' own args (sizes, loss settings, the policy's batch) with this run's lr, seed, data."""
     this_run = dict(lr=args.lr, seed=args.seed, tasks=args.tasks, data_dir=args.data_dir, data_quality="near-optimal")
-    skill_args = dataclasses.replace(es.Args(**{**es.LEGACY_SKILL_ARGS, **skill_ck["args"]}), **this_run)
+    skill_args = dataclasses.replace(es.Args(**skill_ck["args"]), **this_run)
     policy_args = dataclasses.replace(
-        tp.Args(**{**tp.LEGACY_POLICY_ARGS, **policy_ck["args"]}),
+        tp.Args(**policy_ck["args"]),
         **this_run,
         warmup_steps=args.warmup_steps,
         batch_per_task=args.batch_per_task or policy_ck["args"]["batch_per_task"],
@@ -181,7 +183,7 @@ def from_scratch(
     torch.manual_seed(args.seed)
     skill_model = es.SkillModel(config_from_dict(es.SkillModelConfig, skill_ck["model_args"], args.skill_checkpoint))
     skill_model.to(device)
-    mean, std, act_std = es.pooled_stats(data)
+    mean, std, act_std = pooled_stats(data)
     skill_model.set_normalization(mean, std, act_std)
     policy = tp.SeqPolicy(config_from_dict(tp.PolicyConfig, policy_ck["model_args"], args.policy_checkpoint))
     policy.to(device)
@@ -195,7 +197,7 @@ def from_scratch(
         save_every=10**9,
     )
     ep_data = es.EpisodeData(data, tasks, mean, std, device)
-    opt, sched = es.make_optimizer(skill_model, extract_args)  # extract_args: this run's lr and warm-up
+    opt, sched = gr.make_optimizer(skill_model, extract_args)  # extract_args: this run's lr and warm-up
     es.run_extraction(
         model=skill_model, data=ep_data, args=extract_args, opt=opt, sched=sched, gen=gen, amp=amp, writer=writer
     )
@@ -228,7 +230,7 @@ class FineTuneRun:
 
     def policy_checkpoint(self, step: int) -> dict:
         """Stage 3's checkpoint (train_policy.policy_checkpoint) of the fine-tuned policy, plus where it came from."""
-        return tp.policy_checkpoint(
+        return gr.policy_checkpoint(
             model=self.policy, opt=self.opt_p, sched=self.sched_p, args=self.policy_args, tasks=self.tasks,
             prompts=self.prompts, target_returns=self.prompts["target_return"], mean=self.mean, std=self.std,
             horizon=self.skill_model.H, skill_ck={"skill_set_id": self.skill_set_id},
@@ -239,7 +241,7 @@ class FineTuneRun:
     def skill_checkpoint(self, step: int) -> dict:
         """Stage 2's checkpoint (extract_skills.SkillRun) of the fine-tuned decoder on the held-out data, plus
         where it was fine-tuned from."""
-        run = es.SkillRun(
+        run = gr.SkillRun(
             args=self.skill_args, tasks=self.tasks, model_args=asdict(self.skill_model.cfg), mean=self.mean,
             std=self.std, benchmark_seed=self.benchmark_seed, fingerprint=self.fingerprint,
             skill_set_id=self.skill_set_id, gen=self.gen, stats={},
@@ -309,7 +311,7 @@ def prepare_training(run: FineTuneRun, data: dict, policy_ck: dict):
         device=device,
         token_table=token_table,
     )
-    run.opt_p, run.sched_p = es.make_optimizer(run.policy, policy_args)
+    run.opt_p, run.sched_p = gr.make_optimizer(run.policy, policy_args)
     return ep_data, index, dec_params, sampler
 
 

@@ -4,7 +4,8 @@ import the models and steps they build on from earlier stage files, as CleanRL's
 - errors and the `cli` wrapper that turns them into one line and a non-zero exit;
 - argument checks (`require`, `require_counts`, `ensure_writable`);
 - files: the one atomic writer (`atomic_write`) and what uses it (datasets, checkpoints, JSON, text);
-- the dataset format (schema, validating loader, quality splits) of `<data-dir>/<task>.npz`;
+- the dataset format (schema, validating loader, quality splits) of `<data-dir>/<task>.npz`, and the loaded
+  data on the training device (`EpisodeData`, `pooled_stats`);
 - checkpoint load/validation (`load_checkpoint`, `build_from_checkpoint`, `restore_generator`);
 - run setup: seeds, device, threads, bf16, the TensorBoard writer with the hyperparameter table (optionally
   mirrored to Weights & Biases with --track), progress lines that reach logs.
@@ -15,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import math
 import os
 import platform
 import random
@@ -33,7 +35,7 @@ EPISODE_LEN = 500  # MetaWorld's max_path_length: step 500 returns truncated=Tru
 OBS_DIM = 39  # 18 current + 18 previous hand/object features + 3 goal
 ACT_DIM = 4
 N_GOALS = 50  # every MetaWorld task has 50 pre-sampled goals
-CKPT_VERSION = 2  # v2: official goal-encoder layout; policy prompts = tails of the top episodes
+CKPT_VERSION = 3  # 3: model configs default to the current layout (official); the policy names its class's module
 
 
 # ----------------------------------------------------------------------------------------------
@@ -315,6 +317,13 @@ def load_datasets(
     return out
 
 
+def top_episodes(d: dict, fraction: float) -> dict:
+    """A task's best `fraction` of episodes by return (at least one), kept in collection order (filtered BC)."""
+    n = len(d["rewards"])
+    keep = np.sort(np.argsort(-d["rewards"].sum(1), kind="stable")[: max(1, math.ceil(fraction * n))])
+    return {k: (v if k == "metadata" else v[keep]) for k, v in d.items()}
+
+
 def latest_successful_episodes(d: dict, n: int) -> np.ndarray:
     """Up to n successful episodes of a loaded task dataset, the latest in collection order first (the least
     noisy in a random -> expert progression); returned in file order. For the diagnostic scripts."""
@@ -443,6 +452,49 @@ class CollectionCheckpoint:
 
 
 # ----------------------------------------------------------------------------------------------
+# Training data: all tasks' episodes on one device, windows by vectorised indexing (stages 2, 3, 5)
+# ----------------------------------------------------------------------------------------------
+def pooled_stats(data: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """State mean / std pooled over all tasks' observations (official code), and the action std."""
+    obs = np.concatenate([d["observations"].reshape(-1, d["observations"].shape[-1]) for d in data.values()])
+    act = np.concatenate([d["actions"].reshape(-1, d["actions"].shape[-1]) for d in data.values()])
+    return (
+        torch.as_tensor(obs.mean(0)),
+        torch.as_tensor(obs.std(0)).clamp_min(1e-6),
+        torch.as_tensor(act.std(0)).clamp_min(1e-6),
+    )
+
+
+class EpisodeData:
+    """Episodes of all tasks: obs [E, 501, S] (normalised once), actions [E, 500, A], task id per episode."""
+
+    def __init__(self, data: dict, tasks: list[str], mean: torch.Tensor, std: torch.Tensor, device):
+        self.tasks = tasks
+        self.obs = torch.cat([torch.as_tensor(data[t]["observations"]) for t in tasks]).to(device)
+        self.obs.sub_(mean.to(device)).div_(std.to(device))  # in place: one copy of the observations on the device
+        self.act = torch.cat([torch.as_tensor(data[t]["actions"]) for t in tasks]).to(device)
+        counts = [data[t]["actions"].shape[0] for t in tasks]
+        self.task_of_ep = torch.repeat_interleave(torch.arange(len(tasks)), torch.tensor(counts)).to(device)
+        self.ep_offset = torch.tensor([0] + counts[:-1]).cumsum(0).to(device)
+        self.ep_count = torch.tensor(counts).to(device)
+        self.device = device
+
+    def windows(self, ep: torch.Tensor, t: torch.Tensor, H: int):
+        """(episode, start) [B] -> obs [B, H+1, S], actions [B, H, A]."""
+        ar = torch.arange(H + 1, device=self.device)
+        return self.obs[ep[:, None], t[:, None] + ar], self.act[ep[:, None], t[:, None] + ar[:-1]]
+
+    def sample_per_task(self, per_task: int, H: int, gen: torch.Generator):
+        """Algorithm 1: an equal minibatch of windows from every task -> (ep [B], t [B])."""
+        n = len(self.tasks)
+        task = torch.arange(n, device=self.device).repeat_interleave(per_task)
+        u = torch.rand(n * per_task, generator=gen, device=self.device)
+        ep = self.ep_offset[task] + (u * self.ep_count[task]).long()
+        t = torch.randint(0, EPISODE_LEN - H + 1, (n * per_task,), generator=gen, device=self.device)
+        return ep, t
+
+
+# ----------------------------------------------------------------------------------------------
 # Checkpoints
 # ----------------------------------------------------------------------------------------------
 def read_torch_file(path: str, error: type = CheckpointError, what: str = "checkpoint", hint: str = ""):
@@ -463,8 +515,13 @@ def load_checkpoint(path: str, kind: str) -> dict:
     if not os.path.exists(path):
         raise CheckpointError(f"{path}: checkpoint not found")
     ck = read_torch_file(path)
-    if not isinstance(ck, dict) or ck.get("format_version") != CKPT_VERSION:
-        found = ck.get("format_version") if isinstance(ck, dict) else type(ck).__name__
+    found = ck.get("format_version") if isinstance(ck, dict) else type(ck).__name__
+    if isinstance(found, int) and found < CKPT_VERSION:
+        raise CheckpointError(
+            f"{path}: field 'format_version': {found} is older than this code's {CKPT_VERSION} (an earlier model "
+            f"layout); re-train it with this code"
+        )
+    if found != CKPT_VERSION:
         raise CheckpointError(f"{path}: field 'format_version': expected {CKPT_VERSION}, found {found}")
     if ck.get("kind") != kind:
         raise CheckpointError(f"{path}: field 'kind': expected {kind!r}, found {ck.get('kind')!r}")
@@ -493,7 +550,8 @@ def require_obs_dim(skill_ck: dict, skill_path: str, data: dict) -> None:
 
 def config_from_dict(config_cls, model_args, path: str):
     """A model config (a dataclass) from a checkpoint's `model_args`. A field the checkpoint lacks takes its
-    default (the checkpoint predates the field; the default is the behaviour it was trained with); a field the
+    default (a field added since the checkpoint, within its format version: the default is the behaviour before
+    the field, the one it was trained with; a changed default bumps CKPT_VERSION); a field the
     config does not know is one error line. Values are not type-checked: one of the wrong kind fails when the
     model is built (`build_from_checkpoint` turns that into one line too)."""
     if not isinstance(model_args, dict):
@@ -536,11 +594,27 @@ def restore_generator(gen: torch.Generator, state: torch.Tensor, path: str) -> N
 # ----------------------------------------------------------------------------------------------
 # Run setup: device, seeds, bf16, logging, progress
 # ----------------------------------------------------------------------------------------------
-def pick_device(want_cuda: bool, prefix: str = ""):
-    """CUDA if asked for and usable, else the CPU, with a warning when --cuda falls back (every stage)."""
-    if want_cuda and not torch.cuda.is_available():
-        print(f"{prefix}warning: --cuda is on but no usable CUDA device was found; running on the CPU")
+def cuda_asked() -> bool:
+    """Was --cuda given on the command line (not just the default `cuda=True`)?"""
+    return any(a == "--cuda" or a.startswith("--cuda=") for a in sys.argv[1:])
+
+
+def pick_device(want_cuda: bool, warn: bool = True):
+    """CUDA if asked for and usable, else the CPU; warns of the fallback only when --cuda was given explicitly."""
+    if warn and want_cuda and not torch.cuda.is_available() and cuda_asked():
+        print("warning: --cuda is on but no usable CUDA device was found; running on the CPU")
     return torch.device("cuda" if want_cuda and torch.cuda.is_available() else "cpu")
+
+
+def device_line(device: torch.device, precision: str, threads: str | None = None) -> str:
+    """The one line every stage prints, as CleanRL does: `device: cpu, 2 threads, fp32` (`bf16 autocast`; a CPU
+    or GPU asked for bf16 without native support says `fp32 (no native bf16)`)."""
+    if device.type == "cuda":
+        where = torch.cuda.get_device_name(device)
+    else:
+        n = torch.get_num_threads()
+        where = f"cpu, {threads or (f'{n} thread' + ('s' if n != 1 else ''))}"
+    return f"device: {where}, {precision}"
 
 
 @functools.cache
@@ -568,7 +642,7 @@ def native_bf16(device: torch.device) -> bool:
     if not (torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()):
         return False
     # oneDNN also says yes on any AVX-512 CPU, where it emulates bf16: there bf16 autocast trained at 0.31-0.60x
-    # fp32's speed (docs/results.md, 2026-12-23), so on Linux also ask for the instructions themselves
+    # fp32's speed (docs/results.md), so on Linux also ask for the instructions themselves
     flags = cpu_flags()
     return not flags or bool(flags & {"avx512_bf16", "amx_bf16"})
 
@@ -585,7 +659,7 @@ def compute_record(args) -> dict:
     precision (bf16 autocast on CUDA and on CPUs with AMX / avx512_bf16, else fp32), the device kind and model,
     the kernel level torch dispatches to on a CPU (AVX512, AVX2, ...; two CPUs of one model name can differ), the
     CPU threads and the torch version. bf16 and fp32 CPUs give other digits for the same command, and so do two
-    fp32 CPU models (docs/results.md, 2026-12-23/24), so scripts/report.py refuses to average runs of different
+    fp32 CPU models (docs/results.md), so scripts/report.py refuses to average runs of different
     precisions and warns when the device models differ."""
     device = torch.device("cuda" if getattr(args, "cuda", False) and torch.cuda.is_available() else "cpu")
     bf16 = getattr(args, "bf16", False) and native_bf16(device)
@@ -610,13 +684,10 @@ def setup(args):
         # all cores unless OMP_NUM_THREADS says otherwise (on a shared machine, spinning threads are slow)
         torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", 0)) or os.cpu_count() or 1)
     use_bf16 = args.bf16 and native_bf16(device)
-    if args.bf16 and not use_bf16:
-        print(f"note: {device.type} has no native bf16; training in fp32")
     amp = torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_bf16)
     gen = torch.Generator(device=device)
     gen.manual_seed(args.seed)
-    name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"cpu, {torch.get_num_threads()} threads"
-    print(f"device: {name}, {'bf16 autocast' if use_bf16 else 'fp32'}")
+    print(device_line(device, "bf16 autocast" if use_bf16 else "fp32" + (" (no native bf16)" if args.bf16 else "")))
     return device, amp, gen
 
 

@@ -22,19 +22,20 @@ paper's MH baselines). `--policy bc` is the floor: an MLP state -> action (CORL'
 same loop on the same batches. Prompts (all prompted policies) are the last K* decisions of one of
 the task's best episodes, drawn anew for every sequence and every evaluation episode (Prompt-DT).
 
-Builds on stage 2 (extract_skills.py): the causal transformer block (the same backbone as the skill
-decoder), `label_skills` (the frozen encoder + codebook label every window), `load_skill_model`, the
-optimiser and the state normalisation. Task names: goskill_env.py.
+Builds on stage 2 (extract_skills.py): `label_skills` (the frozen encoder + codebook label every window),
+`load_skill_model` and the state normalisation. Shared modules: the causal transformer (the skill decoder's
+backbone too): goskill_nn.py; the optimiser, checkpoints, resume and the run's opening: goskill_run.py; task
+names: goskill_env.py.
 
 Run:  python train_policy.py --tasks mt10                       (paper defaults, a GPU job)
 """
 
 from __future__ import annotations
 
-import math
+import importlib
 import os
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass, fields
 from typing import Literal
 
 import numpy as np
@@ -42,33 +43,67 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from extract_skills import CausalTransformer, label_skills, load_skill_model, make_optimizer, pooled_stats
+from extract_skills import label_skills, load_skill_model
 from goskill_env import resolve_tasks
+from goskill_nn import CausalTransformer
+from goskill_run import (
+    check_policy_args,
+    checkpoint_saver,
+    make_optimizer,
+    policy_checkpoint,
+    resume_policy,
+    save_due,
+    start_policy_run,
+)
 from goskill_utils import (
     ACT_DIM,
-    CKPT_VERSION,
     EPISODE_LEN,
     OBS_DIM,
     CheckpointError,
     build_from_checkpoint,
     check_finite,
     cli,
-    compute_record,
-    config_from_dict,
-    ensure_writable,
     load_checkpoint,
     load_datasets,
     make_writer,
+    pooled_stats,
     progress,
     report_peak_memory,
-    require,
-    require_counts,
     require_obs_dim,
-    require_same_skill_set,
-    restore_generator,
     save_atomic,
-    setup,
+    top_episodes,
 )
+
+
+@dataclass
+class PolicyConfig:
+    """The sequence policy's sizes and switches, and the one place of their defaults (as
+    extract_skills.SkillModelConfig: `Args` takes its defaults from here, `build_policy` names the fields back;
+    stored in checkpoints as `model_args`)."""
+
+    obs_dim: int = OBS_DIM
+    token_dim: int = ACT_DIM  # the x of (r, s, x): the skill embedding (GO-Skill) or the action (DT)
+    out_dim: int = ACT_DIM  # skill logits [M], a skill embedding [D] or an action [A]
+    max_timestep: int = EPISODE_LEN
+    n_layers: int = 6
+    n_heads: int = 8
+    d_model: int = 256
+    dropout: float = 0.1
+    context_len: int = 20
+    prompt_len: int = 10
+    use_prompt: bool = True
+    output: str = "action"  # skill_index | skill_embedding | action
+    n_task_heads: int = 1
+    prompt_layernorm: bool = False
+    init: str = "gpt2"
+
+
+@dataclass
+class BCConfig:
+    obs_dim: int = OBS_DIM
+    act_dim: int = ACT_DIM
+    hidden: int = 256
+    n_layers: int = 3
 
 
 @dataclass
@@ -99,17 +134,17 @@ class Args:
     policy: Literal["go-skill", "prompt-dt", "mtdt", "mh-prompt-dt", "mh-mtdt", "bc"] = "go-skill"
     """go-skill: skill-based policy; prompt-dt / mtdt: the flat baselines (action MSE per env step); mh-*: the
     same with one action head per task (paper's MH baselines); bc: an MLP state -> action (the floor)"""
-    n_layers: int = 6
+    n_layers: int = PolicyConfig.n_layers
     """transformer layers (Table 4)"""
-    n_heads: int = 8
+    n_heads: int = PolicyConfig.n_heads
     """attention heads"""
-    d_model: int = 256
+    d_model: int = PolicyConfig.d_model
     """transformer width"""
-    dropout: float = 0.1
+    dropout: float = PolicyConfig.dropout
     """dropout"""
-    context_len: int = 20
+    context_len: int = PolicyConfig.context_len
     """K: decision points (GO-Skill) or env steps (DT baselines) of history"""
-    prompt_len: int = 10
+    prompt_len: int = PolicyConfig.prompt_len
     """K*: prompt length in the same units"""
     prompt_top_episodes: int = 5
     """prompts are the last K* decisions of one of the task's this many best-return episodes, drawn anew for
@@ -117,23 +152,21 @@ class Args:
     augment: bool = True
     """GO-Skill: phase augmentation, decision sequences at every offset 0..H-1 (official `augment: true`);
     --no-augment: decision points at 0, H, 2H, ... only (the paper's text)"""
-    bc_hidden: int = 256
+    bc_hidden: int = BCConfig.hidden
     """--policy bc: hidden width of the MLP"""
-    bc_layers: int = 3
+    bc_layers: int = BCConfig.n_layers
     """--policy bc: hidden layers of the MLP"""
     return_scale: float = 1000.0
     """return-to-go is divided by this"""
     policy_loss: Literal["ce", "focal"] = "ce"
-    """GO-Skill's skill classification loss: ce, plain cross-entropy (what the official trainer computes: its
-    config's `focal_loss: true` is read by no code, so the paper's numbers are cross-entropy's); focal, Eq. 9
-    with --focal-gamma (the paper's text, Table 2). Deviation from the paper's text: ce is the default, level
-    with focal at the quick-start scale over 3 seeds (docs/implementation.md, item 16)"""
+    """GO-Skill's skill classification loss: ce, cross-entropy (what the official trainer computes; a deviation
+    from the paper's text, docs/implementation.md item 16); focal, Eq. 9 with --focal-gamma (the paper, Table 2)"""
     focal_gamma: float = 2.0
     """--policy-loss focal: focusing parameter gamma of Eq. 9 (0 = cross-entropy)"""
-    prompt_layernorm: bool = False
+    prompt_layernorm: bool = PolicyConfig.prompt_layernorm
     """the input LayerNorm also covers the prompt tokens; off (default): the history tokens only (official
     GO-Skill and Prompt-DT code)"""
-    init: Literal["gpt2", "torch"] = "gpt2"
+    init: Literal["gpt2", "torch"] = PolicyConfig.init
     """gpt2: transformer-block Linear weights N(0, 0.02), biases 0 (official, HF GPT-2); torch: PyTorch's default"""
     lr: float = 3e-4
     """AdamW learning rate"""
@@ -159,11 +192,6 @@ class Args:
     top_fraction: float = 1.0
     """train on each task's best this fraction of episodes by return (`--policy bc --top-fraction 0.1`:
     filtered BC, the standard floor on mixed-quality data); 1.0: every episode"""
-
-
-# Args of runs saved before --policy-loss, --prompt-layernorm and --init existed (and before the defaults moved
-# to the official side): what those runs trained with, for reading their stored args
-LEGACY_POLICY_ARGS = {"policy_loss": "focal", "prompt_layernorm": True, "init": "torch"}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -243,28 +271,6 @@ def make_prompts(seqs: dict[str, dict], prompt_len: int, top: int, token_table: 
 # ----------------------------------------------------------------------------------------------
 # Model
 # ----------------------------------------------------------------------------------------------
-@dataclass
-class PolicyConfig:
-    """The sequence policy's sizes and switches (see extract_skills.SkillModelConfig: stored as `model_args`,
-    missing fields filled with these defaults, which are this code's first layout for the parity options)."""
-
-    obs_dim: int = OBS_DIM
-    token_dim: int = ACT_DIM  # the x of (r, s, x): the skill embedding (GO-Skill) or the action (DT)
-    out_dim: int = ACT_DIM  # skill logits [M], a skill embedding [D] or an action [A]
-    max_timestep: int = EPISODE_LEN
-    n_layers: int = 6
-    n_heads: int = 8
-    d_model: int = 256
-    dropout: float = 0.1
-    context_len: int = 20
-    prompt_len: int = 10
-    use_prompt: bool = True
-    output: str = "action"  # skill_index | skill_embedding | action
-    n_task_heads: int = 1
-    prompt_layernorm: bool = True
-    init: str = "torch"
-
-
 class SeqPolicy(nn.Module):
     """Prompt-DT-style causal transformer over [prompt (r*, s*, x*) x K*, (r, s, x) x K] (Eq. 1, 8).
 
@@ -324,14 +330,6 @@ class SeqPolicy(nn.Module):
             B, L = out.shape[:2]
             out = out.view(B, L, self.n_task_heads, self.out_dim)[torch.arange(B, device=out.device), :, task]
         return torch.tanh(out) if self.output == "action" else out
-
-
-@dataclass
-class BCConfig:
-    obs_dim: int = OBS_DIM
-    act_dim: int = ACT_DIM
-    hidden: int = 256
-    n_layers: int = 3
 
 
 class BCPolicy(nn.Module):
@@ -423,31 +421,29 @@ class SequenceSampler:
 # ----------------------------------------------------------------------------------------------
 # Checkpoint helpers used by evaluate.py and finetune_ml45.py
 # ----------------------------------------------------------------------------------------------
-# Baselines defined in their own files (baselines/): checkpoint "policy" -> the module whose `Policy` class
-# (a `config_class`, and forward(hist, prompt, task) -> actions [B, L, A] as SeqPolicy) evaluate.py deploys.
-EXTERNAL_POLICIES = {"harmodt": "baselines.harmodt", "mtdiff-p": "baselines.mtdiff_p"}
-
-
-def policy_class(name) -> type:
-    if name in EXTERNAL_POLICIES:
-        import importlib
-
-        return importlib.import_module(EXTERNAL_POLICIES[name]).Policy
-    return BCPolicy if name == "bc" else SeqPolicy
+def policy_class(ck: dict, path: str) -> type:
+    """The class of a policy checkpoint: this file's SeqPolicy / BCPolicy, or the class of the module the
+    checkpoint names (`policy_source`), imported by name (importlib)."""
+    module, name = ck.get("policy_module"), ck.get("policy_class")
+    try:
+        if module in (__name__, "train_policy"):
+            cls = {"SeqPolicy": SeqPolicy, "BCPolicy": BCPolicy}[name]
+        else:
+            cls = getattr(importlib.import_module(module), name)
+    except (ImportError, AttributeError, KeyError, TypeError, ValueError) as e:
+        raise CheckpointError(
+            f"{path}: field 'policy_module': {module}.{name} is not an importable policy class ({e!r})"
+        ) from None
+    if not (isinstance(cls, type) and issubclass(cls, nn.Module) and hasattr(cls, "config_class")):
+        raise CheckpointError(f"{path}: field 'policy_class': {module}.{name} is not a policy (no config_class)")
+    return cls
 
 
 def load_policy(path: str, device="cpu") -> tuple[nn.Module, dict]:
     ck = load_checkpoint(path, "policy")
-    model = build_from_checkpoint(policy_class(ck.get("policy")), ck, path)
+    model = build_from_checkpoint(policy_class(ck, path), ck, path)
     model.to(device).eval()
     return model, ck
-
-
-def top_episodes(d: dict, fraction: float) -> dict:
-    """A task's best `fraction` of episodes by return (at least one), kept in collection order (filtered BC)."""
-    n = len(d["rewards"])
-    keep = np.sort(np.argsort(-d["rewards"].sum(1), kind="stable")[: max(1, math.ceil(fraction * n))])
-    return {k: (v if k == "metadata" else v[keep]) for k, v in d.items()}
 
 
 @dataclass
@@ -516,8 +512,7 @@ def build_policy(args, skill_model, obs_dim: int, max_timestep: int, n_tasks: in
         out_dim = skill_model.M if skill_model.use_vq else token_dim
     else:
         token_dim, out_dim, output = ACT_DIM, ACT_DIM, "action"
-    sizes = {n: getattr(args, n) for n in ("n_layers", "n_heads", "d_model", "dropout", "context_len", "prompt_len")}
-    cfg = PolicyConfig(
+    derived = dict(
         obs_dim=obs_dim,
         token_dim=token_dim,
         out_dim=out_dim,
@@ -525,11 +520,10 @@ def build_policy(args, skill_model, obs_dim: int, max_timestep: int, n_tasks: in
         use_prompt=args.policy in ("go-skill", "prompt-dt", "mh-prompt-dt"),
         output=output,
         n_task_heads=n_tasks if args.policy.startswith("mh-") else 1,
-        prompt_layernorm=args.prompt_layernorm,
-        init=args.init,
-        **sizes,
     )
-    return SeqPolicy(cfg)
+    # every other PolicyConfig field from the Args field of the same name (sizes, prompt_layernorm, init, ...)
+    by_name = {f.name: getattr(args, f.name) for f in fields(PolicyConfig) if f.name not in derived}
+    return SeqPolicy(PolicyConfig(**derived, **by_name))
 
 
 def policy_step(model, opt, sched, sampler, args, gen, amp):
@@ -587,98 +581,6 @@ def train_steps(
     return losses
 
 
-def policy_checkpoint(
-    model,
-    opt,
-    sched,
-    args,
-    tasks,
-    prompts,
-    target_returns,
-    mean,
-    std,
-    horizon,
-    skill_ck,
-    benchmark_seed,
-    step,
-    extra=None,
-) -> dict:
-    """prompts: `make_prompts` without target_return (every top episode's tail; evaluation draws one per episode)."""
-    prompts_eval = {k: v.cpu() for k, v in prompts.items() if k != "target_return"}
-    return {
-        "format_version": CKPT_VERSION,
-        "kind": "policy",
-        "policy": args.policy,
-        "model_args": asdict(model.cfg),
-        "model": model.state_dict(),
-        "tasks": tasks,
-        "prompts": prompts_eval,
-        "prompt_kind": "tail-of-top-episodes",
-        "target_returns": {t: float(r) for t, r in zip(tasks, target_returns)},
-        "return_scale": args.return_scale,
-        "obs_mean": mean,
-        "obs_std": std,
-        "horizon": horizon,
-        "benchmark_seed": benchmark_seed,
-        "skill_set_id": skill_ck["skill_set_id"] if skill_ck else None,
-        "data_quality": args.data_quality,
-        "args": asdict(args),
-        "compute": compute_record(args),
-        "step": step,
-        "optimizer": opt.state_dict(),
-        "scheduler": sched.state_dict(),
-        **(extra or {}),
-    }
-
-
-def check_args(args: Args) -> None:
-    """Every flag in range before any work: one line naming the flag, the value and what is allowed."""
-    require_counts(
-        ("--iters", args.iters),
-        ("--batch-per-task", args.batch_per_task),
-        ("--n-layers", args.n_layers),
-        ("--n-heads", args.n_heads),
-        ("--d-model", args.d_model),
-        ("--context-len", args.context_len),
-        ("--prompt-len", args.prompt_len),
-        ("--prompt-top-episodes", args.prompt_top_episodes),
-        ("--bc-hidden", args.bc_hidden),
-        ("--bc-layers", args.bc_layers),
-        ("--log-every", args.log_every),
-        ("--save-every", args.save_every),
-    )
-    require_counts(("--warmup-steps", args.warmup_steps), ("--snapshot-every", args.snapshot_every), minimum=0)
-    require(0 < args.top_fraction <= 1, "--top-fraction", args.top_fraction, "a fraction in (0, 1]")
-    require(args.d_model % args.n_heads == 0, "--d-model", args.d_model, f"a multiple of --n-heads {args.n_heads}")
-    require(args.warmup_steps < args.iters, "--warmup-steps", args.warmup_steps, f"fewer than --iters {args.iters}")
-    require(args.lr > 0, "--lr", args.lr, "a learning rate > 0")
-    require(0 <= args.dropout < 1, "--dropout", args.dropout, "a probability in [0, 1)")
-    require(args.focal_gamma >= 0, "--focal-gamma", args.focal_gamma, "gamma >= 0 (Eq. 9)")
-    require(args.return_scale > 0, "--return-scale", args.return_scale, "a scale > 0")
-    require(args.grad_clip > 0, "--grad-clip", args.grad_clip, "a norm > 0")
-
-
-def resume(last: str, model, opt, sched, gen, args: Args, tasks: list[str], skill_ck) -> int:
-    """--resume: `policy_last.pt` into the model, optimiser, scheduler and RNGs, after checking that it is this
-    run's (policy, sizes, tasks, skill set) and not past --iters. -> the step to continue from."""
-    ck = load_checkpoint(last, "policy")
-    saved = asdict(config_from_dict(type(model.cfg), ck["model_args"], last))  # an older one: fields filled in
-    if saved != asdict(model.cfg) or ck["tasks"] != tasks or ck["policy"] != args.policy:
-        raise CheckpointError(f"{last}: field 'model_args': differs from this run's args (policy, sizes or tasks)")
-    require_same_skill_set(ck, last, skill_ck["skill_set_id"] if skill_ck else None, args.skill_checkpoint)
-    if int(ck["step"]) > args.iters:
-        raise CheckpointError(
-            f"{last}: field 'step': {ck['step']} is past --iters {args.iters}; resume with --iters >= {ck['step']}"
-        )
-    model.load_state_dict(ck["model"])
-    opt.load_state_dict(ck["optimizer"])
-    sched.load_state_dict(ck["scheduler"])
-    restore_generator(gen, ck["generator"], last)
-    torch.set_rng_state(ck["torch_rng"])  # dropout's stream
-    print(f"resumed from {last} at iteration {ck['step']}")
-    return int(ck["step"])
-
-
 def build_training(args: Args, run: PolicyData, tasks: list[str], device) -> tuple[dict, SequenceSampler, nn.Module]:
     """The prompts, the batch sampler and the policy of a run (printed with their sizes)."""
     first = run.seqs[tasks[0]]
@@ -697,12 +599,6 @@ def build_training(args: Args, run: PolicyData, tasks: list[str], device) -> tup
         counts = torch.bincount(sampler.targets.flatten(), minlength=run.skill_model.M)
         print(f"skill labels at decision points: {counts.tolist()}")
     return prompts, sampler, model
-
-
-def save_due(step: int, args) -> bool:
-    """Whether iteration `step` (done) is saved: every --save-every and --snapshot-every, and the last."""
-    snapshot = bool(args.snapshot_every) and step % args.snapshot_every == 0
-    return step % args.save_every == 0 or snapshot or step == args.iters
 
 
 def train_loop(
@@ -730,39 +626,16 @@ def train_loop(
     print(f"{name}: {args.iters - start} iterations in {el:.0f}s ({el / max(1, args.iters - start):.3f} s/iteration)")
 
 
-def start_run(args) -> tuple[str, torch.device, object, torch.Generator]:
-    """The opening of a policy run (this file's and the baselines'): `policy_last.pt` present if --resume, the
-    output folders writable, then device, autocast and generator (goskill_utils.setup). -> (last, device, amp, gen)"""
-    last = os.path.join(args.output_dir, "policy_last.pt")
-    if args.resume and not os.path.exists(last):
-        raise CheckpointError(f"{last}: --resume: checkpoint not found (drop --resume to start afresh)")
-    ensure_writable(args.output_dir, "runs")
-    return (last, *setup(args))
-
-
-def checkpoint_saver(ckpt, last: str, args):
-    """save(step) for train_loop: ckpt(step) to `last` (policy_last.pt), and to policy_<step>.pt at
-    --snapshot-every."""
-
-    def save(step: int) -> None:
-        ck = ckpt(step)
-        save_atomic(ck, last)
-        if args.snapshot_every and step % args.snapshot_every == 0:
-            save_atomic(ck, os.path.join(args.output_dir, f"policy_{step}.pt"))
-
-    return save
-
-
 def main(args: Args) -> None:
-    check_args(args)
+    check_policy_args(args)
     tasks = resolve_tasks(args.tasks)
-    last, device, amp, gen = start_run(args)
+    last, device, amp, gen = start_policy_run(args)
     run = prepare(args, tasks, device, args.skill_checkpoint)
     prompts, sampler, model = build_training(args, run, tasks, device)
     opt, sched = make_optimizer(model, args)
     start = 0
     if args.resume:
-        start = resume(
+        start = resume_policy(
             last=last, model=model, opt=opt, sched=sched, gen=gen, args=args, tasks=tasks, skill_ck=run.skill_ck
         )
     writer = make_writer(args, f"{args.exp_name}__{args.seed}__{int(time.time())}")

@@ -140,6 +140,7 @@ def test_policy_resume_against_another_skill_set_is_refused(tmp_path, dataset, p
         tmp_path,
     )
     assert_one_error_line(proc, "policy_last.pt", "skill_set_id")
+    assert proc.stdout.strip() == ""  # refused before any work: no device line, no labelling, no sizes
     assert (out / "policy_last.pt").read_bytes() == before
 
 
@@ -280,7 +281,7 @@ def test_aggregate_warns_when_runs_come_from_two_device_models(tmp_path):
     assert proc.returncode == 0, proc.stderr  # aggregated (one precision), with a warning that names both
     assert "2 device models (CPU A; CPU B)" in proc.stdout + proc.stderr
     assert json.loads(agg.read_text())["device_names"] == ["CPU A", "CPU B"]
-    # one model name, two kernel levels (since 2026-12-24 recorded as compute.cpu_capability): warned too
+    # one model name, two kernel levels (recorded as compute.cpu_capability): warned too
     e = run("CPU A")
     e["compute"]["policy"]["cpu_capability"] = "AVX2"
     (tmp_path / "e.json").write_text(json.dumps(e))
@@ -368,3 +369,27 @@ def test_skills_of_another_state_size_are_refused():
         gu.CheckpointError, match=r"skills.pt: field 'model_args.obs_dim': expected 39 \(the data\), found 40"
     ):
         gu.require_obs_dim({"model_args": {"obs_dim": 40}}, "skills.pt", data)
+
+
+def test_cuda_fallback_warns_only_when_cuda_was_asked_for(monkeypatch, capsys):
+    """The default `cuda=True` falls back to the CPU quietly; an explicit --cuda says so, in one line."""
+    monkeypatch.setattr(gu.torch.cuda, "is_available", lambda: False)
+    monkeypatch.setattr(gu.sys, "argv", ["train_policy.py", "--iters", "5"])
+    assert gu.pick_device(True).type == "cpu" and capsys.readouterr().out == ""
+    monkeypatch.setattr(gu.sys, "argv", ["train_policy.py", "--cuda"])
+    assert gu.pick_device(True).type == "cpu"
+    assert capsys.readouterr().out.count("warning: --cuda is on but no usable CUDA device") == 1
+    assert gu.device_line(gu.torch.device("cpu"), "fp32").startswith("device: cpu, ")
+
+
+def test_policy_class_named_by_a_checkpoint_is_checked():
+    """A policy checkpoint names the module and class of its policy (the baselines' too, imported by name); one
+    that names nothing importable, or something that is not a policy, is one line naming the file."""
+    import train_policy as tp
+
+    for module, name in (("no_such_module_here", "Policy"), ("os", "path"), ("train_policy", "Nope"), (None, None)):
+        with pytest.raises(gu.CheckpointError) as e:
+            tp.policy_class({"policy_module": module, "policy_class": name}, "p.pt")
+        assert str(e.value).startswith("p.pt: field 'policy_") and "\n" not in str(e.value)
+    harmodt = tp.policy_class({"policy_module": "baselines.harmodt", "policy_class": "Policy"}, "p.pt")
+    assert harmodt.__module__ == "baselines.harmodt" and harmodt.config_class.__name__ == "HarmoConfig"
