@@ -22,14 +22,12 @@
 #              the official code's choices (docs/implementation.md, "Parity"): official-choices (all of them),
 #              official-skill (the skill-model side), official-policy (the policy side), one at a time:
 #              on top of the earlier layout PREV_SKILL below (shared embedding, gradient codebook re-seeded, no
-#              input LayerNorm, PyTorch init): ema-codebook input-ln timestep-positions gpt2-init,
-#              separate-embedding (the first layout), shared-embedding = no-input-ln (PREV_SKILL itself);
-#              gpt2-ema: the current defaults (= go-skill: input LayerNorm, EMA codebook without re-seeding, GPT-2
-#              init); single swaps back from them: grad-codebook, torch-init;
+#              input LayerNorm, PyTorch init), the swaps docs/implementation.md cites: input-ln timestep-positions,
+#              separate-embedding (the first layout), shared-embedding (PREV_SKILL itself);
 #              Figure 6 (one factor at a time): h5 h20 (skill horizon H), m8 m32 (codebook size M), z32 z128 (code
 #              size |Z|), te10 te50 (extraction share t_e of ITERS);
 #              first-policy: the policy's first defaults (focal loss, LayerNorm over the prompt too, PyTorch init);
-#              single swaps back: focal prompt-ln
+#              (focal alone: the Table 2 ablation above)
 #              prompt-dt-first-policy, mtdt-first-policy: the flat DTs with the policy's first layout (LayerNorm
 #              over the prompt too, PyTorch init; the DTs' loss is the action MSE either way)
 #              harmodt, mtdiff-p: the paper's two other baselines (baselines/harmodt.py, baselines/mtdiff_p.py;
@@ -89,22 +87,17 @@ job() {  # job <quality> <method> <seed>: train and evaluate one run
     no-rg) xs="--no-reached-goal" ;;           no-vq) xs="--continuous-skills" ;;
     ae) xs="--action-encoder --no-reached-goal" ;; no-resampling) xs="--no-resampling" ;;
     mh) xs="--multi-head" ;;
-    focal) xp="--policy-loss focal" ;;         prompt-ln) xp="--prompt-layernorm" ;;
+    focal) xp="--policy-loss focal" ;;
     first-policy) xp=$FIRST_POLICY ;;
     prompt-dt-first-policy|mtdt-first-policy) xp=$FIRST_DT ;;  # the flat DTs: no skill loss to swap
     harmodt-scaled) xp="--mask-interval $((ITERS >= 100 ? ITERS / 100 : 1)) --mask-changes-max 150" ;;
     no-augment) xp="--no-augment" ;;
     official-choices) xs=$OFFICIAL_SKILL xp=$OFFICIAL_POLICY ;;
     official-skill) xs=$OFFICIAL_SKILL ;;      official-policy) xp=$OFFICIAL_POLICY ;;
-    ema-codebook) xs="$PREV_SKILL --codebook ema --reseed-every 0" ;;
     shared-embedding) xs="$PREV_SKILL --decoder-embedding shared" ;;  # = PREV_SKILL
     separate-embedding) xs="$PREV_SKILL --decoder-embedding separate" ;;  # the first layout
     input-ln) xs="$PREV_SKILL --decoder-input-ln" ;;
-    no-input-ln) xs=$PREV_SKILL ;;  # = shared-embedding
     timestep-positions) xs="$PREV_SKILL --decoder-positions timestep" ;;
-    gpt2-init) xs="$PREV_SKILL --init gpt2" xp="--init gpt2" ;;
-    gpt2-ema) xs="--init gpt2 --codebook ema --reseed-every 0" xp="--init gpt2" ;;  # = the current defaults
-    grad-codebook) xs="--codebook grad --reseed-every 100" ;;  torch-init) xs="--init torch" ;;  # single swaps back
     go-skill-equal-steps) ex=$((ITERS / 4)) both=$((ITERS / 4)) ;;
     # Figure 6, one factor at a time (the default is H 10, M 16, |Z| 64, t_e 30 %): scripts/hparam_sweep.sh
     h5) xs="--horizon 5" ;;                     h20) xs="--horizon 20" ;;
