@@ -28,6 +28,7 @@
 #              size |Z|), te10 te50 (extraction share t_e of ITERS);
 #              first-policy: the policy's first defaults (focal loss, LayerNorm over the prompt too, PyTorch init);
 #              (focal alone: the Table 2 ablation above)
+#              kmeans-at-0: the codebook's k-means at extraction step 0 (the authors'), not after 1/6 of extraction
 #              prompt-dt-first-policy, mtdt-first-policy: the flat DTs with the policy's first layout (LayerNorm
 #              over the prompt too, PyTorch init; the DTs' loss is the action MSE either way)
 #              harmodt, mtdiff-p: the paper's two other baselines (baselines/harmodt.py, baselines/mtdiff_p.py;
@@ -80,7 +81,7 @@ export -f resume_flag
 export FIRST_POLICY="--policy-loss focal --prompt-layernorm --init torch"  # the policy's defaults before
 export FIRST_DT="--prompt-layernorm --init torch"  # the same for the flat DTs
 job() {  # job <quality> <method> <seed>: train and evaluate one run
-  local q=$1 m=$2 s=$3 ck=$OUT/ck/$1/$2/s$3 out=$OUT/results/$1/$2/s$3 xs="" xp=""
+  local q=$1 m=$2 s=$3 ck=$OUT/ck/$1/$2/s$3 out=$OUT/results/$1/$2/s$3 xs="" xp="" km=""
   local common="--tasks mt10 --data-dir $DATA --data-quality $q --seed $s $([ "${BF16:-1}" = 0 ] && echo --no-bf16)"
   local ex=$((ITERS * 3 / 10)) both=$((ITERS - ITERS * 3 / 10))  # the paper's t_e = 30 %
   case $m in  # the ablations (Tables 1 and 2 of the paper) and the parity swaps, one flag each
@@ -89,6 +90,7 @@ job() {  # job <quality> <method> <seed>: train and evaluate one run
     mh) xs="--multi-head" ;;
     focal) xp="--policy-loss focal" ;;
     first-policy) xp=$FIRST_POLICY ;;
+    kmeans-at-0) km=0 ;;  # the authors': the codebook set by k-means of the untrained encoder's goals at step 0
     prompt-dt-first-policy|mtdt-first-policy) xp=$FIRST_DT ;;  # the flat DTs: no skill loss to swap
     harmodt-scaled) xp="--mask-interval $((ITERS >= 100 ? ITERS / 100 : 1)) --mask-changes-max 150" ;;
     no-augment) xp="--no-augment" ;;
@@ -141,9 +143,9 @@ job() {  # job <quality> <method> <seed>: train and evaluate one run
         --iters "$ITERS" $SNAP \
         $(resume_flag "$ck/policy_last.pt") --output-dir "$ck"; } &&
       curve && $PY evaluate.py --seed "$s" --policy-checkpoint "$ck/policy.pt" --output-dir "$out" ;;
-    *)  # k-means after 1/6 of extraction (100 of 600 at 2000 iterations)
+    *)  # k-means after 1/6 of extraction (100 of 600 at 2000 iterations; kmeans-at-0: at step 0)
       local extract="$PY extract_skills.py $common $SKILL $xs --extract-iters $ex --enhance-iters $both \
-        --kmeans-init-step $((ex / 6)) $SNAP $(resume_flag "$ck/skills_last.pt") --output-dir $ck"
+        --kmeans-init-step ${km:-$((ex / 6))} $SNAP $(resume_flag "$ck/skills_last.pt") --output-dir $ck"
       if [ ! -f "$ck/skills.pt" ] && [ ! -f "$ck/skills_last.pt" ]; then  # a fresh start: nothing of an older
         rm -f "$ck"/skills_extract.pt "$ck"/skills_enhance_*.pt "$ck"/policy*.pt "$ck"/curve.json  # run is used
       fi
