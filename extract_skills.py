@@ -225,7 +225,7 @@ class VectorQuantizer(nn.Module):
             # official: commitment alone, a mean over batch and dims; the codes move by EMA, not by gradient
             loss = alpha * (z - e.detach()).float().pow(2).mean()
             if self.training and self.update_ema:
-                self.ema_step(z.detach().float(), idx)
+                self.ema_step(z.detach(), idx)  # fp32 inside, whatever the autocast
         else:
             # Eq. 3: L_VQ = ||sg[z] - e||^2 + alpha ||z - sg[e]||^2 (squared L2 over dims, mean over batch)
             loss = (z.detach() - e).pow(2).sum(-1).mean() + alpha * (z - e.detach()).pow(2).sum(-1).mean()
