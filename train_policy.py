@@ -393,11 +393,15 @@ class SequenceSampler:
         self.n_offsets = self.stride if augment else 1
         self.n_tasks, self.K, self.device = len(seqs), K, device
 
-    def sample(self, per_task: int, gen: torch.Generator):
+    def sample(self, per_task: int, gen: torch.Generator, only: int | None = None):
         """-> hist (rtg [B, K], states [B, K, S], tokens [B, K, X], timesteps [B, K]), prompt (the same, K*),
-        targets [B, K(, X)], mask [B, K] (False = padding), task [B]."""
+        targets [B, K(, X)], mask [B, K] (False = padding), task [B]. `only`: task index -> that task's
+        sequences alone (HarmoDT's one task per iteration)."""
         dev, K = self.device, self.K
-        task = torch.arange(self.n_tasks, device=dev).repeat_interleave(per_task)
+        if only is None:
+            task = torch.arange(self.n_tasks, device=dev).repeat_interleave(per_task)
+        else:
+            task = torch.full((per_task,), only, device=dev)
         B = len(task)
         ep = self.ep_offset[task] + (torch.rand(B, generator=gen, device=dev) * self.ep_count[task]).long()
         off = torch.randint(0, self.n_offsets, (B,), generator=gen, device=dev)
@@ -555,17 +559,24 @@ def train_steps(
     desc="policy",
     log_prefix: str = "",
     total: int | None = None,
+    step_fn=None,
 ):
     """The policy's training loop (Algorithm 2); also driven by finetune_ml45.py. Returns the losses as one
     tensor (kept on the device: no host sync per step; `.item()` only at log time). `total`: the run's last
-    iteration, so the progress line counts the whole run, not this stretch between two saves."""
+    iteration, so the progress line counts the whole run, not this stretch between two saves. `step_fn`: a
+    baseline's own step, `policy_step`'s arguments plus `step` (the iteration), in its place."""
     model.train()
     losses, t0 = [], time.time()
     bar = progress(range(start, start + n_steps), total=total or start + n_steps, desc=desc, initial=start)
     for step in bar:
-        loss, pred, target, mask = policy_step(
-            model=model, opt=opt, sched=sched, sampler=sampler, args=args, gen=gen, amp=amp
-        )
+        if step_fn is None:
+            loss, pred, target, mask = policy_step(
+                model=model, opt=opt, sched=sched, sampler=sampler, args=args, gen=gen, amp=amp
+            )
+        else:
+            loss, pred, target, mask = step_fn(
+                model=model, opt=opt, sched=sched, sampler=sampler, args=args, gen=gen, amp=amp, step=step
+            )
         losses.append(loss)
         if writer is not None and (step % args.log_every == 0 or step == start + n_steps - 1):
             check_finite(loss, f"{desc} ({'focal loss' if model.output == 'skill_index' else 'MSE'})", step)
@@ -602,10 +613,12 @@ def build_training(args: Args, run: PolicyData, tasks: list[str], device) -> tup
 
 
 def train_loop(
-    args, model, opt, sched, sampler, gen, amp, start: int, writer, save, name="policy", hook=None, hook_every=0
-) -> None:
+    args, model, opt, sched, sampler, gen, amp, start: int, writer, save, name="policy", hook=None, hook_every=0,
+    step_fn=None,
+) -> None:  # fmt: skip
     """Algorithm 2 from iteration `start` to --iters; `save(step)` every --save-every and --snapshot-every and at
-    the end; `hook(step)` every `hook_every` iterations, before that step's save (HarmoDT's mask update)."""
+    the end; `hook(step)` every `hook_every` iterations, before that step's save (HarmoDT's mask update);
+    `step_fn`: train_steps'."""
     if (hook is None) != (hook_every == 0):
         raise ValueError(f"train_loop: hook and hook_every go together (hook {hook}, hook_every {hook_every})")
     t0, step = time.time(), start
@@ -614,7 +627,7 @@ def train_loop(
         n = min(args.iters, *(step + e - step % e for e in every)) - step
         losses = train_steps(
             model=model, opt=opt, sched=sched, sampler=sampler, args=args, gen=gen, amp=amp, n_steps=n, start=step,
-            writer=writer, total=args.iters,
+            writer=writer, total=args.iters, step_fn=step_fn,
         )  # fmt: skip
         step += n
         if hook_every and step % hook_every == 0:

@@ -32,10 +32,12 @@
 #              prompt-dt-first-policy, mtdt-first-policy: the flat DTs with the policy's first layout (LayerNorm
 #              over the prompt too, PyTorch init; the DTs' loss is the action MSE either way)
 #              harmodt, mtdiff-p: the paper's two other baselines (baselines/harmodt.py, baselines/mtdiff_p.py;
-#              HarmoDT with the official mask values, MTDiff-P with its official K* = 20, C = 2 and H = 32 and a
-#              10-step DDIM planner at evaluation); harmodt-scaled: HarmoDT's mask schedule scaled to the budget
-#              (the official run moves ~1.9 % of each mask; here 100 updates of k_max 150 at the laptop size,
-#              docs/implementation.md 17a);
+#              MTDiff-P with its official K* = 20, C = 2 and H = 32 and a 10-step DDIM planner at evaluation);
+#              HarmoDT as its authors train it, one task's batch per iteration, ITERS iterations (harmodt) or
+#              10 x ITERS (harmodt-x10: the sequences every other method's ITERS steps see), its warm-up and mask
+#              schedule scaled to the run (official: 1e4 warm-up steps and 2000 mask updates of k_max 100 in 1e6
+#              iterations, ~1.8 % of each mask moved; here 1 % warm-up and 100 updates of k_max 200, ~1.8 % at the
+#              laptop size);
 #              official-go-skill: the authors' own code on the same data, sizes and iterations
 #              (scripts/official_parity.py; needs OFFICIAL_DIR, a local checkout of DarkDawn233/GoSkill, and
 #              `pip install -r scripts/requirements-official.txt`)
@@ -92,7 +94,6 @@ job() {  # job <quality> <method> <seed>: train and evaluate one run
     first-policy) xp=$FIRST_POLICY ;;
     kmeans-at-0) km=0 ;;  # the authors': the codebook set by k-means of the untrained encoder's goals at step 0
     prompt-dt-first-policy|mtdt-first-policy) xp=$FIRST_DT ;;  # the flat DTs: no skill loss to swap
-    harmodt-scaled) xp="--mask-interval $((ITERS >= 100 ? ITERS / 100 : 1)) --mask-changes-max 150" ;;
     no-augment) xp="--no-augment" ;;
     official-choices) xs=$OFFICIAL_SKILL xp=$OFFICIAL_POLICY ;;
     official-skill) xs=$OFFICIAL_SKILL ;;      official-policy) xp=$OFFICIAL_POLICY ;;
@@ -129,9 +130,11 @@ job() {  # job <quality> <method> <seed>: train and evaluate one run
         --iters "${FLOOR_ITERS:-10000}" --warmup-steps 200 $([ "$m" = filtered-bc ] && echo --top-fraction 0.1) $SNAP \
         $(resume_flag "$ck/policy_last.pt") --output-dir "$ck"; } &&
       curve && $PY evaluate.py --seed "$s" --policy-checkpoint "$ck/policy.pt" --output-dir "$out" ;;
-    harmodt|harmodt-scaled)  # ITERS policy steps: Prompt-DT's network, one mask per task (official values; -scaled: xp)
-      { [ -f "$ck/policy.pt" ] || $PY baselines/harmodt.py $common $POLICY $xp --iters "$ITERS" $SNAP \
-        $(resume_flag "$ck/policy_last.pt") --output-dir "$ck"; } &&
+    harmodt|harmodt-x10)  # one task per iteration; warm-up and mask schedule scaled to the run (see METHODS)
+      local hi=$ITERS; [ "$m" = harmodt-x10 ] && hi=$((ITERS * 10))
+      { [ -f "$ck/policy.pt" ] || $PY baselines/harmodt.py $common $POLICY --iters "$hi" \
+        --warmup-steps $((hi >= 100 ? hi / 100 : 1)) --mask-interval $((hi >= 100 ? hi / 100 : 1)) \
+        --mask-changes-max 200 $SNAP $(resume_flag "$ck/policy_last.pt") --output-dir "$ck"; } &&
       curve && $PY evaluate.py --seed "$s" --policy-checkpoint "$ck/policy.pt" --output-dir "$out" ;;
     mtdiff-p)  # ITERS denoiser steps; the official context (C = 2 states) and prompt (K* = 20 steps)
       { [ -f "$ck/policy.pt" ] || $PY baselines/mtdiff_p.py $common $POLICY --context-len 2 --prompt-len 20 \

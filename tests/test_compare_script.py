@@ -40,7 +40,8 @@ def run_compare(tmp_path, methods, seeds=("1",), **env):
 
 
 def flag(argv, name):
-    return argv[argv.index(name) + 1]
+    """The value a flag takes: its last occurrence (a later flag overrides, as tyro parses)."""
+    return argv[len(argv) - 1 - argv[::-1].index(name) + 1]
 
 
 def by_script(calls, script):
@@ -72,11 +73,11 @@ def test_go_skill_budget_is_counted_the_papers_way(tmp_path):
 
 
 def test_baselines_get_their_budget_and_flags(tmp_path):
-    methods = "prompt-dt prompt-dt-first-policy mtdt-first-policy bc bc-floor filtered-bc harmodt harmodt-scaled"
+    methods = "prompt-dt prompt-dt-first-policy mtdt-first-policy bc bc-floor filtered-bc harmodt harmodt-x10"
     calls = run_compare(tmp_path, methods, ITERS="300")
     train = by_method(calls, "train_policy.py", "baselines/harmodt.py")
     assert set(train) == set(methods.split())
-    for m in ("prompt-dt", "prompt-dt-first-policy", "mtdt-first-policy", "bc", "harmodt", "harmodt-scaled"):
+    for m in ("prompt-dt", "prompt-dt-first-policy", "mtdt-first-policy", "bc", "harmodt"):
         assert flag(train[m], "--iters") == "300", m  # ITERS policy steps for every flat method
     assert flag(train["prompt-dt-first-policy"], "--policy") == "prompt-dt"
     assert flag(train["mtdt-first-policy"], "--policy") == "mtdt"
@@ -86,10 +87,10 @@ def test_baselines_get_their_budget_and_flags(tmp_path):
     for m in ("bc-floor", "filtered-bc"):  # converged whatever ITERS
         assert flag(train[m], "--policy") == "bc" and flag(train[m], "--iters") == "10000", m
     assert flag(train["filtered-bc"], "--top-fraction") == "0.1" and "--top-fraction" not in train["bc-floor"]
-    # HarmoDT's official mask values, or its schedule scaled to the budget: 100 updates of k_max 150
-    assert "--mask-interval" not in train["harmodt"] and "--mask-changes-max" not in train["harmodt"]
-    scaled = train["harmodt-scaled"]
-    assert (flag(scaled, "--mask-interval"), flag(scaled, "--mask-changes-max")) == ("3", "150")
+    # HarmoDT: one task per iteration, ITERS or 10 x ITERS of them, warm-up 1 % and 100 mask updates of k_max 200
+    for m, iters in (("harmodt", 300), ("harmodt-x10", 3000)):
+        got = [flag(train[m], f) for f in ("--iters", "--warmup-steps", "--mask-interval", "--mask-changes-max")]
+        assert got == [str(iters), str(iters // 100), str(iters // 100), "200"], (m, got)
     assert len(by_script(calls, "evaluate.py")) == len(train)
 
 
