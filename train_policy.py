@@ -465,8 +465,10 @@ class PolicyData:
     benchmark_seed: int
 
 
-def prepare(args, tasks: list[str], device, skill_ck_path: str | None) -> PolicyData:
-    """Data, frozen skill model and sequences for a policy run; the skill model must be of this data."""
+def prepare(args, tasks: list[str], device, skill_ck_path: str | None, obs_stats=None) -> PolicyData:
+    """Data, frozen skill model and sequences for a policy run; the skill model must be of this data.
+    obs_stats: data -> (shift, scale) of the states for a policy without a skill model (default: the pooled
+    mean and std)."""
     data = load_datasets(args.data_dir, tasks, args.data_quality)
     if args.top_fraction < 1.0:
         data = {t: top_episodes(d, args.top_fraction) for t, d in data.items()}
@@ -476,7 +478,7 @@ def prepare(args, tasks: list[str], device, skill_ck_path: str | None) -> Policy
         require_obs_dim(skill_ck, skill_ck_path, data)
         mean, std = skill_model.obs_mean.cpu(), skill_model.obs_std.cpu()
     else:
-        mean, std, _ = pooled_stats(data)
+        mean, std = obs_stats(data) if obs_stats is not None else pooled_stats(data)[:2]
     horizon = skill_model.H if skill_model is not None else 1
     seqs = {
         t: build_sequences(

@@ -12,13 +12,17 @@ values are the defaults below. The diffusion equations are DDPM's (Ho et al., 20
 (Song et al., 2021: Eq. 12, eta = 0) and classifier-free guidance (Ho & Salimans, 2021: Eq. 6).
 
     what is diffused   the next H actions x^0 = a_{t:t+H}  [H, A]   (GaussianActDiffusion: actions only)
-    conditioning       the last C states s_{t-C+1:t} (zeros before the episode), the return-to-go R_t,
-                       the task's prompt: K* (state, action) steps of one of its best episodes
+    normalisation      states and actions min-max scaled to [-1, 1] over all tasks' data (SafeLimitsNormalizer)
+    conditioning       the last C states s_{t-C+1:t} (zeros before the episode), the return condition
+                       R_t = sum_{t' >= t} 0.99^{t'-t} r_t' / (500 - t), the discounted reward-to-go per step left
+                       (RTGActDataset; a constant 9 at deployment), the task's prompt: K* (state, action) steps
+                       of one of its best episodes
     denoiser           eps_theta(x^k, k | s, R, prompt): a causal transformer over the tokens
                        [k, R, prompt x K*, s x C, x^k x H], each scaled by the step embedding
     training           eps-prediction, Huber loss, the first action weighted x10, R dropped w.p. 0.2
-    planning           x^K ~ N(0, I) -> x^0 by DDPM (or DDIM with --eval-denoise-steps), guided by
-                       eps_u + w (eps_c - eps_u); the agent executes a_t = x^0[0] and replans every step
+    planning           x^K ~ N(0, I) -> x^0 by DDIM over --eval-denoise-steps (10; 0: the official 200-step DDPM
+                       chain), guided by eps_u + w (eps_c - eps_u); the agent executes a_t = x^0[0] and replans
+                       every step
 
 Run:  python baselines/mtdiff_p.py --tasks mt10                      (the official sizes, a GPU job)
       python evaluate.py --policy-checkpoint checkpoints/policy.pt
@@ -36,6 +40,7 @@ from typing import Literal
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
+import numpy as np  # noqa: E402
 import torch  # noqa: E402
 import torch.nn as nn  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
@@ -99,9 +104,15 @@ class Args(tp.Args):
     eval_horizon outputs do not see the later actions, so a shorter plan is the same model"""
     n_diffusion_steps: int = 200
     """K: diffusion steps of training and of the full DDPM sampler (official n_diffusion_steps 200)"""
-    eval_denoise_steps: int = 0
-    """denoising steps at deployment: 0, the full DDPM chain of --n-diffusion-steps (official); N > 0, DDIM
-    with N evenly spaced steps (eta 0); stored in the checkpoint, so evaluate.py uses it"""
+    eval_denoise_steps: int = 10
+    """denoising steps at deployment: N > 0, DDIM with N evenly spaced steps (eta 0); 0, the full DDPM chain of
+    --n-diffusion-steps (official). Each step is two forward passes (guidance) per env step: a 500-step episode
+    costs 500 x 2N forwards, 10 000 at N = 10 and 200 000 for the 200-step chain (docs/results.md, "MTDiff-P's
+    sampler": the same success within noise, 20x the wall time); stored in the checkpoint, evaluate.py uses it"""
+    discount: float = 0.99
+    """the return condition's discount (official RTGActDataset discount 0.99)"""
+    eval_return: float = 9.0
+    """the return condition at deployment, every step (official test_mtdiff_p.py: evaluate_metaworld(9.))"""
     guidance: float = 1.2
     """classifier-free guidance weight w on the return condition (official test_mtdiff_p.py: guidance=1.2)"""
     noise_scale: float = 0.5
@@ -197,7 +208,8 @@ class MTDiffConfig:
     horizon: int = 32
     eval_horizon: int = 14
     n_diffusion_steps: int = 200
-    eval_denoise_steps: int = 0
+    eval_denoise_steps: int = 10
+    eval_return: float = 9.0
     guidance: float = 1.2
     noise_scale: float = 0.5
     init: str = "gpt2"
@@ -251,6 +263,16 @@ class Policy(nn.Module):
         self.head = nn.Linear(d, cfg.act_dim)
         for name, v in vp_schedule(cfg.n_diffusion_steps).items():
             self.register_buffer(name, v, persistent=False)
+        # the data's action limits as shift and half-range: a_n = (a - shift) / scale in [-1, 1] (set_action_limits)
+        self.register_buffer("act_shift", torch.zeros(cfg.act_dim))
+        self.register_buffer("act_scale", torch.ones(cfg.act_dim))
+
+    def set_action_limits(self, shift: torch.Tensor, scale: torch.Tensor) -> None:
+        self.act_shift.copy_(shift)
+        self.act_scale.copy_(scale)
+
+    def norm_actions(self, a: torch.Tensor) -> torch.Tensor:
+        return (a - self.act_shift) / self.act_scale
 
     @property
     def schedule(self) -> dict[str, torch.Tensor]:
@@ -258,13 +280,11 @@ class Policy(nn.Module):
 
     def conditions(self, states, rtg, prompt_states, prompt_actions) -> tuple[torch.Tensor, ...]:
         """The condition tokens before the step scaling, the same at every denoising step of a plan (so planning
-        embeds them once, not once per step and guidance half): states [B, C, S], rtg [B], prompt [B, K*, S]
-        and [B, K*, A] -> (return [B, 1, d], prompt [B, K*, d], states [B, C, d])."""
-        # Deviation: R_t is train_policy's undiscounted return-to-go / --return-scale, and at deployment the target
-        # of the other baselines (the best episode's return, minus what was earned); official: the discounted
-        # (0.99) return-to-go divided by the steps left, and a constant 9 at test time
+        embeds them once, not once per step and guidance half): states [B, C, S] (normalised), the return
+        condition R_t [B], prompt [B, K*, S] (normalised) and [B, K*, A] (raw) -> (return [B, 1, d],
+        prompt [B, K*, d], states [B, C, d])."""
         e_r = self.embed_return(rtg[:, None])[:, None]
-        prompt = self.embed_prompt(torch.cat([prompt_states, prompt_actions], -1))
+        prompt = self.embed_prompt(torch.cat([prompt_states, self.norm_actions(prompt_actions)], -1))
         return e_r, prompt, self.embed_state(states)
 
     def denoise(self, x, k, keep, cond) -> torch.Tensor:
@@ -280,7 +300,8 @@ class Policy(nn.Module):
 
     def loss(self, states, actions, rtg, prompt_states, prompt_actions, return_drop: float, action_weight: float):
         """Eq. 14 (eps-prediction), the official way: a Huber loss (delta 1, `statehuber`) per element,
-        the first action weighted by action_weight, the return condition dropped w.p. return_drop."""
+        the first action weighted by action_weight, the return condition dropped w.p. return_drop; actions raw."""
+        actions = self.norm_actions(actions)
         B, H, A = actions.shape
         k = torch.randint(0, self.cfg.n_diffusion_steps, (B,), device=actions.device)
         noise = torch.randn_like(actions)
@@ -314,23 +335,53 @@ class Policy(nn.Module):
                 x = ddim_step(s, x, k, steps[i + 1] if i + 1 < len(steps) else -1, eps)
             else:
                 x = ddpm_step(s, x, k, eps, cfg.noise_scale)
-        return x  # the last step returns the clipped x^0: actions in [-1, 1]
+        return x * self.act_scale + self.act_shift  # the last step's x^0 is clipped to [-1, 1]: within the limits
 
     def forward(self, hist: tuple, prompt: tuple, task=None) -> torch.Tensor:
         """Deployment (evaluate.SeqAgent): hist / prompt = (rtg, states, actions, timesteps) -> the planned
-        first action [B, 1, A] (SeqAgent reads [:, -1]). Fewer than C states: zeros before, as in training."""
-        rtg, states = hist[0][:, -1], hist[1][:, -self.K :]
+        first action [B, 1, A] (SeqAgent reads [:, -1]). Fewer than C states: zeros before, as in training.
+        The return condition is the constant cfg.eval_return (official), not the history's return-to-go."""
+        states = hist[1][:, -self.K :]
+        rtg = states.new_full((states.shape[0],), self.cfg.eval_return)
         B, L, S = states.shape
         states = torch.cat([states.new_zeros(B, self.K - L, S), states], 1)  # [B, C, S]
         return self.plan(states, rtg, prompt[1], prompt[2])[:, :1]
 
 
 # ----------------------------------------------------------------------------------------------
-# Training data: (history states, next H actions, return-to-go, prompt) windows
+# Training data: (history states, next H actions, return condition, prompt) windows
 # ----------------------------------------------------------------------------------------------
+def limits(x: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+    """Min-max scaling to [-1, 1] per dimension (official SafeLimitsNormalizer) as the shift and scale of
+    (x - shift) / scale: the centre and half the range; a constant dimension gets the range [v - 1, v + 1]."""
+    # Deviation: official widens every dimension by 1 on each side once per constant one (its loop subtracts from
+    # the whole mins / maxs); pooled MT10 states have 14 constant dimensions, which would squash the others 29x
+    lo, hi = x.min(0), x.max(0)
+    const = lo == hi
+    lo, hi = np.where(const, lo - 1, lo), np.where(const, hi + 1, hi)
+    return torch.as_tensor((hi + lo) / 2, dtype=torch.float32), torch.as_tensor((hi - lo) / 2, dtype=torch.float32)
+
+
+def pooled_limits(data: dict, key: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """`limits` of one field pooled over all tasks' episodes (the official normaliser sees the whole dataset)."""
+    return limits(np.concatenate([d[key].reshape(-1, d[key].shape[-1]) for d in data.values()]))
+
+
+def return_condition(rewards: np.ndarray, discount: float) -> torch.Tensor:
+    """R_t = sum_{t' >= t} discount^{t'-t} r_t' / (T - t) for every step of episodes rewards [E, T] (official
+    RTGActDataset: discount_cumsum over the rest of the episode, divided by max_path_length - start, T = 500)."""
+    g = np.zeros_like(rewards, dtype=np.float64)
+    acc = np.zeros(rewards.shape[0])
+    for t in range(rewards.shape[1] - 1, -1, -1):
+        acc = rewards[:, t] + discount * acc
+        g[:, t] = acc
+    return torch.as_tensor(g / (rewards.shape[1] - np.arange(rewards.shape[1])), dtype=torch.float32)
+
+
 class PlanSampler(tp.SequenceSampler):
     """train_policy's per-step arrays and prompts, cut the official way (RTGActDataset): a step t uniform in
-    0..W-H-1 of a uniform episode of each task, the C states up to t (zeros before 0), the H actions from t."""
+    0..W-H-1 of a uniform episode of each task, the C states up to t (zeros before 0), the H actions from t;
+    the sequences' "rtg" is the return condition (`return_condition`)."""
 
     def __init__(self, seqs: dict, prompts: dict, context_len: int, horizon: int, device):
         super().__init__(seqs, prompts, context_len, augment=False, device=device)
@@ -375,7 +426,7 @@ def check_args(args: Args) -> None:
 
 def build_model(args: Args, obs_dim: int) -> Policy:
     names = ("n_layers", "n_heads", "d_model", "dropout", "context_len", "prompt_len", "horizon", "eval_horizon")
-    names += ("n_diffusion_steps", "eval_denoise_steps", "guidance", "noise_scale", "init")
+    names += ("n_diffusion_steps", "eval_denoise_steps", "eval_return", "guidance", "noise_scale", "init")
     return Policy(MTDiffConfig(obs_dim=obs_dim, act_dim=ACT_DIM, **{n: getattr(args, n) for n in names}))
 
 
@@ -396,14 +447,16 @@ def main(args: Args) -> None:
     check_args(args)
     tasks = resolve_tasks(args.tasks)
     last, device, amp, gen = gr.start_policy_run(args)
-    # Deviation: states z-scored and actions as stored (MetaWorld's are in [-1, 1]); official: both min-max
-    # scaled to [-1, 1] (SafeLimitsNormalizer)
-    run = tp.prepare(args, tasks, device, None)  # DT data: per-step states, actions, return-to-go
+    # the DT baselines' per-step arrays, with the states min-max scaled (evaluate.py scales them the same way:
+    # (s - obs_mean) / obs_std with the shift and scale as obs_mean and obs_std)
+    run = tp.prepare(args, tasks, device, None, obs_stats=lambda data: pooled_limits(data, "observations"))
     # Deviation: the prompt of the DT baselines, the last K* steps of one of the task's best episodes; official:
     # K* = 20 consecutive steps from a random start in 0..149 of one of the task's expert demonstrations
     prompts = tp.make_prompts(run.seqs, args.prompt_len, args.prompt_top_episodes, None)
-    sampler = PlanSampler(run.seqs, prompts, args.context_len, args.horizon, device)
+    seqs = {t: {**run.seqs[t], "rtg": return_condition(run.data[t]["rewards"], args.discount)} for t in tasks}
+    sampler = PlanSampler(seqs, prompts, args.context_len, args.horizon, device)
     model = build_model(args, sampler.states.shape[-1]).to(device)
+    model.set_action_limits(*(v.to(device) for v in pooled_limits(run.data, "actions")))
     ema = copy.deepcopy(model).eval()  # the deployed weights
     opt, sched = gr.make_optimizer(model, args)  # Deviation: AdamW with weight decay 0 (= official Adam)
     print(f"mtdiff-p: {sum(p.numel() for p in model.parameters()) / 1e6:.2f}M parameters, {len(tasks)} tasks")

@@ -32,12 +32,12 @@
 #              prompt-dt-first-policy, mtdt-first-policy: the flat DTs with the policy's first layout (LayerNorm
 #              over the prompt too, PyTorch init; the DTs' loss is the action MSE either way)
 #              harmodt, mtdiff-p: the paper's two other baselines (baselines/harmodt.py, baselines/mtdiff_p.py;
-#              MTDiff-P with its official K* = 20, C = 2 and H = 32 and a 10-step DDIM planner at evaluation);
+#              MTDiff-P with its official K* = 20, C = 2, H = 32, batch, return condition and min-max scaling, and
+#              its default 10-step DDIM planner at evaluation);
 #              HarmoDT as its authors train it, one task's batch per iteration, ITERS iterations (harmodt) or
 #              10 x ITERS (harmodt-x10: the sequences every other method's ITERS steps see), its warm-up and mask
 #              schedule scaled to the run (official: 1e4 warm-up steps and 2000 mask updates of k_max 100 in 1e6
-#              iterations, ~1.8 % of each mask moved; here 1 % warm-up and 100 updates of k_max 200, ~1.8 % at the
-#              laptop size);
+#              iterations; here 1 % warm-up and 100 updates of k_max 200: each mask ends 0.5 % away from its start);
 #              official-go-skill: the authors' own code on the same data, sizes and iterations
 #              (scripts/official_parity.py; needs OFFICIAL_DIR, a local checkout of DarkDawn233/GoSkill, and
 #              `pip install -r scripts/requirements-official.txt`)
@@ -136,10 +136,10 @@ job() {  # job <quality> <method> <seed>: train and evaluate one run
         --warmup-steps $((hi >= 100 ? hi / 100 : 1)) --mask-interval $((hi >= 100 ? hi / 100 : 1)) \
         --mask-changes-max 200 $SNAP $(resume_flag "$ck/policy_last.pt") --output-dir "$ck"; } &&
       curve && $PY evaluate.py --seed "$s" --policy-checkpoint "$ck/policy.pt" --output-dir "$out" ;;
-    mtdiff-p)  # ITERS denoiser steps; the official context (C = 2 states) and prompt (K* = 20 steps)
+    mtdiff-p)  # ITERS denoiser steps at the laptop sizes; the rest the stage's (official) defaults: C = 2 states,
+      # K* = 20 prompt steps, 32 windows per task per batch, no warm-up; DDIM-10 at deployment
       { [ -f "$ck/policy.pt" ] || $PY baselines/mtdiff_p.py $common $POLICY --context-len 2 --prompt-len 20 \
-        --eval-denoise-steps 10 --batch-per-task 8 --iters "$ITERS" $SNAP $(resume_flag "$ck/policy_last.pt") \
-        --output-dir "$ck"; } &&
+        --warmup-steps 0 --iters "$ITERS" $SNAP $(resume_flag "$ck/policy_last.pt") --output-dir "$ck"; } &&
       curve && $PY evaluate.py --seed "$s" --policy-checkpoint "$ck/policy.pt" --output-dir "$out" ;;
     prompt-dt|mtdt|mh-prompt-dt|mh-mtdt|bc|prompt-dt-first-policy|mtdt-first-policy)  # ITERS policy steps
       { [ -f "$ck/policy.pt" ] || $PY train_policy.py --policy "${m%-first-policy}" $common $POLICY $xp \

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 
+import numpy as np
 import pytest
 import torch
 from helpers import ACT_DIM, OBS_DIM, assert_one_error_line, run_cli, run_stage, shared, with_flag
@@ -186,6 +187,51 @@ def test_plan_sampler_windows():
     assert p_states.shape == (400, 2, OBS_DIM) and p_actions.shape == (400, 2, ACT_DIM)
 
 
+def official_discount_cumsum(x, gamma):  # RTGActDataset.discount_cumsum, transcribed
+    x = x.squeeze(-1)
+    out = np.zeros_like(x)
+    out[:, -1] = x[:, -1]
+    for t in reversed(range(x.shape[-1] - 1)):
+        out[:, t] = x[:, t] + gamma * out[:, t + 1]
+    return np.expand_dims(out, axis=-1)
+
+
+def test_return_condition_is_the_authors():
+    """R_t of every step = the official discounted reward-to-go from `start` divided by (max_path_length - start),
+    max_path_length 500 (scripts/mtdiff_p_meta.py), read at rtg[:, 0] as RTGActDataset.__getitem__ does."""
+    rewards = np.random.default_rng(0).uniform(0, 10, (3, 500))
+    got = md.return_condition(rewards, 0.99)
+    for start in (0, 1, 250, 499):
+        want = official_discount_cumsum(rewards[:, start:, None], 0.99)[:, :32] / (500 - start)
+        torch.testing.assert_close(got[:, start].double(), torch.as_tensor(want[:, 0, 0]), rtol=1e-6, atol=1e-6)
+    # a constant reward r: R_0 = r (1 - 0.99^500) / (0.01 * 500), R_499 = r
+    flat = md.return_condition(np.full((1, 500), 9.0), 0.99)
+    assert math.isclose(flat[0, 0].item(), 9 * (1 - 0.99**500) / 5, rel_tol=1e-5) and flat[0, -1].item() == 9
+
+
+def test_limits_map_the_data_to_plus_minus_one():
+    """(x - shift) / scale spans [-1, 1] on every varying dimension; a constant one maps to 0, the others untouched."""
+    x = np.stack([np.linspace(-3, 5, 9), np.full(9, 2.0), np.linspace(0, 1, 9)], 1)
+    shift, scale = md.limits(x)
+    z = (torch.as_tensor(x, dtype=torch.float32) - shift) / scale
+    torch.testing.assert_close(z.min(0).values, torch.tensor([-1.0, 0.0, -1.0]))
+    torch.testing.assert_close(z.max(0).values, torch.tensor([1.0, 0.0, 1.0]))
+    torch.testing.assert_close(scale, torch.tensor([4.0, 1.0, 0.5]))
+
+
+def test_plans_are_actions_within_the_data_limits():
+    """The planner diffuses normalised actions and returns raw ones: a model whose action limits are [0, 2] plans
+    within them (its clipped x^0 in [-1, 1], mapped back)."""
+    cfg = md.MTDiffConfig(n_layers=1, d_model=16, context_len=2, prompt_len=2, horizon=4, eval_horizon=3)
+    cfg.n_diffusion_steps, cfg.eval_denoise_steps = 10, 3
+    model = md.Policy(cfg).eval()
+    model.set_action_limits(torch.ones(ACT_DIM), torch.ones(ACT_DIM))
+    torch.manual_seed(0)
+    a = model.plan(torch.randn(5, 2, OBS_DIM), torch.ones(5), torch.randn(5, 2, OBS_DIM), torch.rand(5, 2, ACT_DIM))
+    assert a.min() >= 0 and a.max() <= 2 and a.std() > 0
+    assert {"act_shift", "act_scale"} <= set(model.state_dict())  # saved with the checkpoint
+
+
 TINY_ARGS = (
     "--tasks reach,push --n-layers 1 --d-model 32 --n-heads 2 --context-len 2 --prompt-len 2 --horizon 4 "
     "--eval-horizon 3 --n-diffusion-steps 10 --eval-denoise-steps 3 --iters 20 --batch-per-task 4 "
@@ -207,6 +253,13 @@ def test_train_and_evaluate(dataset, tmp_path):
     assert ck["model_args"]["eval_denoise_steps"] == 3 and ck["model_args"]["horizon"] == 4
     assert not all(torch.equal(ck["model"][k], ck["online_model"][k]) for k in ck["model"])  # EMA, not the weights
     assert {p.name for p in (tmp_path / "ck").glob("policy_*.pt")} == {"policy_10.pt", "policy_20.pt", "policy_last.pt"}
+    # the states min-max scaled (shift and scale as obs_mean / obs_std, which evaluate.py applies), R_t the official
+    assert ck["model_args"]["eval_return"] == 9.0 and torch.equal(ck["model"]["act_scale"], torch.ones(ACT_DIM))
+    obs = np.concatenate(
+        [np.load(dataset / f"{t}.npz")["observations"].reshape(-1, OBS_DIM) for t in ("reach-v3", "push-v3")]
+    )
+    z = (torch.as_tensor(obs, dtype=torch.float32) - ck["obs_mean"]) / ck["obs_std"]
+    assert z.min() >= -1 - 1e-5 and z.max() <= 1 + 1e-5 and math.isclose(z.max().item(), 1, abs_tol=1e-5)
     policy, _ = tp.load_policy(str(tmp_path / "ck" / "policy.pt"))
     assert isinstance(policy, md.Policy) and policy.cfg.eval_denoise_steps == 3
     ev = ["--tasks", "reach-v3", "--episodes-per-task", "2", "--envs-per-task", "2", "--no-cuda"]
