@@ -87,6 +87,7 @@ class SkillModelConfig:
     decoder_embedding: str = "shared"
     decoder_input_ln: bool = True
     decoder_positions: str = "token"
+    positions_before_ln: bool = False
     init: str = "gpt2"
 
 
@@ -263,13 +264,18 @@ class SkillModel(nn.Module):
         self.embed_step = nn.Embedding(horizon, d_model) if cfg.decoder_positions == "timestep" else None
         self.input_ln = nn.LayerNorm(d_model) if cfg.decoder_input_ln else None
         self.tokens_per_step = 3 if self.use_rg else 2
+        n_tokens, token_positions = 1 + self.tokens_per_step * horizon, cfg.decoder_positions == "token"
+        # per-token positions inside the transformer (after the input LayerNorm), or added to the tokens before it
+        # (--positions-before-ln: where the authors add their step embedding)
+        before = token_positions and cfg.positions_before_ln
+        self.pos_before_ln = nn.Parameter(torch.zeros(1, n_tokens, d_model)) if before else None
         self.decoder = CausalTransformer(
             cfg.n_layers,
             cfg.n_heads,
             d_model,
             cfg.dropout,
-            1 + self.tokens_per_step * horizon,
-            positions=cfg.decoder_positions == "token",
+            n_tokens,
+            positions=token_positions and not before,
             init=cfg.init,
         )
         self.action_head = nn.Linear(d_model, act_dim * (cfg.n_skills if cfg.multi_head else 1))
@@ -332,6 +338,8 @@ class SkillModel(nn.Module):
             per_step = [e + self.embed_step.weight[:T] for e in per_step]
         steps = torch.stack(per_step, 2).reshape(B, T * self.tokens_per_step, -1)  # [B, T*k, d]
         tokens = torch.cat([self.embed_skill(skill)[:, None], steps], 1)  # [B, 1+T*k, d]
+        if self.pos_before_ln is not None:
+            tokens = tokens + self.pos_before_ln[:, : tokens.shape[1]]
         x = self.decoder(tokens if self.input_ln is None else self.input_ln(tokens))  # [B, 1+T*k, d]
         state_pos = 1 + torch.arange(T, device=x.device) * self.tokens_per_step + (1 if self.use_rg else 0)
         out = self.action_head(x[:, state_pos])  # [B, T, A] or [B, T, M*A]
@@ -420,6 +428,9 @@ class Args:
     decoder_positions: Literal["timestep", "token"] = SkillModelConfig.decoder_positions
     """timestep: a learned embedding of the step h in the window added to the step's tokens, none on the skill
     token (official); token: a learned position embedding per token of the 1 + 3H"""
+    positions_before_ln: bool = SkillModelConfig.positions_before_ln
+    """--decoder-positions token: the per-token positions added to the tokens before the decoder's input LayerNorm
+    (where the authors add their step embedding); default: inside the transformer, after it"""
     init: Literal["gpt2", "torch"] = SkillModelConfig.init
     """gpt2: transformer-block Linear weights N(0, 0.02), biases 0 (official, HF GPT-2); torch: PyTorch's default"""
 

@@ -310,6 +310,7 @@ def prepare_training(run: FineTuneRun, data: dict, policy_ck: dict):
         augment=policy_args.augment,
         device=device,
         token_table=token_table,
+        past_end=policy_args.windows_past_end,
     )
     run.opt_p, run.sched_p = gr.make_optimizer(run.policy, policy_args)
     return ep_data, index, dec_params, sampler

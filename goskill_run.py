@@ -79,6 +79,12 @@ def check_skill_args(args) -> None:
         f"{args.extract_iters}), or the codebook is never fitted",
     )
     require(
+        not args.positions_before_ln or args.decoder_positions == "token",
+        "--positions-before-ln",
+        True,
+        f"--decoder-positions token (per-token positions), not {args.decoder_positions}",
+    )
+    require(
         args.warmup_steps < args.extract_iters,
         "--warmup-steps",
         args.warmup_steps,

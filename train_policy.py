@@ -152,6 +152,9 @@ class Args:
     augment: bool = True
     """GO-Skill: phase augmentation, decision sequences at every offset 0..H-1 (official `augment: true`);
     --no-augment: decision points at 0, H, 2H, ... only (the paper's text)"""
+    windows_past_end: bool = True
+    """training windows of K decisions may run past the episode's last decision, cut short there (15 % of
+    GO-Skill's at K = 10); --no-windows-past-end: every window ends inside the episode (official r_blank = 0)"""
     bc_hidden: int = BCConfig.hidden
     """--policy bc: hidden width of the MLP"""
     bc_layers: int = BCConfig.n_layers
@@ -370,6 +373,8 @@ class SequenceSampler:
     A window is K consecutive decisions p = o + stride * k of one episode. Phase augmentation (official
     `augment: true`): the offset o is drawn from 0..stride-1 at every sample, so GO-Skill's policy sees
     decision sequences at every phase of the H-step grid; augment=False keeps o = 0 (the paper's text).
+    The first decision of a window is uniform in -(K-1)..n-1 of the episode's n decisions (short at both ends,
+    the missing steps padding); past_end=False: in -(K-1)..n-K, every window ends inside (the authors' r_blank 0).
     """
 
     def __init__(
@@ -380,6 +385,7 @@ class SequenceSampler:
         augment: bool,
         device,
         token_table: torch.Tensor | None = None,
+        past_end: bool = True,
     ):
         first = next(iter(seqs.values()))
         cat = lambda k: torch.cat([s[k] for s in seqs.values()]).to(device)
@@ -391,7 +397,7 @@ class SequenceSampler:
         self.prompts = {k: v.to(device) for k, v in prompts.items() if k != "target_return"}
         self.stride, self.W = first["stride"], self.rtg.shape[1]
         self.n_offsets = self.stride if augment else 1
-        self.n_tasks, self.K, self.device = len(seqs), K, device
+        self.n_tasks, self.K, self.device, self.past_end = len(seqs), K, device, past_end
 
     def sample(self, per_task: int, gen: torch.Generator, only: int | None = None):
         """-> hist (rtg [B, K], states [B, K, S], tokens [B, K, X], timesteps [B, K]), prompt (the same, K*),
@@ -406,8 +412,10 @@ class SequenceSampler:
         ep = self.ep_offset[task] + (torch.rand(B, generator=gen, device=dev) * self.ep_count[task]).long()
         off = torch.randint(0, self.n_offsets, (B,), generator=gen, device=dev)
         n_dec = (self.W - 1 - off) // self.stride + 1  # decisions on this offset's grid
-        # first decision of the window in [-(K-1), n_dec-1], clipped to the episode: short histories at the start
-        si = (torch.rand(B, generator=gen, device=dev) * (n_dec + K - 1)).long() - (K - 1)
+        # first decision of the window in [-(K-1), n_dec-1] (past_end=False: [-(K-1), n_dec-K]), clipped to the
+        # episode: short histories at the start
+        n_starts = n_dec + K - 1 if self.past_end else n_dec
+        si = (torch.rand(B, generator=gen, device=dev) * n_starts).long() - (K - 1)
         start, length = si.clamp_min(0), torch.minimum(si + K, n_dec) - si.clamp_min(0)
         ar = torch.arange(K, device=dev)
         k = torch.minimum(start[:, None] + ar, n_dec[:, None] - 1)  # [B, K] decision index (= timestep)
@@ -600,8 +608,9 @@ def build_training(args: Args, run: PolicyData, tasks: list[str], device) -> tup
     token_table = token_table_of(run.skill_model)
     prompts = make_prompts(run.seqs, args.prompt_len, args.prompt_top_episodes, token_table)
     sampler = SequenceSampler(
-        seqs=run.seqs, prompts=prompts, K=args.context_len, augment=args.augment, device=device, token_table=token_table
-    )
+        seqs=run.seqs, prompts=prompts, K=args.context_len, augment=args.augment, device=device,
+        token_table=token_table, past_end=args.windows_past_end,
+    )  # fmt: skip
     max_timestep = (first["rtg"].shape[1] - 1) // first["stride"] + 1  # decisions per episode
     model = build_policy(args, run.skill_model, first["states"].shape[-1], max_timestep, len(tasks)).to(device)
     print(

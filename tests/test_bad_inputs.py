@@ -39,6 +39,11 @@ ARG_CASES = {
         with_flag(SKILL, "--kmeans-init-step", "60"),
         ["--kmeans-init-step 60", "never fitted"],
     ),
+    "positions-before-ln-timestep": (
+        "extract_skills",
+        [*SKILL, "--positions-before-ln", "--decoder-positions", "timestep"],
+        ["--positions-before-ln", "--decoder-positions token"],
+    ),
     "skill-d-model-heads": ("extract_skills", with_flag(SKILL, "--d-model", "31"), ["--d-model 31", "--n-heads 2"]),
     "skill-resume-nothing": ("extract_skills", [*SKILL, "--resume"], ["skills_last.pt", "--resume", "not found"]),
     "policy-iters-0": ("train_policy", with_flag(POLICY, "--iters", "0"), ["--iters 0"]),

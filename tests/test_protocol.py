@@ -101,6 +101,24 @@ def test_phase_augmented_sampler_produces_every_offset(augment):
     assert offsets == (set(range(H)) if augment else {0})
 
 
+@pytest.mark.parametrize("past_end", [True, False])
+def test_windows_past_the_episode_end(past_end):
+    """past_end: some windows start inside the episode and are cut short at its last decision (the default);
+    --no-windows-past-end (the authors' r_blank = 0): a window is short only at the episode start."""
+    seqs = hand_built_seqs("go-skill")
+    table = torch.randn(7, 4)
+    prompts = tp.make_prompts(seqs, K_STAR, TOP, table)
+    sampler = tp.SequenceSampler(seqs, prompts, K, False, "cpu", table, past_end=past_end)
+    n_dec = gu.EPISODE_LEN // H
+    hist, _, _, mask, _ = sampler.sample(2000, torch.Generator().manual_seed(0))
+    step, length = hist[3], mask.sum(1)
+    cut_at_end = (length < K) & (step[:, 0] > 0)
+    assert cut_at_end.any() == past_end
+    assert ((step.gather(1, (length - 1)[:, None]).squeeze(1) == n_dec - 1) & (length < K)).any() == past_end
+    assert (length[step[:, 0] > 0] == K).all() != past_end
+    assert (step[:, 0] == 0).any() and (length < K).any()  # short histories at the start either way
+
+
 def test_mh_policy_has_one_head_per_task():
     torch.manual_seed(0)
     pol = tiny_policy(

@@ -256,6 +256,25 @@ def test_goals_are_against_the_window_start():
         assert pred.shape == act.shape and pred.abs().max() <= 1
 
 
+def test_positions_before_the_input_layernorm():
+    """--positions-before-ln: the input LayerNorm sees the tokens plus the per-token positions (none inside the
+    transformer); by default it sees the tokens alone and the transformer adds its own."""
+    seen = {}
+    for before in (False, True):
+        torch.manual_seed(0)
+        model = tiny_model(positions_before_ln=before, decoder_input_ln=True).eval()
+        assert (model.decoder.pos is None) == before and (model.pos_before_ln is not None) == before
+        pos = model.pos_before_ln if before else model.decoder.pos
+        with torch.no_grad():
+            pos.normal_()
+        obs, act = random_windows(model)
+        hook = model.input_ln.register_forward_hook(lambda m, inp, out, b=before: seen.__setitem__(b, inp[0].clone()))
+        with torch.no_grad():
+            model(obs, act, 0.0)
+        hook.remove()
+    torch.testing.assert_close(seen[True] - seen[False], pos.expand_as(seen[True]).detach())
+
+
 @pytest.mark.parametrize(
     "kw", [{}, {"no_reached_goal": True}, {"multi_head": True}], ids=["default", "no-reached-goal", "multi-head"]
 )
