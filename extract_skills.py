@@ -43,6 +43,7 @@ from goskill_utils import (
     ACT_DIM,
     EPISODE_LEN,
     OBS_DIM,
+    CheckpointError,
     EpisodeData,
     build_from_checkpoint,
     check_finite,
@@ -472,6 +473,10 @@ class Args:
     """Table 1 "AE": skills encoded from the action sub-sequence a_{t:t+H-1} instead of the goal"""
     no_resampling: bool = False
     """Table 2: enhancement samples windows uniformly instead of uniformly per skill class"""
+    enhance_optimizer: Literal["fresh", "continue"] = "fresh"
+    """fresh: the enhancement trains the decoder with a new AdamW; continue: with the extraction's AdamW, its
+    moments and step count (the authors' interleaved loop; its learning rate is constant after the warm-up, which
+    ends inside extraction)"""
     multi_head: bool = SkillModelConfig.multi_head
     """MH-GO-Skill (Sec. 5.2): one action head per skill code in the decoder"""
 
@@ -709,12 +714,18 @@ def run_enhancement(
     opt_state=None,
     save=None,
     snapshot=None,
+    extract_opt=None,
 ):
     """Skill enhancement (Algorithm 1, bottom): G and the codebook frozen, the decoder alone retrained on
     batches drawn uniformly over skill classes (resampling; `--no-resampling`: uniformly over windows),
-    the same batch size as extraction. -> the decoder's optimiser (for the checkpoint)."""
+    the same batch size as extraction. -> the decoder's optimiser (for the checkpoint): a fresh AdamW, or
+    with --enhance-optimizer continue the extraction's `extract_opt` (its frozen parameters get no gradient,
+    so AdamW leaves them be)."""
     dec_params = freeze_encoder_and_codebook(model)
-    opt_e = torch.optim.AdamW(dec_params, lr=args.lr, weight_decay=args.weight_decay)
+    if args.enhance_optimizer == "continue":
+        opt_e = extract_opt
+    else:
+        opt_e = torch.optim.AdamW(dec_params, lr=args.lr, weight_decay=args.weight_decay)
     if opt_state is not None:
         opt_e.load_state_dict(opt_state)
     batch = len(data.tasks) * args.batch_per_task
@@ -819,10 +830,16 @@ def main(args: Args) -> None:
         run.checkpoint(model, step, "enhance", opt_e),
         os.path.join(args.output_dir, f"skills_enhance_{step - args.extract_iters}.pt"),
     )
+    resumed_enhance = run.start and ck["stage"] == "enhance"
+    if resumed_enhance and ck["args"].get("enhance_optimizer", "fresh") != args.enhance_optimizer:
+        raise CheckpointError(
+            f"{paths['_last']}: field 'args.enhance_optimizer': expected {args.enhance_optimizer} (this run's), "
+            f"found {ck['args'].get('enhance_optimizer', 'fresh')}; resume with the same --enhance-optimizer"
+        )
     opt_e = run_enhancement(
         model=model, data=data, index=index, eval_sets=eval_sets, args=args, gen=gen, amp=amp, writer=writer,
-        start=run.start, opt_state=ck["optimizer"] if run.start and ck["stage"] == "enhance" else None, save=save,
-        snapshot=snapshot,
+        start=run.start, opt_state=ck["optimizer"] if resumed_enhance else None, save=save, snapshot=snapshot,
+        extract_opt=opt,
     )  # fmt: skip
     finish_skill_run(run, model, per_skill_mse(model, data, eval_sets, amp), paths=paths, opts=(opt_e, opt, sched))
     report_peak_memory(device)
