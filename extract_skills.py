@@ -807,6 +807,12 @@ def main(args: Args) -> None:
     run, model, data, opt, sched, ck = start_skill_run(
         args, tasks, paths, device, gen, build_model=lambda obs_dim: SkillModel(model_config(args, obs_dim))
     )
+    resumed_enhance = run.start and ck["stage"] == "enhance"
+    if resumed_enhance and ck["args"].get("enhance_optimizer", "fresh") != args.enhance_optimizer:
+        raise CheckpointError(
+            f"{paths['_last']}: field 'args.enhance_optimizer': expected {args.enhance_optimizer} (this run's), "
+            f"found {ck['args'].get('enhance_optimizer', 'fresh')}; resume with the same --enhance-optimizer"
+        )
     writer = make_writer(args, f"{args.exp_name}__{args.seed}__{int(time.time())}")
 
     # skill extraction: G, codebook and decoder trained together (Algorithm 1, top)
@@ -830,12 +836,6 @@ def main(args: Args) -> None:
         run.checkpoint(model, step, "enhance", opt_e),
         os.path.join(args.output_dir, f"skills_enhance_{step - args.extract_iters}.pt"),
     )
-    resumed_enhance = run.start and ck["stage"] == "enhance"
-    if resumed_enhance and ck["args"].get("enhance_optimizer", "fresh") != args.enhance_optimizer:
-        raise CheckpointError(
-            f"{paths['_last']}: field 'args.enhance_optimizer': expected {args.enhance_optimizer} (this run's), "
-            f"found {ck['args'].get('enhance_optimizer', 'fresh')}; resume with the same --enhance-optimizer"
-        )
     opt_e = run_enhancement(
         model=model, data=data, index=index, eval_sets=eval_sets, args=args, gen=gen, amp=amp, writer=writer,
         start=run.start, opt_state=ck["optimizer"] if resumed_enhance else None, save=save, snapshot=snapshot,

@@ -198,7 +198,8 @@ def official_discount_cumsum(x, gamma):  # RTGActDataset.discount_cumsum, transc
 
 def test_return_condition_is_the_authors():
     """R_t of every step = the official discounted reward-to-go from `start` divided by (max_path_length - start),
-    max_path_length 500 (their MetaWorld training script, mtdiff_p_meta.py), read at rtg[:, 0] as RTGActDataset.__getitem__ does."""
+    max_path_length 500 (their MetaWorld training script, mtdiff_p_meta.py), read at rtg[:, 0] as
+    RTGActDataset.__getitem__ does."""
     rewards = np.random.default_rng(0).uniform(0, 10, (3, 500))
     got = md.return_condition(rewards, 0.99)
     for start in (0, 1, 250, 499):

@@ -930,32 +930,26 @@ def test_checkpoint_of_an_older_format_version_is_refused(tmp_path, skills_a):
         assert "\n" not in msg
 
 
-@pytest.mark.slow  # two tiny trainings
-def test_enhancement_continues_the_extraction_optimiser(dataset, tmp_path):
+@pytest.mark.slow  # a tiny training (the fresh control is the shared skills_a run)
+def test_enhancement_continues_the_extraction_optimiser(skills_a, dataset, tmp_path):
     """--enhance-optimizer continue: the final optimiser is the extraction's, its decoder entries stepped through
-    extraction and enhancement and the frozen encoder's left at the extraction's count; fresh (the default): a
-    decoder-only AdamW stepped by the enhancement alone. A resume with the other setting is one error line."""
+    extraction and enhancement and the frozen encoder's left at the extraction's count; fresh (the default,
+    skills_a): a decoder-only AdamW stepped by the enhancement alone. A resume with the other setting is one error
+    line before any work."""
+
+    def steps(ck: dict, decoder_only: bool) -> dict:  # parameter name -> AdamW step count
+        names = [n for n, _ in es.SkillModel(es.SkillModelConfig(**ck["model_args"])).named_parameters()]
+        if decoder_only:
+            names = [n for n in names if not n.startswith(("goal_encoder.", "vq.", "action_encoder."))]
+        return {names[i]: int(v["step"]) for i, v in ck["optimizer"]["state"].items()}
+
+    fresh = torch.load(skills_a.out / "skills.pt", weights_only=False)
+    assert set(steps(fresh, decoder_only=True).values()) == {40}  # SKILLS_A_ARGS: 60 + 40
     args = [*with_flag(TINY, "--kmeans-init-step", "2"), "--extract-iters", "6", "--enhance-iters", "4"]
-    args += ["--warmup-steps", "2", "--data-dir", dataset]
-    steps = {}
-    for mode in ("fresh", "continue"):
-        out = tmp_path / mode
-        run_stage("extract_skills", [*args, "--enhance-optimizer", mode, "--output-dir", out], tmp_path)
-        ck = torch.load(out / "skills.pt", weights_only=False)
-        model = es.SkillModel(es.SkillModelConfig(**ck["model_args"]))
-        names = [n for n, _ in model.named_parameters()]
-        state = ck["optimizer"]["state"]
-        if mode == "continue":  # param order = model.parameters(): every parameter in the one group
-            steps[mode] = {names[i]: int(state[i]["step"]) for i in state}
-        else:  # the decoder's parameters only
-            dec = [n for n in names if not n.startswith(("goal_encoder.", "vq.", "action_encoder."))]
-            steps[mode] = {dec[i]: int(state[i]["step"]) for i in state}
-    assert set(steps["fresh"].values()) == {4}
-    assert steps["continue"]["goal_encoder.0.weight"] == 6 and steps["continue"]["action_head.weight"] == 10
-    proc = run_cli(
-        "extract_skills",
-        [*with_flag(args, "--enhance-iters", "6"), "--enhance-optimizer", "continue", "--resume", "--output-dir",
-         tmp_path / "fresh"],
-        tmp_path,
-    )  # fmt: skip
-    assert_one_error_line(proc, "enhance_optimizer", "fresh")
+    args += ["--warmup-steps", "2", "--data-dir", dataset, "--output-dir", tmp_path / "continue"]
+    run_stage("extract_skills", [*args, "--enhance-optimizer", "continue"], tmp_path)
+    cont = steps(torch.load(tmp_path / "continue" / "skills.pt", weights_only=False), decoder_only=False)
+    assert cont["goal_encoder.0.weight"] == 6 and cont["action_head.weight"] == 10
+    proc = run_cli("extract_skills", [*with_flag(args, "--enhance-iters", "6"), "--resume"], tmp_path)
+    assert_one_error_line(proc, "enhance_optimizer", "continue")
+    assert "codes in use" not in proc.stdout  # refused before the labelling
