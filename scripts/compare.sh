@@ -41,7 +41,8 @@
 #              HarmoDT as its authors train it, one task's batch per iteration, ITERS iterations (harmodt) or
 #              10 x ITERS (harmodt-x10: the sequences every other method's ITERS steps see), its warm-up and mask
 #              schedule scaled to the run (official: 1e4 warm-up steps and 2000 mask updates of k_max 100 in 1e6
-#              iterations; here 1 % warm-up and 100 updates of k_max 200: each mask ends 0.5 % away from its start);
+#              iterations; here 1 % warm-up and 100 updates of k_max 200: each mask ends 0.5-1.2 % (harmodt) or
+#              1.7-2.4 % (harmodt-x10) of its entries away from its start on the quick start's data);
 #              official-go-skill: the authors' own code on the same data, sizes and iterations
 #              (scripts/official_parity.py; needs OFFICIAL_DIR, a local checkout of DarkDawn233/GoSkill, and
 #              `pip install -r scripts/requirements-official.txt`)
