@@ -31,7 +31,7 @@ class Block(nn.Module):
         # CPU attention in fp32 even under autocast: its bf16 backward is ~9x slower than fp32 here (profiled)
         on_cpu = x.device.type == "cpu"
         with torch.autocast("cpu", enabled=False) if on_cpu else contextlib.nullcontext():
-            if on_cpu:
+            if on_cpu and q.dtype in (torch.bfloat16, torch.float16):
                 q, k, v = q.float(), k.float(), v.float()
             y = F.scaled_dot_product_attention(
                 q, k, v, is_causal=True, dropout_p=self.dropout if self.training else 0.0

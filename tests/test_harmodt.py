@@ -67,7 +67,16 @@ class FixedBatches:
         return hist, prompt, target, mask, torch.full((len(target),), only)
 
 
-def test_a_training_step_is_the_authors_one_task_masked_step():
+@pytest.fixture
+def float64():
+    """Float64 throughout: the attention's key bias has a zero gradient in exact arithmetic, and in float32 its
+    round-off (which differs between two ways of computing the same step) is blown up to lr size by Adam."""
+    torch.set_default_dtype(torch.float64)
+    yield
+    torch.set_default_dtype(torch.float32)
+
+
+def test_a_training_step_is_the_authors_one_task_masked_step(float64):
     """Four iterations of harmo_step against the authors' step transcribed (official_step) from the same weights,
     masks and batches: the same weights after each, every entry outside the task's mask as it was, and the
     embeddings and head moved only inside their masks."""
