@@ -37,13 +37,12 @@ import torch.nn.functional as F
 
 from goskill_env import resolve_tasks
 from goskill_nn import CausalTransformer
-from goskill_report import skill_distribution_outputs
+from goskill_report import extraction_stats, per_skill_mse, skill_distribution_outputs, skill_eval_sets
 from goskill_run import check_skill_args, finish_skill_run, skill_output_paths, start_skill_run
 from goskill_utils import (
     ACT_DIM,
     EPISODE_LEN,
     OBS_DIM,
-    CheckpointError,
     EpisodeData,
     build_from_checkpoint,
     check_finite,
@@ -51,6 +50,7 @@ from goskill_utils import (
     ensure_writable,
     load_checkpoint,
     make_writer,
+    print_rate,
     progress,
     report_peak_memory,
     save_atomic,
@@ -558,11 +558,7 @@ def run_extraction(
             check_finite(loss, "extraction (action MSE + L_VQ)", step)
             save(step + 1)
     if start < args.extract_iters:
-        el = time.time() - t0
-        print(
-            f"extraction: {args.extract_iters - start} iterations in {el:.0f}s "
-            f"({el / max(1, args.extract_iters - start):.3f} s/iteration)"
-        )
+        print_rate("extraction", args.extract_iters - start, t0)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -631,28 +627,16 @@ def label_all_windows(model: SkillModel, data: EpisodeData, args, writer):
     index the windows by skill for enhancement's class-uniform sampling. Writes the task x skill
     distribution. -> (index, eval_sets): eval_sets holds up to 256 fixed windows per code for per-skill MSE."""
     labels, index = index_windows_by_skill(model, data)
-    sorted_ep, sorted_t, classes, counts, offsets = index
     skill_distribution_outputs(
-        labels=labels.clamp_min(0),
-        task_of_ep=data.task_of_ep,
-        tasks=data.tasks,
-        M=args.n_skills,
-        out_dir=args.output_dir,
-        name="skill_distribution",
-        writer=writer,
-        step=args.extract_iters,
-    )
+        labels=labels.clamp_min(0), task_of_ep=data.task_of_ep, tasks=data.tasks, M=args.n_skills,
+        out_dir=args.output_dir, name="skill_distribution", writer=writer, step=args.extract_iters,
+    )  # fmt: skip
+    classes, counts = index[2], index[3]
     print(
         f"codes in use over the data: {len(classes)} of {args.n_skills}; windows per code: "
         f"{dict(zip(classes.tolist(), counts.tolist()))}"
     )
-    eval_gen = torch.Generator(device=data.device)
-    eval_gen.manual_seed(12345)
-    eval_sets = {}
-    for c, n, o in zip(classes.tolist(), counts.tolist(), offsets.tolist()):
-        pos = o + torch.randperm(n, generator=eval_gen, device=data.device)[:256]
-        eval_sets[c] = (sorted_ep[pos], sorted_t[pos])
-    return index, eval_sets
+    return index, skill_eval_sets(index)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -702,20 +686,9 @@ def enhancement_step(
 
 
 def run_enhancement(
-    model: SkillModel,
-    data: EpisodeData,
-    index,
-    eval_sets,
-    args,
-    gen,
-    amp,
-    writer,
-    start: int = 0,
-    opt_state=None,
-    save=None,
-    snapshot=None,
-    extract_opt=None,
-):
+    model: SkillModel, data: EpisodeData, index, eval_sets, args, gen, amp, writer, start: int = 0, opt_state=None,
+    save=None, snapshot=None, extract_opt=None,
+):  # fmt: skip
     """Skill enhancement (Algorithm 1, bottom): G and the codebook frozen, the decoder alone retrained on
     batches drawn uniformly over skill classes (resampling; `--no-resampling`: uniformly over windows),
     the same batch size as extraction. -> the decoder's optimiser (for the checkpoint): a fresh AdamW, or
@@ -743,7 +716,7 @@ def run_enhancement(
             writer.add_scalar("charts/iters_per_second", sps, step)
             bar.set_postfix(mse=f"{mse.item():.4f}", it_s=f"{sps:.1f}")
         if step % (args.log_every * 10) == 0 or step == total_iters - 1:
-            for k, v in per_skill_mse(model, data, eval_sets, amp).items():
+            for k, v in per_skill_mse(model, data, eval_sets, amp, action_mse).items():
                 writer.add_scalar(f"skills/mse_skill_{k:02d}", v, step)
         if (step + 1) % args.save_every == 0 and save is not None:
             check_finite(mse, "enhancement (action MSE)", step)
@@ -751,26 +724,8 @@ def run_enhancement(
         if snapshot is not None and args.snapshot_every and (step + 1 - args.extract_iters) % args.snapshot_every == 0:
             snapshot(step + 1, opt_e)
     if total_iters > first:
-        el = time.time() - t0
-        print(
-            f"enhancement: {total_iters - first} iterations in {el:.0f}s ({el / (total_iters - first):.3f} s/iteration)"
-        )
+        print_rate("enhancement", total_iters - first, t0)
     return opt_e
-
-
-# ----------------------------------------------------------------------------------------------
-# Diagnostics: per-skill action MSE, the task x skill distribution
-# ----------------------------------------------------------------------------------------------
-def per_skill_mse(model: SkillModel, data: EpisodeData, eval_sets: dict, amp) -> dict:
-    """Decoder action MSE on a fixed sample of windows of each skill class (dropout off)."""
-    model.eval()
-    out = {}
-    with torch.no_grad(), amp:
-        for k, (ep, t) in eval_sets.items():
-            o, a = data.windows(ep, t, model.H)
-            out[k] = float(action_mse(model(o, a, 0.0)[0], a).mean())
-    model.train()
-    return out
 
 
 # ----------------------------------------------------------------------------------------------
@@ -789,16 +744,6 @@ def model_config(args: Args, obs_dim: int) -> SkillModelConfig:
     return SkillModelConfig(obs_dim=obs_dim, act_dim=ACT_DIM, **{n: getattr(args, n) for n in names})
 
 
-def extraction_stats(model: SkillModel, data: EpisodeData, index: tuple, eval_sets: dict, amp) -> dict:
-    """skill_stats.json after extraction: the codes in use, windows per code, per-skill decoder MSE."""
-    classes, counts = index[2], index[3]
-    return {
-        "codes_in_use": len(classes),
-        "windows_per_code": dict(zip(map(str, classes.tolist()), counts.tolist())),
-        "mse_per_skill_after_extraction": {str(k): v for k, v in per_skill_mse(model, data, eval_sets, amp).items()},
-    }
-
-
 def main(args: Args) -> None:
     check_skill_args(args)
     tasks, paths = resolve_tasks(args.tasks), skill_output_paths(args)
@@ -808,11 +753,6 @@ def main(args: Args) -> None:
         args, tasks, paths, device, gen, build_model=lambda obs_dim: SkillModel(model_config(args, obs_dim))
     )
     resumed_enhance = run.start and ck["stage"] == "enhance"
-    if resumed_enhance and ck["args"].get("enhance_optimizer", "fresh") != args.enhance_optimizer:
-        raise CheckpointError(
-            f"{paths['_last']}: field 'args.enhance_optimizer': expected {args.enhance_optimizer} (this run's), "
-            f"found {ck['args'].get('enhance_optimizer', 'fresh')}; resume with the same --enhance-optimizer"
-        )
     writer = make_writer(args, f"{args.exp_name}__{args.seed}__{int(time.time())}")
 
     # skill extraction: G, codebook and decoder trained together (Algorithm 1, top)
@@ -824,7 +764,7 @@ def main(args: Args) -> None:
     # label every window (stride 1) with its skill: frozen G and codebook
     index, eval_sets = label_all_windows(model, data, args, writer)
     if run.start <= args.extract_iters:
-        run.stats = extraction_stats(model, data, index, eval_sets, amp)
+        run.stats = extraction_stats(index, per_skill_mse(model, data, eval_sets, amp, action_mse))
         extracted = run.checkpoint(model, args.extract_iters, "extract", opt, sched)
         save_atomic(extracted, paths["_last"])  # first: a run stopped from here on resumes with these skills
         save_atomic(extracted, paths["_extract"])
@@ -841,7 +781,9 @@ def main(args: Args) -> None:
         start=run.start, opt_state=ck["optimizer"] if resumed_enhance else None, save=save, snapshot=snapshot,
         extract_opt=opt,
     )  # fmt: skip
-    finish_skill_run(run, model, per_skill_mse(model, data, eval_sets, amp), paths=paths, opts=(opt_e, opt, sched))
+    finish_skill_run(
+        run, model, per_skill_mse(model, data, eval_sets, amp, action_mse), paths=paths, opts=(opt_e, opt, sched)
+    )
     report_peak_memory(device)
     writer.close()
 

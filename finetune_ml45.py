@@ -58,6 +58,7 @@ from goskill_utils import (
     load_datasets,
     make_writer,
     pooled_stats,
+    print_rate,
     require,
     require_counts,
     require_obs_dim,
@@ -343,8 +344,7 @@ def finetune_side_by_side(run: FineTuneRun, ep_data, index, dec_params, sampler,
             run.writer.add_scalar("losses/policy_loss", loss.item(), it)
         if it % args.eval_every == 0 and it < args.iters:
             curve.append(run.evaluate(it))
-    el = time.time() - t0
-    print(f"fine-tuning: {args.iters} iterations in {el:.0f}s ({el / max(1, args.iters):.3f} s/iteration)")
+    print_rate("fine-tuning", args.iters, t0)
     return curve
 
 

@@ -2,8 +2,8 @@
 prints or writes besides its model, and the summaries of several runs.
 
 - skills: the task x skill usage table and heatmap (paper Figure 7; `skill_distribution_outputs`, written by
-  extract_skills.py after labelling and by evaluate.py while acting), the per-skill MSE table
-  (`print_skill_table`);
+  extract_skills.py after labelling and by evaluate.py while acting), the per-skill decoder
+  error (`skill_eval_sets`, `per_skill_mse`, `extraction_stats`) and its table (`print_skill_table`);
 - one evaluation: the per-task results table (`markdown_table`);
 - datasets: the data picture and split tables collect_sac.py prints after every collection (`summarize_datasets`),
   and the quality measures of scripts/data_quality.py (`task_quality`, `data_quality`);
@@ -70,6 +70,42 @@ def skill_distribution_outputs(
         writer.add_figure(f"charts/{name}", fig, step)
     plt.close(fig)
     return table
+
+
+def skill_eval_sets(index: tuple, per_skill: int = 256, seed: int = 12345) -> dict:
+    """Up to `per_skill` fixed windows (episodes, starts) of each skill class of a class-sorted window index
+    (extract_skills.build_skill_index), on its device: the per-skill decoder error's windows."""
+    sorted_ep, sorted_t, classes, counts, offsets = index
+    gen = torch.Generator(device=sorted_ep.device)
+    gen.manual_seed(seed)
+    sets = {}
+    for c, n, o in zip(classes.tolist(), counts.tolist(), offsets.tolist()):
+        pos = o + torch.randperm(n, generator=gen, device=sorted_ep.device)[:per_skill]
+        sets[c] = (sorted_ep[pos], sorted_t[pos])
+    return sets
+
+
+def per_skill_mse(model, data, eval_sets: dict, amp, mse) -> dict:
+    """A skill model's decoder error `mse(prediction, actions)` [B] on the fixed windows of each skill class
+    (skill_eval_sets), dropout off."""
+    model.eval()
+    out = {}
+    with torch.no_grad(), amp:
+        for k, (ep, t) in eval_sets.items():
+            o, a = data.windows(ep, t, model.H)
+            out[k] = float(mse(model(o, a, 0.0)[0], a).mean())
+    model.train()
+    return out
+
+
+def extraction_stats(index: tuple, mse_per_skill: dict) -> dict:
+    """skill_stats.json after extraction: the codes in use, windows per code, per-skill decoder MSE."""
+    classes, counts = index[2], index[3]
+    return {
+        "codes_in_use": len(classes),
+        "windows_per_code": dict(zip(map(str, classes.tolist()), counts.tolist())),
+        "mse_per_skill_after_extraction": {str(k): v for k, v in mse_per_skill.items()},
+    }
 
 
 def print_skill_table(stats: dict) -> None:

@@ -204,6 +204,12 @@ def resume_skills(path: str, model, model_args: dict, tasks: list, fingerprint: 
             f"(--extract-iters {args.extract_iters}, --enhance-iters {args.enhance_iters}); "
             f"a checkpoint is never rewound"
         )
+    saved_opt = ck["args"].get("enhance_optimizer", "fresh")
+    if ck["stage"] == "enhance" and saved_opt != args.enhance_optimizer:
+        raise CheckpointError(
+            f"{path}: field 'args.enhance_optimizer': expected {args.enhance_optimizer} (this run's), "
+            f"found {saved_opt}; resume with the same --enhance-optimizer"
+        )
     if ck["stage"] == "extract":  # an "enhance" checkpoint holds the decoder-only optimiser (run_enhancement)
         opt.load_state_dict(ck["optimizer"])
         sched.load_state_dict(ck["scheduler"])

@@ -708,6 +708,12 @@ def check_finite(loss: torch.Tensor, what: str, step: int) -> None:
         )
 
 
+def print_rate(what: str, n: int, t0: float) -> None:
+    """'<what>: n iterations in Xs (Y s/iteration)' at the end of a loop of n iterations started at time t0."""
+    el = time.time() - t0
+    print(f"{what}: {n} iterations in {el:.0f}s ({el / max(1, n):.3f} s/iteration)")
+
+
 def hyperparameter_table(args) -> str:
     """The run's arguments as the Markdown table TensorBoard shows under TEXT (CleanRL's convention)."""
     return "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items())

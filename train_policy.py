@@ -67,6 +67,7 @@ from goskill_utils import (
     load_datasets,
     make_writer,
     pooled_stats,
+    print_rate,
     progress,
     report_peak_memory,
     require_obs_dim,
@@ -646,8 +647,7 @@ def train_loop(
         if save_due(step, args):
             save(step)
             print(f"iteration {step}: loss {losses[-100:].mean().item():.4f}")
-    el = time.time() - t0
-    print(f"{name}: {args.iters - start} iterations in {el:.0f}s ({el / max(1, args.iters - start):.3f} s/iteration)")
+    print_rate(name, args.iters - start, t0)
 
 
 def main(args: Args) -> None:

@@ -57,6 +57,7 @@ from goskill_utils import (  # noqa: E402
     cli,
     load_checkpoint,
     make_writer,
+    print_rate,
     progress,
     require,
     require_counts,
@@ -494,8 +495,7 @@ def main(args: Args) -> None:
             bar.set_postfix(loss=f"{loss.item():.4f}")
         if gr.save_due(done, args):
             save(done)
-    el = time.time() - t0
-    print(f"mtdiff-p: {args.iters - start} iterations in {el:.0f}s ({el / max(1, args.iters - start):.3f} s/iteration)")
+    print_rate("mtdiff-p", args.iters - start, t0)
     save_atomic(ckpt(max(start, args.iters)), os.path.join(args.output_dir, "policy.pt"))
     print(f"wrote {os.path.join(args.output_dir, 'policy.pt')}")
     writer.close()
