@@ -292,12 +292,8 @@ class SeqPolicy(nn.Module):
         obs_dim, token_dim, d_model, max_timestep = cfg.obs_dim, cfg.token_dim, cfg.d_model, cfg.max_timestep
         self.prompt_layernorm = cfg.prompt_layernorm
         self.use_prompt, self.output, self.K = cfg.use_prompt, cfg.output, cfg.context_len
-        self.token_dim, self.max_timestep, self.out_dim, self.n_task_heads = (
-            token_dim,
-            max_timestep,
-            cfg.out_dim,
-            cfg.n_task_heads,
-        )
+        self.token_dim, self.max_timestep, self.out_dim = token_dim, max_timestep, cfg.out_dim
+        self.n_task_heads = cfg.n_task_heads
         self.embed_rtg, self.embed_state = nn.Linear(1, d_model), nn.Linear(obs_dim, d_model)
         self.embed_token, self.embed_time = nn.Linear(token_dim, d_model), nn.Embedding(max_timestep, d_model)
         if cfg.use_prompt:
@@ -379,15 +375,9 @@ class SequenceSampler:
     """
 
     def __init__(
-        self,
-        seqs: dict[str, dict],
-        prompts: dict,
-        K: int,
-        augment: bool,
-        device,
-        token_table: torch.Tensor | None = None,
-        past_end: bool = True,
-    ):
+        self, seqs: dict[str, dict], prompts: dict, K: int, augment: bool, device,
+        token_table: torch.Tensor | None = None, past_end: bool = True,
+    ):  # fmt: skip
         first = next(iter(seqs.values()))
         cat = lambda k: torch.cat([s[k] for s in seqs.values()]).to(device)
         self.rtg, self.states, self.targets = cat("rtg"), cat("states"), cat("targets")
@@ -491,16 +481,11 @@ def prepare(args, tasks: list[str], device, skill_ck_path: str | None, obs_stats
     horizon = skill_model.H if skill_model is not None else 1
     seqs = {
         t: build_sequences(
-            kind=args.policy,
-            data=data[t],
-            skill_model=skill_model,
-            obs_mean=mean,
-            obs_std=std,
-            return_scale=args.return_scale,
-            horizon=horizon,
+            kind=args.policy, data=data[t], skill_model=skill_model, obs_mean=mean, obs_std=std,
+            return_scale=args.return_scale, horizon=horizon,
         )
         for t in tasks
-    }
+    }  # fmt: skip
     benchmark_seed = data[tasks[0]]["metadata"]["benchmark_seed"]
     if skill_ck is not None and skill_ck["benchmark_seed"] != benchmark_seed:
         raise CheckpointError(
@@ -528,14 +513,10 @@ def build_policy(args, skill_model, obs_dim: int, max_timestep: int, n_tasks: in
     else:
         token_dim, out_dim, output = ACT_DIM, ACT_DIM, "action"
     derived = dict(
-        obs_dim=obs_dim,
-        token_dim=token_dim,
-        out_dim=out_dim,
-        max_timestep=max_timestep,
+        obs_dim=obs_dim, token_dim=token_dim, out_dim=out_dim, max_timestep=max_timestep, output=output,
         use_prompt=args.policy in ("go-skill", "prompt-dt", "mh-prompt-dt"),
-        output=output,
         n_task_heads=n_tasks if args.policy.startswith("mh-") else 1,
-    )
+    )  # fmt: skip
     # every other PolicyConfig field from the Args field of the same name (sizes, prompt_layernorm, init, ...)
     by_name = {f.name: getattr(args, f.name) for f in fields(PolicyConfig) if f.name not in derived}
     return SeqPolicy(PolicyConfig(**derived, **by_name))
@@ -557,21 +538,9 @@ def policy_step(model, opt, sched, sampler, args, gen, amp):
 
 
 def train_steps(
-    model,
-    opt,
-    sched,
-    sampler,
-    args,
-    gen,
-    amp,
-    n_steps: int,
-    start: int = 0,
-    writer=None,
-    desc="policy",
-    log_prefix: str = "",
-    total: int | None = None,
-    step_fn=None,
-):
+    model, opt, sched, sampler, args, gen, amp, n_steps: int, start: int = 0, writer=None, desc="policy",
+    log_prefix: str = "", total: int | None = None, step_fn=None,
+):  # fmt: skip
     """The policy's training loop (Algorithm 2); also driven by finetune_ml45.py. Returns the losses as one
     tensor (kept on the device: no host sync per step; `.item()` only at log time). `total`: the run's last
     iteration, so the progress line counts the whole run, not this stretch between two saves. `step_fn`: a
