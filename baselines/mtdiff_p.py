@@ -108,8 +108,8 @@ class Args(tp.Args):
     eval_denoise_steps: int = 10
     """denoising steps at deployment: N > 0, DDIM with N evenly spaced steps (eta 0); 0, the full DDPM chain of
     --n-diffusion-steps (official). Each step is two forward passes (guidance) per env step: a 500-step episode
-    costs 500 x 2N forwards, 10 000 at N = 10 and 200 000 for the 200-step chain (docs/results.md, "MTDiff-P's
-    sampler": the same success within noise, 20x the wall time); stored in the checkpoint, evaluate.py uses it"""
+    costs 500 x 2N forwards, 10 000 at N = 10 and 200 000 for the 200-step chain (20x; scripts/mtdiff_sampler.sh
+    runs both on the same positions); stored in the checkpoint, evaluate.py uses it"""
     discount: float = 0.99
     """the return condition's discount (official RTGActDataset discount 0.99)"""
     eval_return: float = 9.0
