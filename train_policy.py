@@ -153,9 +153,9 @@ class Args:
     augment: bool = True
     """GO-Skill: phase augmentation, decision sequences at every offset 0..H-1 (official `augment: true`);
     --no-augment: decision points at 0, H, 2H, ... only (the paper's text)"""
-    windows_past_end: bool = True
-    """training windows of K decisions may run past the episode's last decision, cut short there (15 % of
-    GO-Skill's at K = 10); --no-windows-past-end: every window ends inside the episode (official r_blank = 0)"""
+    windows_past_end: bool = False
+    """GO-Skill's training windows of K decisions may run past the episode end, cut short there (15 % at K = 10);
+    off (default): never (official r_blank = 0). The flat DTs' windows always may (Prompt-DT's get_batch)"""
     bc_hidden: int = BCConfig.hidden
     """--policy bc: hidden width of the MLP"""
     bc_layers: int = BCConfig.n_layers
@@ -579,7 +579,7 @@ def build_training(args: Args, run: PolicyData, tasks: list[str], device) -> tup
     prompts = make_prompts(run.seqs, args.prompt_len, args.prompt_top_episodes, token_table)
     sampler = SequenceSampler(
         seqs=run.seqs, prompts=prompts, K=args.context_len, augment=args.augment, device=device,
-        token_table=token_table, past_end=args.windows_past_end,
+        token_table=token_table, past_end=args.windows_past_end or args.policy != "go-skill",
     )  # fmt: skip
     max_timestep = (first["rtg"].shape[1] - 1) // first["stride"] + 1  # decisions per episode
     model = build_policy(args, run.skill_model, first["states"].shape[-1], max_timestep, len(tasks)).to(device)

@@ -30,8 +30,8 @@
 #              (focal alone: the Table 2 ablation above)
 #              kmeans-at-0: the codebook's k-means at extraction step 0 (the authors'), not after 1/6 of extraction;
 #              positions-before-ln: the decoder's per-token positions added before its input LayerNorm (the
-#              authors' order), not after; windows-inside: policy training windows never past the episode end
-#              (the authors'), not cut short there; enhance-continue: the enhancement continues the extraction's
+#              authors' order), not after; windows-past-end: GO-Skill's policy training windows may run past the
+#              episode end, cut short there (the authors' never do, the default); enhance-continue: the enhancement continues the extraction's
 #              optimiser (the authors'), not a fresh AdamW
 #              prompt-dt-first-policy, mtdt-first-policy: the flat DTs with the policy's first layout (LayerNorm
 #              over the prompt too, PyTorch init; the DTs' loss is the action MSE either way)
@@ -99,7 +99,7 @@ job() {  # job <quality> <method> <seed>: train and evaluate one run
     first-policy) xp=$FIRST_POLICY ;;
     kmeans-at-0) km=0 ;;  # the authors': the codebook set by k-means of the untrained encoder's goals at step 0
     positions-before-ln) xs="--positions-before-ln" ;;  # the authors' order: positions, then the input LayerNorm
-    windows-inside) xp="--no-windows-past-end" ;;  # the authors': policy windows never run past the episode end
+    windows-past-end) xp="--windows-past-end" ;;  # GO-Skill's policy windows may run past the episode end
     enhance-continue) xs="--enhance-optimizer continue" ;;  # the authors': the enhancement keeps extraction's AdamW
     prompt-dt-first-policy|mtdt-first-policy) xp=$FIRST_DT ;;  # the flat DTs: no skill loss to swap
     no-augment) xp="--no-augment" ;;

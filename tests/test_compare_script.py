@@ -97,15 +97,15 @@ def test_baselines_get_their_budget_and_flags(tmp_path):
 def test_single_swaps_and_mtdiff_flags(tmp_path):
     """#56's single swaps each change one flag on top of the defaults; MTDiff-P keeps the stage's official batch,
     no warm-up and its default sampler."""
-    methods = "go-skill positions-before-ln windows-inside enhance-continue kmeans-at-0 mtdiff-p"
+    methods = "go-skill positions-before-ln windows-past-end enhance-continue kmeans-at-0 mtdiff-p"
     calls = run_compare(tmp_path, methods, ITERS="2000")
     extract, policy = by_method(calls, "extract_skills.py"), by_method(calls, "train_policy.py")
     base_x, base_p = extract["go-skill"], policy["go-skill"]
     strip = lambda argv: [a for a in argv if "/" not in a]  # without the per-run paths
     assert set(strip(extract["positions-before-ln"])) - set(strip(base_x)) == {"--positions-before-ln"}
     assert strip(policy["positions-before-ln"]) == strip(base_p)
-    assert set(strip(policy["windows-inside"])) - set(strip(base_p)) == {"--no-windows-past-end"}
-    assert strip(extract["windows-inside"]) == strip(base_x)
+    assert set(strip(policy["windows-past-end"])) - set(strip(base_p)) == {"--windows-past-end"}
+    assert strip(extract["windows-past-end"]) == strip(base_x)
     assert set(strip(extract["enhance-continue"])) - set(strip(base_x)) == {"--enhance-optimizer", "continue"}
     assert strip(policy["enhance-continue"]) == strip(base_p)
     assert flag(extract["kmeans-at-0"], "--kmeans-init-step") == "0"

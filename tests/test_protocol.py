@@ -119,6 +119,21 @@ def test_windows_past_the_episode_end(past_end):
     assert (step[:, 0] == 0).any() and (length < K).any()  # short histories at the start either way
 
 
+@pytest.mark.parametrize("policy", ["go-skill", "prompt-dt"])
+def test_default_windows_are_the_authors(policy):
+    """By default GO-Skill's training windows never run past the episode end (the authors' r_blank = 0) and the
+    flat DTs' do (Prompt-DT's get_batch); --windows-past-end lets GO-Skill's run past it too."""
+    skill = tiny_skill_model() if policy == "go-skill" else None
+    seqs = hand_built_seqs(policy)
+    run = tp.PolicyData({}, skill, None, seqs, torch.zeros(OBS_DIM), torch.ones(OBS_DIM), H, 0)
+    small = dict(policy=policy, n_layers=1, d_model=16, n_heads=2, context_len=K, prompt_len=K_STAR,
+                 prompt_top_episodes=TOP)  # fmt: skip
+    for past_end in (False, True):
+        args = tp.Args(**small, **({"windows_past_end": True} if past_end else {}))
+        sampler = tp.build_training(args, run, list(seqs), "cpu")[1]
+        assert sampler.past_end == (past_end or policy != "go-skill")
+
+
 def test_mh_policy_has_one_head_per_task():
     torch.manual_seed(0)
     pol = tiny_policy(
