@@ -31,8 +31,8 @@
 #              kmeans-at-0: the codebook's k-means at extraction step 0 (the authors'), not after 1/6 of extraction;
 #              positions-before-ln: the decoder's per-token positions added before its input LayerNorm (the
 #              authors' order), not after; windows-past-end: GO-Skill's policy training windows may run past the
-#              episode end, cut short there (the authors' never do, the default); enhance-continue: the enhancement continues the extraction's
-#              optimiser (the authors'), not a fresh AdamW
+#              episode end, cut short there (the authors' never do, the default); enhance-continue: the
+#              enhancement continues the extraction's optimiser (the authors'), not a fresh AdamW
 #              prompt-dt-first-policy, mtdt-first-policy: the flat DTs with the policy's first layout (LayerNorm
 #              over the prompt too, PyTorch init; the DTs' loss is the action MSE either way)
 #              harmodt, mtdiff-p: the paper's two other baselines (baselines/harmodt.py, baselines/mtdiff_p.py;
