@@ -8,7 +8,8 @@ prints or writes besides its model, and the summaries of several runs.
 - datasets: the data picture and split tables collect_sac.py prints after every collection (`summarize_datasets`),
   and the quality measures of scripts/data_quality.py (`task_quality`, `data_quality`);
 - several runs (scripts/report.py, `evaluate.py --aggregate / --plot`): mean +- std over seeds (`aggregate`), the
-  Figure 5 chart and tables (`plot_comparison`), the Figure 8 transfer curves (`transfer_curves`); `report` runs one.
+  Figure 5 chart and tables (`plot_comparison`), the Figure 8 transfer curves (`transfer_curves`), Figure 7's data
+  against deployment skill usage (`skill_usage_comparison`); `report` runs one.
 """
 
 from __future__ import annotations
@@ -487,11 +488,75 @@ def transfer_curves(paths: list[str], out_dir: str) -> None:
     print("\n".join(lines))
 
 
-def report(aggregate_paths: list[str], plot_paths: list[str], transfer_paths: list[str], output_dir: str) -> None:
-    """scripts/report.py (and `evaluate.py --aggregate / --plot`): exactly one of the three summaries."""
-    if sum(map(bool, (aggregate_paths, plot_paths, transfer_paths))) != 1:
-        raise GoSkillError("give one of --aggregate FILES, --plot FILES or --transfer FILES")
+def usage_fractions(p: str, name: str) -> tuple[list[str], np.ndarray]:
+    """(tasks, fraction [tasks, M]) of a skill_distribution_outputs file `name`.json, each row over its counts."""
+    try:
+        with open(p) as f:
+            d = json.load(f)
+    except (OSError, json.JSONDecodeError) as e:
+        raise GoSkillError(f"{p}: unreadable skill usage file ({type(e).__name__}: {e})") from None
+    for key in ("tasks", "counts"):
+        if not isinstance(d, dict) or not isinstance(d.get(key), list):
+            raise GoSkillError(f"{p}: key '{key}': expected a list (not a {name}.json of a task x skill table)")
+    counts = np.asarray(d["counts"], np.float64)
+    if counts.shape[:1] != (len(d["tasks"]),) or counts.ndim != 2:
+        raise GoSkillError(f"{p}: key 'counts': expected one row of skill counts per task")
+    return d["tasks"], counts / np.maximum(counts.sum(1, keepdims=True), 1)
+
+
+def effective_skills(f: np.ndarray) -> np.ndarray:
+    """exp(entropy) of each row of a fraction table: the number of equally used skills it amounts to."""
+    return np.exp(-(f * np.log(np.where(f > 0, f, 1))).sum(1))
+
+
+def skill_usage_comparison(paths: list[str], out_dir: str) -> dict:
+    """Figure 7 as numbers, from pairs (extract_skills.py's skill_distribution.json, evaluate.py's
+    skill_usage_eval.json), one pair per run. Per task: the total variation distance between the data's skill
+    histogram (every window) and deployment's (every decision), 0.5 * sum_z |p_data(z) - p_eval(z)|; the
+    effective number of skills (exp entropy) of each; and the share of deployment's decisions on skills that hold
+    under 1 % of the task's windows in the data. -> skill_usage.{json,md}: per task the mean over the runs, and the
+    mean over tasks as mean +- std over the runs."""
+    if not paths or len(paths) % 2:
+        raise GoSkillError("--skill-usage takes pairs: <run>/skill_distribution.json <results>/skill_usage_eval.json")
+    keys = ("tv", "skills_data", "skills_eval", "rare_in_data")
+    runs = []
+    for data_path, eval_path in zip(paths[::2], paths[1::2]):
+        tasks, p = usage_fractions(data_path, "skill_distribution")
+        eval_tasks, q = usage_fractions(eval_path, "skill_usage_eval")
+        if eval_tasks != tasks or q.shape != p.shape:
+            raise GoSkillError(f"{eval_path}: keys 'tasks' / 'counts': expected the tasks and skills of {data_path}")
+        values = (0.5 * np.abs(p - q).sum(1), effective_skills(p), effective_skills(q), (q * (p < 0.01)).sum(1))
+        runs.append(dict(zip(keys, values)))
+    res = {
+        "tasks": tasks,
+        "pairs": [list(x) for x in zip(paths[::2], paths[1::2])],
+        "per_task": {k: np.mean([r[k] for r in runs], 0).round(4).tolist() for k in keys},
+        "mean": {k: float(np.mean([r[k].mean() for r in runs])) for k in keys},
+        "std": {k: float(np.std([r[k].mean() for r in runs])) for k in keys},
+    }
+    head = "TV(data, deployment) | skills in the data | skills at deployment | decisions on skills < 1 % of the data"
+    lines = [f"| task | {head} |", "|---|---|---|---|---|"]
+    for i, t in enumerate(tasks):
+        lines.append(f"| {t} | " + " | ".join(f"{res['per_task'][k][i]:.2f}" for k in keys) + " |")
+    overall = " | ".join(f"{res['mean'][k]:.2f} +- {res['std'][k]:.2f}" for k in keys)
+    lines.append(f"| mean over tasks ({len(runs)} runs) | {overall} |")
+    write_json(res, os.path.join(out_dir, "skill_usage.json"))
+    write_text("\n".join(lines) + "\n", os.path.join(out_dir, "skill_usage.md"))
+    print("\n".join(lines))
+    return res
+
+
+def report(
+    aggregate_paths: list[str], plot_paths: list[str], transfer_paths: list[str], output_dir: str,
+    usage_paths: list[str] = (),
+) -> None:  # fmt: skip
+    """scripts/report.py (and `evaluate.py --aggregate / --plot`): exactly one of the four summaries."""
+    if sum(map(bool, (aggregate_paths, plot_paths, transfer_paths, usage_paths))) != 1:
+        raise GoSkillError("give one of --aggregate FILES, --plot FILES, --transfer FILES or --skill-usage FILES")
     ensure_writable(output_dir)
+    if usage_paths:
+        skill_usage_comparison(list(usage_paths), output_dir)
+        return
     if transfer_paths:
         transfer_curves(transfer_paths, output_dir)
         return

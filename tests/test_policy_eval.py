@@ -789,6 +789,43 @@ def test_transfer_curves_mean_and_std_by_hand(tmp_path):
 
 
 # ----------------------------------------------------------------------------------------------
+# 6c. scripts/report.py --skill-usage: Figure 7 as numbers, the data's skill usage against deployment's
+# ----------------------------------------------------------------------------------------------
+def test_skill_usage_comparison_by_hand(tmp_path, skills_a, evaluation):
+    import tyro
+
+    def table(name, counts):
+        (tmp_path / name).write_text(json.dumps({"tasks": ["a", "b"], "n_skills": 3, "counts": counts}))
+        return str(tmp_path / name)
+
+    # task a: data half skill 0, half skill 1; deployment all skill 0 -> TV 0.5, 2 skills -> 1;
+    # task b: data 99.5 % skill 2, 0.5 % skill 0; deployment half and half -> TV 0.495, half on a skill < 1 %
+    pair = [table("d.json", [[50, 50, 0], [1, 0, 199]]), table("e.json", [[10, 0, 0], [5, 0, 5]])]
+    out = tmp_path / "out"
+    report.main(tyro.cli(report.Args, args=["--skill-usage", *pair, "--output-dir", str(out)]))
+    res = json.loads((out / "skill_usage.json").read_text())
+    assert res["per_task"]["tv"] == pytest.approx([0.5, 0.495])
+    assert res["per_task"]["skills_data"] == pytest.approx(
+        [2.0, np.exp(-(0.005 * np.log(0.005) + 0.995 * np.log(0.995)))], abs=1e-4
+    )
+    assert res["per_task"]["skills_eval"] == pytest.approx([1.0, 2.0])
+    assert res["per_task"]["rare_in_data"] == pytest.approx([0.0, 0.5])
+    assert res["mean"]["tv"] == pytest.approx(0.4975) and res["std"]["tv"] == 0.0
+    assert "| a | 0.50 | 2.00 | 1.00 | 0.00 |" in (out / "skill_usage.md").read_text()
+    # the files the stages write pair up: extraction's data table and the evaluation's deployment table
+    real = [str(skills_a.out / "skill_distribution.json"), str(evaluation.out / "skill_usage_eval.json")]
+    res = report.skill_usage_comparison(real, str(tmp_path / "real"))
+    assert res["tasks"] == TASKS and all(0.0 <= v <= 1.0 for v in res["per_task"]["tv"])
+    # an odd count, or a file of another kind: one line naming the file and the key
+    with pytest.raises(gu.GoSkillError, match="pairs"):
+        report.skill_usage_comparison(pair[:1], str(out))
+    (tmp_path / "bad.json").write_text(json.dumps({"tasks": ["a", "b"]}))
+    with pytest.raises(gu.GoSkillError, match="'counts'") as e:
+        report.skill_usage_comparison([pair[0], str(tmp_path / "bad.json")], str(out))
+    assert "\n" not in str(e.value) and "bad.json" in str(e.value)
+
+
+# ----------------------------------------------------------------------------------------------
 # 7. scripts/report.py --plot: the bar chart of the comparison and the table behind it
 # ----------------------------------------------------------------------------------------------
 def test_plot_writes_chart_and_table(tmp_path):
