@@ -539,7 +539,7 @@ def skill_usage_comparison(paths: list[str], out_dir: str) -> dict:
     for i, t in enumerate(tasks):
         lines.append(f"| {t} | " + " | ".join(f"{res['per_task'][k][i]:.2f}" for k in keys) + " |")
     overall = " | ".join(f"{res['mean'][k]:.2f} +- {res['std'][k]:.2f}" for k in keys)
-    lines.append(f"| mean over tasks ({len(runs)} runs) | {overall} |")
+    lines.append(f"| mean over tasks ({len(runs)} run{'s' * (len(runs) > 1)}) | {overall} |")
     write_json(res, os.path.join(out_dir, "skill_usage.json"))
     write_text("\n".join(lines) + "\n", os.path.join(out_dir, "skill_usage.md"))
     print("\n".join(lines))
