@@ -45,7 +45,10 @@
 #              1.7-2.4 % (harmodt-x10) of its entries away from its start on the quick start's data);
 #              official-go-skill: the authors' own code on the same data, sizes and iterations
 #              (scripts/official_parity.py; needs OFFICIAL_DIR, a local checkout of DarkDawn233/GoSkill, and
-#              `pip install -r scripts/requirements-official.txt`)
+#              `pip install -r scripts/requirements-official.txt`); go-skill-top4: this code's GO-Skill with the
+#              authors' prompt pool (--prompt-top-episodes 4). Both are evaluated under both prompt rules on the
+#              same positions: the authors' (one prompt per task, per-task) into OUT/results/..., and one per
+#              episode into OUT/results/.../s<seed>/per-episode (the parity table: BF16=0, both in fp32)
 #   JOBS       one-thread jobs at a time (default 2)
 #   BF16       0: every training in fp32 (--no-bf16), also on a CPU with native bf16 (default 1: bf16 autocast where
 #              the CPU or GPU computes bf16 natively, else fp32); the authors' code trains in fp32 either way
@@ -101,6 +104,7 @@ job() {  # job <quality> <method> <seed>: train and evaluate one run
     positions-before-ln) xs="--positions-before-ln" ;;  # the authors' order: positions, then the input LayerNorm
     windows-past-end) xp="--windows-past-end" ;;  # GO-Skill's policy windows may run past the episode end
     enhance-continue) xs="--enhance-optimizer continue" ;;  # the authors': the enhancement keeps extraction's AdamW
+    go-skill-top4) xp="--prompt-top-episodes 4" ;;  # the authors' prompt pool: the parity table's rows
     prompt-dt-first-policy|mtdt-first-policy) xp=$FIRST_DT ;;  # the flat DTs: no skill loss to swap
     no-augment) xp="--no-augment" ;;
     official-choices) xs=$OFFICIAL_SKILL xp=$OFFICIAL_POLICY ;;
@@ -131,7 +135,7 @@ job() {  # job <quality> <method> <seed>: train and evaluate one run
       $PY scripts/official_parity.py --official-dir "${OFFICIAL_DIR:?set OFFICIAL_DIR to a checkout of DarkDawn233/GoSkill}" \
         --data-dir "$DATA" --tasks mt10 --data-quality "$q" --seed "$s" --n-layers 2 --d-model 128 --n-heads 4 \
         --context-len 10 --prompt-len 5 --warmup-steps 100 --extract-iters "$ex" --policy-iters "$both" \
-        --output-dir "$out" ;;
+        --eval-prompt both --output-dir "$out" ;;
     bc-floor|filtered-bc)  # converged, whatever ITERS: FLOOR_ITERS (10000) steps of 16 x 10 states per task;
       # filtered BC on each task's top 10 % episodes by return (the standard floor on mixed-quality data)
       { [ -f "$ck/policy.pt" ] || $PY train_policy.py --policy bc $common --context-len 10 --batch-per-task 16 \
@@ -172,7 +176,11 @@ job() {  # job <quality> <method> <seed>: train and evaluate one run
       { [ -f "$ck/policy.pt" ] || $PY train_policy.py $common $POLICY $xp --iters "$policy_iters" $SNAP \
         $(resume_flag "$ck/policy_last.pt") --skill-checkpoint "$ck/skills_extract.pt" --output-dir "$ck"; } || return 1
       if [ -n "${XPID:-}" ]; then wait $XPID || { XPID=""; return 1; }; XPID=""; fi
-      curve && $PY evaluate.py --seed "$s" --skill-checkpoint "$ck/skills.pt" --policy-checkpoint "$ck/policy.pt" --output-dir "$out" ;;
+      local ev=($PY evaluate.py --seed "$s" --skill-checkpoint "$ck/skills.pt" --policy-checkpoint "$ck/policy.pt")
+      if [ "$m" = go-skill-top4 ]; then  # both prompt rules, the authors' last (its results.json means "done")
+        curve && "${ev[@]}" --eval-prompt per-episode --output-dir "$out/per-episode" &&
+          "${ev[@]}" --eval-prompt per-task --output-dir "$out"
+      else curve && "${ev[@]}" --output-dir "$out"; fi ;;
   esac
 }
 export -f job

@@ -23,7 +23,8 @@ What it does, in main_skill_dt.py's order (driving their classes; main_skill_dt.
 
 Writes <output-dir>/results.{json,md} in evaluate.py's schema (`"policy": "official-go-skill"`; accepted by
 `scripts/report.py --aggregate` and `--plot`), skill_usage_eval.{json,png}, their config.json (the variant, as
-main_skill_dt.py saves it) and both models' state dicts by their save_model.
+main_skill_dt.py saves it) and both models' state dicts by their save_model; with `--eval-prompt both` the
+per-episode rule's results.{json,md} and skill usage in <output-dir>/per-episode as well.
 
 Adaptations of their code (everything that differs from `python main_skill_dt.py --alg_name=skill_dt
 --env_name=metaworld with ...`); nothing in --official-dir is modified:
@@ -58,7 +59,8 @@ Adaptations of their code (everything that differs from `python main_skill_dt.py
     project's evaluate.run_episodes on MetaWorld v3 (same envs, fresh random positions and seeds as
     `evaluate.py --seed`, success recorded) instead of their VecEnv over MetaWorld v2 processes seeded by
     env.seed(seed). As in their eval_iteration_multienv, one prompt is drawn per task per evaluation (numpy's
-    global RNG, after training) and shared by all that task's episodes.
+    global RNG, after training) and shared by all that task's episodes (`--eval-prompt per-task`, the default;
+    per-episode draws one per episode; both evaluates the one training under each rule).
  9. Versions: transformers 4.37.2, einops 0.8.0, einx 0.3.0, json5 0.9.25 as their requirements.txt; torch
     2.13 and numpy 2.4 (theirs: torch 2.3.1, numpy 1.26.4) run it unpatched; their torch.cuda.amp.autocast
     FutureWarnings are silenced. Threads: torch.set_num_threads(OMP_NUM_THREADS or all cores).
@@ -74,6 +76,7 @@ from __future__ import annotations
 import itertools
 import json
 import os
+import random
 import sys
 import time
 import types
@@ -143,9 +146,11 @@ class Args:
     """prompt episodes per sequence (their config: prompt_episode 1)"""
     prompt_top_episodes: int = 4
     """the prompt set: this many highest-return episodes per task (their others/get_prompt.py: 4)"""
-    eval_prompt: Literal["per-task", "per-episode"] = "per-task"
+    eval_prompt: Literal["per-task", "per-episode", "both"] = "per-task"
     """per-task: one prompt per task drawn from the prompt set, shared by all of that task's evaluation episodes
-    (their eval_iteration_multienv); per-episode: a fresh draw for every episode (evaluate.py's default rule)"""
+    (their eval_iteration_multienv); per-episode: a fresh draw for every episode (evaluate.py's default rule);
+    both: the one training evaluated under each rule on the same positions, per-episode into
+    <output-dir>/per-episode, then per-task into <output-dir>, each from the random state training left"""
     skill_batch_size: int = 16
     """skill-model windows per task per iteration (their config: 16)"""
     policy_batch_size: int = 8
@@ -658,10 +663,8 @@ def main(args: Args) -> None:
         f"interleaved (policy + decoder) {t['interleaved_s_per_iter']:.4f} s/iter, labelling {t['labelling_s']:.1f}s"
     )
 
-    draw = official_eval_prompt(off, run, tasks, variant)
-    agent = OfficialAgent(
-        run["policy"], run["skill_model"], draw, tasks, run["train_info"], variant, eval_prompt=args.eval_prompt
-    )
+    rules = ("per-episode", "per-task") if args.eval_prompt == "both" else (args.eval_prompt,)
+    rng_after_training = (np.random.get_state(), torch.get_rng_state(), random.getstate())
     policy_ck = {"benchmark_seed": benchmark_seed, "policy": METHOD}
     extra = {
         "method": METHOD,
@@ -675,7 +678,17 @@ def main(args: Args) -> None:
         "timing": t,
         "n_params": run["n_params"],
     }
-    evaluate_and_write(agent, policy_ck, tasks, args, extra, args.output_dir)
+    for rule in rules:  # results.json in --output-dir last: compare.sh reads it as "this run is done"
+        np.random.set_state(rng_after_training[0])  # their prompt draw: numpy's global RNG
+        torch.set_rng_state(rng_after_training[1])
+        random.setstate(rng_after_training[2])
+        draw = official_eval_prompt(off, run, tasks, variant)
+        agent = OfficialAgent(
+            run["policy"], run["skill_model"], draw, tasks, run["train_info"], variant, eval_prompt=rule
+        )
+        out = args.output_dir if rule == rules[-1] else os.path.join(args.output_dir, rule)
+        ensure_writable(out)
+        evaluate_and_write(agent, policy_ck, tasks, args, {**extra, "eval_prompt": rule}, out)
 
 
 if __name__ == "__main__":

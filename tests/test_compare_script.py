@@ -115,6 +115,29 @@ def test_single_swaps_and_mtdiff_flags(tmp_path):
     assert (flag(md, "--context-len"), flag(md, "--prompt-len")) == ("2", "20")
 
 
+def test_parity_methods_evaluate_both_prompt_rules(tmp_path):
+    """#56.2: go-skill-top4 is GO-Skill with the authors' prompt pool of 4, evaluated on the same seed under
+    both prompt rules, the authors' (per-task) last, into the run's folder; the authors' code does both too."""
+    official = tmp_path / "official"
+    official.mkdir()
+    calls = run_compare(tmp_path, "go-skill go-skill-top4 official-go-skill", OFFICIAL_DIR=str(official))
+    policy = by_method(calls, "train_policy.py")
+    strip = lambda argv: [a for a in argv if "/" not in a]  # without the per-run paths
+    top4 = strip(policy["go-skill-top4"])
+    i = top4.index("--prompt-top-episodes")
+    assert top4[i + 1] == "4" and top4[:i] + top4[i + 2 :] == strip(policy["go-skill"])
+    evals = [c for c in by_script(calls, "evaluate.py") if "go-skill-top4" in flag(c, "--output-dir")]
+    assert [flag(c, "--eval-prompt") for c in evals] == ["per-episode", "per-task"]
+    assert flag(evals[0], "--output-dir").endswith("go-skill-top4/s1/per-episode")
+    assert flag(evals[1], "--output-dir").endswith("go-skill-top4/s1")
+    assert {flag(c, "--seed") for c in evals} == {"1"}
+    assert "--eval-prompt" not in next(
+        c for c in by_script(calls, "evaluate.py") if "/go-skill/" in flag(c, "--output-dir")
+    )
+    (parity,) = by_script(calls, "scripts/official_parity.py")
+    assert flag(parity, "--eval-prompt") == "both" and flag(parity, "--official-dir") == str(official)
+
+
 def test_finished_runs_are_skipped_and_seeds_are_passed(tmp_path):
     first = run_compare(tmp_path, "bc", seeds=("1", "2"))
     assert sorted(flag(c, "--seed") for c in by_script(first, "train_policy.py")) == ["1", "2"]
