@@ -96,6 +96,7 @@ from goskill_utils import (  # noqa: E402
     EPISODE_LEN,
     GoSkillError,
     cli,
+    compute_record,
     ensure_writable,
     load_datasets,
     require,
@@ -665,7 +666,8 @@ def main(args: Args) -> None:
 
     rules = ("per-episode", "per-task") if args.eval_prompt == "both" else (args.eval_prompt,)
     rng_after_training = (np.random.get_state(), torch.get_rng_state(), random.getstate())
-    policy_ck = {"benchmark_seed": benchmark_seed, "policy": METHOD}
+    trained = compute_record(types.SimpleNamespace(bf16=False, cuda=False))  # their code: fp32 on the CPU here
+    policy_ck = {"benchmark_seed": benchmark_seed, "policy": METHOD, "compute": trained, "skill_compute": trained}
     extra = {
         "method": METHOD,
         "official_dir": args.official_dir,
