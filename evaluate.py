@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from typing import Literal
 
 import numpy as np
@@ -43,6 +43,7 @@ from goskill_env import GoalSampler, VideoRecorder, check_rendering, make_task_e
 from goskill_report import markdown_table, report, skill_distribution_outputs
 from goskill_utils import (
     EPISODE_LEN,
+    RESULTS_VERSION,
     CheckpointError,
     cli,
     device_line,
@@ -378,7 +379,8 @@ def evaluate_and_write(agent, policy_ck: dict, tasks: list[str], args, extra: di
         print(f"evaluation with --capture-video: {time.time() - t_start:.0f}s")
     res = summarize(raw["tasks"])
     res.update(
-        extra,
+        {"args": asdict(args), **extra},  # the evaluating script's args (the authors' runs: their driver's)
+        format_version=RESULTS_VERSION,
         seed=args.seed,
         benchmark_seed=policy_ck["benchmark_seed"],
         policy=policy_ck["policy"],

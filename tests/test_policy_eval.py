@@ -395,7 +395,8 @@ def test_integration_four_stages(dataset, skills_a, policies, evaluation):
     assert res["mean_success_rate"] == pytest.approx(np.mean([v["success_rate"] for v in res["tasks"].values()]))
     assert res["mean_return"] == pytest.approx(np.mean([v["mean_return"] for v in res["tasks"].values()]))
     assert res["skill_checkpoint"] == str(evaluation.skill) and res["policy_checkpoint"] == str(evaluation.policy)
-    assert res["seed"] == 1
+    assert res["seed"] == 1 and res["format_version"] == gu.RESULTS_VERSION
+    assert res["args"]["eval_prompt"] == "per-episode" and res["args"]["episodes_per_task"] == 2  # its own args
     # the effective training precision of both checkpoints (bf16 and fp32 CPUs give other digits), in results.json
     sck = torch.load(evaluation.skill, weights_only=False)
     for key, ck in (("policy", pck), ("skill_model", sck)):
