@@ -36,7 +36,7 @@ OBS_DIM = 39  # 18 current + 18 previous hand/object features + 3 goal
 ACT_DIM = 4
 N_GOALS = 50  # every MetaWorld task has 50 pre-sampled goals
 CKPT_VERSION = 3  # 3: model configs default to the current layout (official); the policy names its class's module
-RESULTS_VERSION = 1  # results.json of an evaluation (docs/data.md, "Results"); bump when its fields change
+RESULTS_VERSION = 1  # results.json of an evaluation (docs/data.md, "Checkpoints"); bump when its fields change
 
 
 # ----------------------------------------------------------------------------------------------
