@@ -379,7 +379,7 @@ def evaluate_and_write(agent, policy_ck: dict, tasks: list[str], args, extra: di
         print(f"evaluation with --capture-video: {time.time() - t_start:.0f}s")
     res = summarize(raw["tasks"])
     res.update(
-        {"args": asdict(args), **extra},  # the evaluating script's args (the authors' runs: their driver's)
+        {"args": asdict(args), **extra},  # the evaluating script's args (official_parity.py: its own)
         format_version=RESULTS_VERSION,
         seed=args.seed,
         benchmark_seed=policy_ck["benchmark_seed"],

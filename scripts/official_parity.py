@@ -81,7 +81,7 @@ import sys
 import time
 import types
 import warnings
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
@@ -673,7 +673,6 @@ def main(args: Args) -> None:
         "official_dir": args.official_dir,
         "data_dir": args.data_dir,
         "data_quality": args.data_quality,
-        "args": asdict(args),
         "official_overrides": [{"key": k, "official": o, "used": n} for k, o, n in changed],
         "target_returns": {tk: float(run["train_info"][tk]["env_targets"][0]) for tk in tasks},
         "train_seconds": train_s,
