@@ -282,6 +282,14 @@ class SkillModel(nn.Module):
         self.action_head = nn.Linear(d_model, act_dim * (cfg.n_skills if cfg.multi_head else 1))
 
     @torch.no_grad()
+    def heads_from_first(self) -> None:
+        """MH-GO-Skill at the codebook's k-means initialisation: every skill's action head <- head 0, the one the
+        continuous-goal warm-up trained (its index is 0 before there are codes). Deviation: the authors' k-means at
+        step 0 has no warm-up, so their heads all start at their initialisation."""
+        w, b = self.action_head.weight.view(self.M, self.act_dim, -1), self.action_head.bias.view(self.M, self.act_dim)
+        w.copy_(w[:1].expand_as(w).clone()), b.copy_(b[:1].expand_as(b).clone())
+
+    @torch.no_grad()
     def set_normalization(self, mean: torch.Tensor, std: torch.Tensor, act_std: torch.Tensor) -> None:
         self.obs_mean.copy_(mean), self.obs_std.copy_(std), self.act_std.copy_(act_std)
 
@@ -529,6 +537,8 @@ def run_extraction(
                     ]
                 )
                 model.vq.init_codes(z, batch, gen)
+                if model.multi_head and step > 0:
+                    model.heads_from_first()
         quantize = step >= args.kmeans_init_step or not model.use_vq
         obs_w, act_w = data.windows(*data.sample_per_task(args.batch_per_task, H, gen), H)  # [B, H+1, S], [B, H, A]
         with amp:

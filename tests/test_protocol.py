@@ -226,6 +226,24 @@ def test_code_choice_is_fp32_under_bf16_autocast_and_matches_label_skills():
     assert (model.vq.nearest(z_bf16) != labels.flatten()).any()
 
 
+def test_multi_head_skills_start_from_the_warm_up_head_at_the_k_means_step():
+    """MH-GO-Skill: before the codebook exists every window's index is 0, so the warm-up trains head 0 alone; at
+    the k-means step every skill's head starts from it (lr 0 here, so nothing moves the heads after that)."""
+    raw, _, mean, std = random_tasks_and_model()
+    model = tiny_skill_model(multi_head=True)
+    data = es.EpisodeData(raw, ["a", "b"], mean, std, "cpu")
+    heads = lambda: model.action_head.weight.detach().view(model.M, ACT_DIM, -1).clone()
+    first = heads()
+    assert not torch.allclose(first[0], first[1])  # control: the heads start apart
+    for kmeans_step, equal in ((0, False), (2, True)):  # at step 0 there is no warm-up to copy
+        args = extraction_args(extract_iters=kmeans_step + 1, kmeans_init_step=kmeans_step, reseed_every=0, lr=0.0)
+        opt, sched = gr.make_optimizer(model, args)
+        es.run_extraction(model, data, args, opt, sched, torch.Generator().manual_seed(0), contextlib.nullcontext(),
+                          SimpleNamespace(add_scalar=lambda *a: None))
+        w = heads()
+        assert all(torch.equal(w[j], first[0]) for j in range(model.M)) == equal, kmeans_step
+
+
 @pytest.mark.parametrize("kind", ["go-skill", "prompt-dt", "mh-mtdt", "bc"])
 def test_one_training_step_of_every_stage_under_bf16(kind):
     """Extraction, enhancement and policy steps run under bf16 autocast with finite losses and move the weights."""
