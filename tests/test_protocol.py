@@ -238,8 +238,16 @@ def test_multi_head_skills_start_from_the_warm_up_head_at_the_k_means_step():
     for kmeans_step, equal in ((0, False), (2, True)):  # at step 0 there is no warm-up to copy
         args = extraction_args(extract_iters=kmeans_step + 1, kmeans_init_step=kmeans_step, reseed_every=0, lr=0.0)
         opt, sched = gr.make_optimizer(model, args)
-        es.run_extraction(model, data, args, opt, sched, torch.Generator().manual_seed(0), contextlib.nullcontext(),
-                          SimpleNamespace(add_scalar=lambda *a: None))
+        es.run_extraction(
+            model,
+            data,
+            args,
+            opt,
+            sched,
+            torch.Generator().manual_seed(0),
+            contextlib.nullcontext(),
+            SimpleNamespace(add_scalar=lambda *a: None),
+        )
         w = heads()
         assert all(torch.equal(w[j], first[0]) for j in range(model.M)) == equal, kmeans_step
 
