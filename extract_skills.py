@@ -287,7 +287,7 @@ class SkillModel(nn.Module):
         continuous-goal warm-up trained (its index is 0 before there are codes). Deviation: the authors' k-means at
         step 0 has no warm-up, so their heads all start at their initialisation."""
         w, b = self.action_head.weight.view(self.M, self.act_dim, -1), self.action_head.bias.view(self.M, self.act_dim)
-        w.copy_(w[:1].expand_as(w).clone()), b.copy_(b[:1].expand_as(b).clone())
+        w[1:], b[1:] = w[0], b[0]
 
     @torch.no_grad()
     def set_normalization(self, mean: torch.Tensor, std: torch.Tensor, act_std: torch.Tensor) -> None:
